@@ -1,0 +1,34 @@
+//! # impactometer
+//!
+//! Tells, within the first milliseconds of an impact on an instrumented pneumatic absorber,
+//! what hit it (mass and velocity), following *On-line impact load identification* (the
+//! "seed" paper, equation numbers cited throughout).
+//!
+//! # Layout
+//!
+//! - [`rig`]: the rig's parameters with the reference-rig defaults, the impact, validation.
+//! - [`model`]: the right-hand side of Eqs. 1-11 (contact, friction, chambers, valve) and
+//!   its event functions; [`model::gas`] holds the flow laws.
+//! - [`solver`]: Dormand-Prince 5(4) with dense output and event location; a fixed-step
+//!   RK4 reference.
+//! - [`simulate`]: scenario in, sampled [`signal::Trace`] out.
+//! - [`signal`]: traces, noise, resampling, pre-trigger; [`signal::analysis`] is the stage
+//!   A/B analysis of Section 4.
+//! - [`study`]: parameter sweeps such as the ratio map of Figs. 4 and 7, and their plots.
+//! - `main.rs`: the CLI, a thin adapter that parses flags, opens files and prints.
+//!
+//! Data flows one way: rig + impact -> `simulate` -> `Trace` -> `analysis` / studies.
+//! Nothing in the library touches files, the network or the clock.
+
+pub mod error;
+pub mod model;
+pub mod rig;
+pub mod signal;
+pub mod simulate;
+pub mod solver;
+pub mod study;
+
+pub use error::{InvalidField, SimError};
+pub use rig::{Impact, Rig};
+pub use signal::Trace;
+pub use simulate::{simulate, Scenario, Simulation, ValveSpec};

@@ -1,0 +1,4 @@
+//! Parameter sweeps over the simulator and their figures.
+
+pub mod plot;
+pub mod ratio_map;
