@@ -105,7 +105,7 @@ fn parse_range(s: &str) -> Result<(f64, f64, usize), String> {
     let lo: f64 = p[0].trim().parse().map_err(|e| format!("MIN: {e}"))?;
     let hi: f64 = p[1].trim().parse().map_err(|e| format!("MAX: {e}"))?;
     let n: usize = p[2].trim().parse().map_err(|e| format!("N: {e}"))?;
-    if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi >= lo) || !(1..=200).contains(&n) {
+    if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi >= lo && (1..=200).contains(&n)) {
         return Err("expected 0 < MIN <= MAX and 1 <= N <= 200".into());
     }
     Ok((lo, hi, n))

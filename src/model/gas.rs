@@ -62,6 +62,7 @@ pub fn nozzle_mass_flow_kg_s(
 /// dp/dt = gamma (R T_src m' - p dV/dt) / V, where T_src is the inflow temperature for
 /// m' > 0 and the chamber's own temperature for outflow (the enthalpy leaving is the
 /// chamber's). With m' = 0 this integrates to p V^gamma = const.
+#[allow(clippy::too_many_arguments)]
 pub fn chamber_pressure_rate(
     gamma: f64,
     r_gas: f64,

@@ -113,6 +113,8 @@ pub struct Model<'a> {
     a2: f64,
     valve: &'a dyn ValveControl,
     scale: [f64; N],
+    /// False only for limiting-case checks: no pneumatic force, frozen chamber states.
+    gas: bool,
 }
 
 impl<'a> Model<'a> {
@@ -126,6 +128,7 @@ impl<'a> Model<'a> {
             a2: rig.lower_area_m2(),
             valve,
             scale: [1.0; N],
+            gas: true,
         };
         if let Ok(y0) = m.initial_state() {
             // Characteristic magnitudes for the absolute error tolerance of each component.
@@ -141,6 +144,13 @@ impl<'a> Model<'a> {
             ];
         }
         m
+    }
+
+    /// The same model with the pneumatics switched off (F_P = 0, chambers frozen): the
+    /// two-body limiting case with closed-form answers, for verification.
+    pub fn without_gas(mut self) -> Self {
+        self.gas = false;
+        self
     }
 
     /// The rig this model integrates.
@@ -307,6 +317,11 @@ impl<'a> Model<'a> {
         let dp2 = gas::chamber_pressure_rate(gamma, rg, p2, vol2, -self.a2 * v2, mdot2, ta, t2);
         // Eq. 4.
         let fp = p2 * self.a2 - p1 * self.a1 - pa * (self.a2 - self.a1);
+        let (fp, dp1, dp2, mdot1, mdot2) = if self.gas {
+            (fp, dp1, dp2, mdot1, mdot2)
+        } else {
+            (0.0, 0.0, 0.0, 0.0, 0.0)
+        };
         // Eqs. 1-2.
         let acc1 = GRAVITY_M_S2 - fc / self.mass_kg;
         let acc2 = GRAVITY_M_S2 + (fc - fp - f_fric + f_top - f_bot) / r.piston_mass_kg;

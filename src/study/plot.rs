@@ -236,10 +236,13 @@ pub fn line_plot(
             y0 = y0.min(y);
             y1 = y1.max(y);
         }
-        if !(x1 > x0) {
+        if !x0.is_finite() {
+            (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
+        }
+        if x1 <= x0 {
             x1 = x0 + 1.0;
         }
-        if !(y1 > y0) {
+        if y1 <= y0 {
             y1 = y0 + 1.0;
         }
         let pad = 0.05 * (y1 - y0);

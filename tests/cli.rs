@@ -1,0 +1,81 @@
+//! The command line as a lab user calls it.
+
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_impactometer"))
+}
+
+#[test]
+fn simulate_prints_channels_under_the_rig_doc_names_and_a_summary() {
+    let out = bin()
+        .args(["simulate", "--mass-kg", "30", "--drop-height-m", "0.2", "--duration-s", "0.05"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for name in impactometer::signal::CHANNELS {
+        assert_eq!(v[name].as_array().map(|a| a.len()), Some(2501), "{name}");
+    }
+    assert_eq!(v["sample_rate_hz"], 50_000.0);
+    let s = &v["summary"];
+    assert!(s["first_peak_force_n"].as_f64().unwrap() > 100.0);
+    assert!(s["stage_a_end_s"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn simulate_csv_has_a_header_and_one_row_per_sample() {
+    let out = bin()
+        .args([
+            "simulate", "--mass-kg", "10", "--velocity-m-s", "1.5", "--duration-s", "0.01",
+            "--sample-rate-hz", "10000", "--format", "csv", "--noise", "0.01", "--pretrigger-s", "0.002",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next().unwrap(), impactometer::signal::CHANNELS.join(","));
+    let rows: Vec<&str> = lines.collect();
+    assert_eq!(rows.len(), 101 + 20);
+    assert!(rows[0].starts_with("-0.002"));
+}
+
+#[test]
+fn invalid_input_names_the_field() {
+    let out = bin().args(["simulate", "--mass-kg=-3", "--velocity-m-s", "1"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("impact.mass_kg"), "{err}");
+
+    let dir = std::env::temp_dir().join(format!("impactometer-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let rig = dir.join("rig.json");
+    std::fs::write(&rig, r#"{"rod_diameter_m": 0.1}"#).unwrap();
+    let out = bin()
+        .args(["simulate", "--mass-kg", "3", "--velocity-m-s", "1", "--rig"])
+        .arg(&rig)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("rig.rod_diameter_m"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn ratio_map_writes_csv_and_svg() {
+    let dir = std::env::temp_dir().join(format!("impactometer-rm-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let prefix = dir.join("map");
+    let out = bin()
+        .args(["ratio-map", "--pressure-pa", "20000", "--mass-kg", "10,190,4", "--drop-height-m", "0.1,1.9,3", "--output"])
+        .arg(&prefix)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let csv = std::fs::read_to_string(prefix.with_extension("csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 12);
+    let svg = std::fs::read_to_string(prefix.with_extension("svg")).unwrap();
+    assert!(svg.starts_with("<svg"));
+    std::fs::remove_dir_all(&dir).ok();
+}
