@@ -11,7 +11,11 @@ use std::hint::black_box;
 
 fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("simulate");
-    for (name, mass, h) in [("30kg_0.2m", 30.0, 0.2), ("55kg_0.5m", 55.0, 0.5), ("10kg_0.05m", 10.0, 0.05)] {
+    for (name, mass, h) in [
+        ("30kg_0.2m", 30.0, 0.2),
+        ("55kg_0.5m", 55.0, 0.5),
+        ("10kg_0.05m", 10.0, 0.05),
+    ] {
         let s = Scenario::new(Impact::with_drop_height(mass, h));
         g.bench_function(format!("150ms_50kHz_{name}"), |b| {
             b.iter(|| simulate::simulate(black_box(&s)).expect("simulates"))

@@ -9,10 +9,22 @@ fn bin() -> Command {
 #[test]
 fn simulate_prints_channels_under_the_rig_doc_names_and_a_summary() {
     let out = bin()
-        .args(["simulate", "--mass-kg", "30", "--drop-height-m", "0.2", "--duration-s", "0.05"])
+        .args([
+            "simulate",
+            "--mass-kg",
+            "30",
+            "--drop-height-m",
+            "0.2",
+            "--duration-s",
+            "0.05",
+        ])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     for name in impactometer::signal::CHANNELS {
         assert_eq!(v[name].as_array().map(|a| a.len()), Some(2501), "{name}");
@@ -27,15 +39,35 @@ fn simulate_prints_channels_under_the_rig_doc_names_and_a_summary() {
 fn simulate_csv_has_a_header_and_one_row_per_sample() {
     let out = bin()
         .args([
-            "simulate", "--mass-kg", "10", "--velocity-m-s", "1.5", "--duration-s", "0.01",
-            "--sample-rate-hz", "10000", "--format", "csv", "--noise", "0.01", "--pretrigger-s", "0.002",
+            "simulate",
+            "--mass-kg",
+            "10",
+            "--velocity-m-s",
+            "1.5",
+            "--duration-s",
+            "0.01",
+            "--sample-rate-hz",
+            "10000",
+            "--format",
+            "csv",
+            "--noise",
+            "0.01",
+            "--pretrigger-s",
+            "0.002",
         ])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let text = String::from_utf8(out.stdout).unwrap();
     let mut lines = text.lines();
-    assert_eq!(lines.next().unwrap(), impactometer::signal::CHANNELS.join(","));
+    assert_eq!(
+        lines.next().unwrap(),
+        impactometer::signal::CHANNELS.join(",")
+    );
     let rows: Vec<&str> = lines.collect();
     assert_eq!(rows.len(), 101 + 20);
     assert!(rows[0].starts_with("-0.002"));
@@ -43,7 +75,10 @@ fn simulate_csv_has_a_header_and_one_row_per_sample() {
 
 #[test]
 fn invalid_input_names_the_field() {
-    let out = bin().args(["simulate", "--mass-kg=-3", "--velocity-m-s", "1"]).output().unwrap();
+    let out = bin()
+        .args(["simulate", "--mass-kg=-3", "--velocity-m-s", "1"])
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("impact.mass_kg"), "{err}");
@@ -68,11 +103,24 @@ fn ratio_map_writes_csv_and_svg() {
     std::fs::create_dir_all(&dir).unwrap();
     let prefix = dir.join("map");
     let out = bin()
-        .args(["ratio-map", "--pressure-pa", "20000", "--mass-kg", "10,190,4", "--drop-height-m", "0.1,1.9,3", "--output"])
+        .args([
+            "ratio-map",
+            "--pressure-pa",
+            "20000",
+            "--mass-kg",
+            "10,190,4",
+            "--drop-height-m",
+            "0.1,1.9,3",
+            "--output",
+        ])
         .arg(&prefix)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let csv = std::fs::read_to_string(prefix.with_extension("csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 12);
     let svg = std::fs::read_to_string(prefix.with_extension("svg")).unwrap();

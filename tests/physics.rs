@@ -8,7 +8,11 @@ use impactometer::simulate::{self, Scenario, StopRule, ValveSpec};
 use impactometer::solver::{self, Control, Tolerances};
 
 fn tight() -> Tolerances {
-    Tolerances { rtol: 1e-11, atol: 1e-11, ..Tolerances::default() }
+    Tolerances {
+        rtol: 1e-11,
+        atol: 1e-11,
+        ..Tolerances::default()
+    }
 }
 
 /// Integrates a model from a hand-made state and samples every `dt`.
@@ -52,21 +56,30 @@ fn elastic_collision_without_gas_conserves_momentum_and_gives_textbook_velocitie
     let active = [true, true, true, false];
     let mut separation: Option<(f64, [f64; N])> = None;
     let mut worst_momentum = 0.0f64;
-    solver::integrate(&model, 0.0, y0, active, 0.05, &[], &tight(), |d, a, b, act| {
-        for k in 0..=4 {
-            let t = a + (b - a) * k as f64 / 4.0;
-            let y = d.eval(t);
-            let p = m1 * (y[model::XD] + y[model::V2]) + m2 * y[model::V2];
-            // Gravity is the only external force: p(t) = M1 V0 + (M1 + M2) g t.
-            let expected = m1 * v0 + (m1 + m2) * GRAVITY_M_S2 * t;
-            worst_momentum = worst_momentum.max((p - expected).abs() / (m1 * v0));
-        }
-        if !act[model::EV_GAP] && separation.is_none() {
-            separation = Some((a, d.eval(a)));
-            return Control::Stop;
-        }
-        Control::Continue
-    })
+    solver::integrate(
+        &model,
+        0.0,
+        y0,
+        active,
+        0.05,
+        &[],
+        &tight(),
+        |d, a, b, act| {
+            for k in 0..=4 {
+                let t = a + (b - a) * k as f64 / 4.0;
+                let y = d.eval(t);
+                let p = m1 * (y[model::XD] + y[model::V2]) + m2 * y[model::V2];
+                // Gravity is the only external force: p(t) = M1 V0 + (M1 + M2) g t.
+                let expected = m1 * v0 + (m1 + m2) * GRAVITY_M_S2 * t;
+                worst_momentum = worst_momentum.max((p - expected).abs() / (m1 * v0));
+            }
+            if !act[model::EV_GAP] && separation.is_none() {
+                separation = Some((a, d.eval(a)));
+                return Control::Stop;
+            }
+            Control::Continue
+        },
+    )
     .unwrap();
     assert!(worst_momentum < 1e-9, "momentum drift {worst_momentum}");
     let (ts, y) = separation.expect("the bodies separate");
@@ -109,7 +122,8 @@ fn elastic_impact_with_sealed_chambers_conserves_total_energy() {
         let vol1 = a1 * (rig.upper_dead_length_m + u2);
         let vol2 = a2 * (rig.lower_chamber_length_m - u2);
         let contact = if x > 0.0 {
-            rig.contact.stiffness_n_m * x.powf(rig.contact.exponent + 1.0) / (rig.contact.exponent + 1.0)
+            rig.contact.stiffness_n_m * x.powf(rig.contact.exponent + 1.0)
+                / (rig.contact.exponent + 1.0)
         } else {
             0.0
         };
@@ -129,9 +143,15 @@ fn elastic_impact_with_sealed_chambers_conserves_total_energy() {
     };
     let e0 = energy(0);
     let scale = 0.5 * m1 * v0 * v0;
-    let worst = (0..tr.len()).map(|i| (energy(i) - e0).abs()).fold(0.0, f64::max) / scale;
+    let worst = (0..tr.len())
+        .map(|i| (energy(i) - e0).abs())
+        .fold(0.0, f64::max)
+        / scale;
     let summary = analysis::analyze_trace(tr, rig.stroke_m).unwrap();
-    assert!(!summary.contact_loss_times_s.is_empty(), "the case exercises contact loss");
+    assert!(
+        !summary.contact_loss_times_s.is_empty(),
+        "the case exercises contact loss"
+    );
     assert!(worst < 1e-6, "energy drift {worst} of the impact energy");
 }
 
@@ -147,13 +167,25 @@ fn closed_lower_chamber_follows_adiabatic_law_without_the_mass() {
     let s = samples(&model, y0, [false, true, true, false], 0.2, 1e-4, &tight());
     let a2 = rig.lower_area_m2();
     let gamma = rig.heat_capacity_ratio;
-    let inv = |y: &[f64; N]| y[model::P2] * (a2 * (rig.lower_chamber_length_m - y[model::U2])).powf(gamma);
+    let inv = |y: &[f64; N]| {
+        y[model::P2] * (a2 * (rig.lower_chamber_length_m - y[model::U2])).powf(gamma)
+    };
     let c0 = inv(&s[0].1);
     let max_u2 = s.iter().map(|p| p.1[model::U2]).fold(0.0, f64::max);
-    assert!(max_u2 > 0.015, "the chamber is really compressed ({max_u2} m)");
+    assert!(
+        max_u2 > 0.015,
+        "the chamber is really compressed ({max_u2} m)"
+    );
     for (t, y, _) in &s {
-        assert!((inv(y) / c0 - 1.0).abs() < 1e-8, "t = {t}: p V^gamma drifts");
-        assert_eq!(y[model::M2], s[0].1[model::M2], "closed chamber keeps its gas");
+        assert!(
+            (inv(y) / c0 - 1.0).abs() < 1e-8,
+            "t = {t}: p V^gamma drifts"
+        );
+        assert_eq!(
+            y[model::M2],
+            s[0].1[model::M2],
+            "closed chamber keeps its gas"
+        );
     }
 }
 
@@ -172,7 +204,11 @@ fn upper_chamber_flow_runs_down_the_gradient_and_accounts_for_its_mass() {
         rig.upper_flow.quadratic_resistance_pa_s2_kg2,
     );
     let flow = |y: &[f64; N]| {
-        impactometer::model::gas::upper_mass_flow_kg_s(y[model::P1] - rig.ambient_pressure_pa, cv, ch)
+        impactometer::model::gas::upper_mass_flow_kg_s(
+            y[model::P1] - rig.ambient_pressure_pa,
+            cv,
+            ch,
+        )
     };
     let mut integral = 0.0;
     let mut max_dp = 0.0f64;
@@ -182,14 +218,24 @@ fn upper_chamber_flow_runs_down_the_gradient_and_accounts_for_its_mass() {
         integral += 0.5 * dt * (f0 + f1);
         let dm = w[1].1[model::M1] - s[0].1[model::M1];
         max_dm = max_dm.max(dm.abs());
-        assert!((dm - integral).abs() < 1e-5 * s[0].1[model::M1], "mass {dm} vs flow integral {integral}");
+        assert!(
+            (dm - integral).abs() < 1e-5 * s[0].1[model::M1],
+            "mass {dm} vs flow integral {integral}"
+        );
         let e = model.evaluate(w[0].0, &w[0].1, &w[0].2);
         let dp = w[0].1[model::P1] - rig.ambient_pressure_pa;
         max_dp = max_dp.max(dp.abs());
-        assert!(e.upper_inflow_kg_s * dp <= 0.0, "flow against the gradient at t = {}", w[0].0);
+        assert!(
+            e.upper_inflow_kg_s * dp <= 0.0,
+            "flow against the gradient at t = {}",
+            w[0].0
+        );
     }
     assert!(max_dp > 1e3, "the chamber breathes ({max_dp} Pa)");
-    assert!(max_dm > 1e-3 * s[0].1[model::M1], "air entered or left ({max_dm} kg)");
+    assert!(
+        max_dm > 1e-3 * s[0].1[model::M1],
+        "air entered or left ({max_dm} kg)"
+    );
 }
 
 #[test]
@@ -203,19 +249,28 @@ fn free_fall_before_contact_is_exact() {
     let act0 = model.initial_active(&y0);
     let mut landing = None;
     let mut worst = 0.0f64;
-    solver::integrate(&model, 0.0, y0, [false, true, act0[2], act0[3]], 0.05, &[], &Tolerances::default(), |d, a, b, act| {
-        if !act[model::EV_GAP] {
-            for k in 0..=4 {
-                let t = a + (b - a) * k as f64 / 4.0;
-                let exact = -gap + v0 * t + 0.5 * GRAVITY_M_S2 * t * t;
-                worst = worst.max((d.eval(t)[model::X] - exact).abs());
+    solver::integrate(
+        &model,
+        0.0,
+        y0,
+        [false, true, act0[2], act0[3]],
+        0.05,
+        &[],
+        &Tolerances::default(),
+        |d, a, b, act| {
+            if !act[model::EV_GAP] {
+                for k in 0..=4 {
+                    let t = a + (b - a) * k as f64 / 4.0;
+                    let exact = -gap + v0 * t + 0.5 * GRAVITY_M_S2 * t * t;
+                    worst = worst.max((d.eval(t)[model::X] - exact).abs());
+                }
+                landing = Some(b);
+            } else {
+                return Control::Stop;
             }
-            landing = Some(b);
-        } else {
-            return Control::Stop;
-        }
-        Control::Continue
-    })
+            Control::Continue
+        },
+    )
     .unwrap();
     let exact = (-v0 + (v0 * v0 + 2.0 * GRAVITY_M_S2 * gap).sqrt()) / GRAVITY_M_S2;
     let t = landing.unwrap();
@@ -226,12 +281,19 @@ fn free_fall_before_contact_is_exact() {
 #[test]
 fn static_equilibrium_is_at_rest() {
     for gauge in [0.0, 3_000.0, 100_000.0, 400_000.0] {
-        let rig = Rig { initial_gauge_pressure_pa: gauge, ..Rig::default() };
+        let rig = Rig {
+            initial_gauge_pressure_pa: gauge,
+            ..Rig::default()
+        };
         let model = Model::new(&rig, 10.0, 1.0, &model::ClosedValve);
         let mut y0 = model.initial_state().unwrap();
         y0[model::X] = -1.0;
         let e = model.evaluate(0.0, &y0, &[false, true, y0[model::U2] >= 0.0, false]);
-        assert!(e.piston_acceleration_m_s2.abs() < 1e-9, "gauge {gauge}: a2 = {}", e.piston_acceleration_m_s2);
+        assert!(
+            e.piston_acceleration_m_s2.abs() < 1e-9,
+            "gauge {gauge}: a2 = {}",
+            e.piston_acceleration_m_s2
+        );
         if gauge * rig.lower_area_m2() > rig.piston_mass_kg * GRAVITY_M_S2 {
             assert!(y0[model::U2] < 0.0);
         } else {
@@ -241,19 +303,34 @@ fn static_equilibrium_is_at_rest() {
 }
 
 /// Contact force of a scenario sampled at 50 kHz by a fixed-step RK4 with step `h`.
-fn rk4_force(rig: &Rig, m1: f64, v0: f64, valve: &dyn ValveControl, t_end: f64, h: f64) -> Vec<f64> {
+fn rk4_force(
+    rig: &Rig,
+    m1: f64,
+    v0: f64,
+    valve: &dyn ValveControl,
+    t_end: f64,
+    h: f64,
+) -> Vec<f64> {
     let model = Model::new(rig, m1, v0, valve);
     let y0 = model.initial_state().unwrap();
     let every = (2e-5 / h).round() as usize;
     let mut out = Vec::new();
     let mut step = 0usize;
-    solver::rk4_fixed(&model, 0.0, y0, model.initial_active(&y0), t_end, h, |_t, y, act| {
-        if step % every == 0 {
-            let f = model.evaluate(0.0, y, act).contact_force_n;
-            out.push(if act[0] && act[1] { f.max(0.0) } else { 0.0 });
-        }
-        step += 1;
-    });
+    solver::rk4_fixed(
+        &model,
+        0.0,
+        y0,
+        model.initial_active(&y0),
+        t_end,
+        h,
+        |_t, y, act| {
+            if step % every == 0 {
+                let f = model.evaluate(0.0, y, act).contact_force_n;
+                out.push(if act[0] && act[1] { f.max(0.0) } else { 0.0 });
+            }
+            step += 1;
+        },
+    );
     out
 }
 
@@ -272,7 +349,15 @@ fn reference_cases() -> Vec<(Rig, f64, f64, ValveSpec)> {
         (base, 10.0, 3.0, ValveSpec::Closed),
         (hertz, 50.0, 2.0, ValveSpec::Closed),
         (nd, 30.0, 2.5, ValveSpec::Closed),
-        (open, 40.0, 2.0, ValveSpec::Constant { opening: 0.6, from_s: 0.01 }),
+        (
+            open,
+            40.0,
+            2.0,
+            ValveSpec::Constant {
+                opening: 0.6,
+                from_s: 0.01,
+            },
+        ),
     ]
 }
 
@@ -280,29 +365,82 @@ fn reference_cases() -> Vec<(Rig, f64, f64, ValveSpec)> {
 fn adaptive_solver_agrees_with_fine_fixed_step_rk4() {
     for (rig, m1, v0, valve) in reference_cases() {
         let t_end = 0.05;
-        let sim = simulate::run(&rig, m1, v0, &valve, t_end, 50_000.0, &Tolerances::default(), StopRule::Duration).unwrap();
+        let sim = simulate::run(
+            &rig,
+            m1,
+            v0,
+            &valve,
+            t_end,
+            50_000.0,
+            &Tolerances::default(),
+            StopRule::Duration,
+        )
+        .unwrap();
         let reference = rk4_force(&rig, m1, v0, &valve, t_end, 1e-7);
         let f = &sim.trace.contact_force_n;
         assert_eq!(f.len(), reference.len());
         let peak = reference.iter().copied().fold(0.0, f64::max);
-        let worst = f.iter().zip(&reference).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-        assert!(worst < 1e-3 * peak, "{:?} {m1} kg {v0} m/s: {worst} N of {peak} N", rig.contact.model);
+        let worst = f
+            .iter()
+            .zip(&reference)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            worst < 1e-3 * peak,
+            "{:?} {m1} kg {v0} m/s: {worst} N of {peak} N",
+            rig.contact.model
+        );
     }
 }
 
 #[test]
 fn default_tolerances_put_the_force_within_1e_3_of_peak_of_a_converged_solution() {
     let mut cases = reference_cases();
-    cases.push((Rig { initial_gauge_pressure_pa: 400_000.0, ..Rig::default() }, 10.0, 0.99, ValveSpec::Closed));
-    cases.push((Rig { initial_gauge_pressure_pa: 0.0, ..Rig::default() }, 55.0, 3.13, ValveSpec::Closed));
+    cases.push((
+        Rig {
+            initial_gauge_pressure_pa: 400_000.0,
+            ..Rig::default()
+        },
+        10.0,
+        0.99,
+        ValveSpec::Closed,
+    ));
+    cases.push((
+        Rig {
+            initial_gauge_pressure_pa: 0.0,
+            ..Rig::default()
+        },
+        55.0,
+        3.13,
+        ValveSpec::Closed,
+    ));
     for (rig, m1, v0, valve) in cases {
         let run = |tol: &Tolerances| {
-            simulate::run(&rig, m1, v0, &valve, 0.15, 50_000.0, tol, StopRule::Duration).unwrap().trace.contact_force_n
+            simulate::run(
+                &rig,
+                m1,
+                v0,
+                &valve,
+                0.15,
+                50_000.0,
+                tol,
+                StopRule::Duration,
+            )
+            .unwrap()
+            .trace
+            .contact_force_n
         };
         let (a, b) = (run(&Tolerances::default()), run(&tight()));
         let peak = b.iter().copied().fold(0.0, f64::max);
-        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
-        assert!(worst < 1e-3 * peak, "{m1} kg {v0} m/s: {worst} N of {peak} N");
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            worst < 1e-3 * peak,
+            "{m1} kg {v0} m/s: {worst} N of {peak} N"
+        );
     }
 }
 
@@ -319,13 +457,28 @@ fn summary(m: f64, h: f64, gauge: f64) -> Summary {
 fn first_peak_grows_with_velocity_not_mass() {
     for gauge in [20_000.0, 100_000.0, 400_000.0] {
         for m in [10.0, 30.0, 55.0] {
-            let peaks: Vec<f64> = [0.05, 0.1, 0.2, 0.35, 0.5].iter().map(|&h| summary(m, h, gauge).first_peak_force_n).collect();
-            assert!(peaks.windows(2).all(|w| w[1] > w[0]), "{m} kg, {gauge} Pa: {peaks:?}");
-            assert!(peaks[4] / peaks[0] > 1.8, "{m} kg, {gauge} Pa: velocity changes the first peak strongly: {peaks:?}");
+            let peaks: Vec<f64> = [0.05, 0.1, 0.2, 0.35, 0.5]
+                .iter()
+                .map(|&h| summary(m, h, gauge).first_peak_force_n)
+                .collect();
+            assert!(
+                peaks.windows(2).all(|w| w[1] > w[0]),
+                "{m} kg, {gauge} Pa: {peaks:?}"
+            );
+            assert!(
+                peaks[4] / peaks[0] > 1.8,
+                "{m} kg, {gauge} Pa: velocity changes the first peak strongly: {peaks:?}"
+            );
         }
         for h in [0.05, 0.2, 0.5] {
-            let (light, heavy) = (summary(10.0, h, gauge).first_peak_force_n, summary(55.0, h, gauge).first_peak_force_n);
-            assert!((heavy / light - 1.0).abs() < 0.35, "{h} m: mass changes the first peak only slightly ({light} vs {heavy})");
+            let (light, heavy) = (
+                summary(10.0, h, gauge).first_peak_force_n,
+                summary(55.0, h, gauge).first_peak_force_n,
+            );
+            assert!(
+                (heavy / light - 1.0).abs() < 0.35,
+                "{h} m: mass changes the first peak only slightly ({light} vs {heavy})"
+            );
         }
     }
 }
@@ -336,7 +489,12 @@ fn at_equal_energy_the_heavier_mass_gives_the_larger_stage_b_force() {
     for gauge in [20_000.0, 100_000.0] {
         let light = summary(10.0, 0.5, gauge);
         let heavy = summary(50.0, 0.1, gauge);
-        assert!(heavy.stage_b_peak_force_n > 1.2 * light.stage_b_peak_force_n, "{gauge} Pa: {} vs {}", heavy.stage_b_peak_force_n, light.stage_b_peak_force_n);
+        assert!(
+            heavy.stage_b_peak_force_n > 1.2 * light.stage_b_peak_force_n,
+            "{gauge} Pa: {} vs {}",
+            heavy.stage_b_peak_force_n,
+            light.stage_b_peak_force_n
+        );
     }
 }
 
@@ -353,10 +511,17 @@ fn rebounds_become_fewer_as_the_initial_pressure_rises() {
         }
         totals.push(total);
     }
-    assert!(totals.windows(2).all(|w| w[1] <= w[0]), "rebounds per pressure: {totals:?}");
+    assert!(
+        totals.windows(2).all(|w| w[1] <= w[0]),
+        "rebounds per pressure: {totals:?}"
+    );
     assert!(totals[0] > totals[4]);
     for h in [0.05, 0.1] {
-        assert_eq!(summary(10.0, h, 400_000.0).rebounds, 0, "light slow impact at 400 kPa, {h} m");
+        assert_eq!(
+            summary(10.0, h, 400_000.0).rebounds,
+            0,
+            "light slow impact at 400 kPa, {h} m"
+        );
     }
 }
 
@@ -365,8 +530,16 @@ fn first_peak_lasts_a_few_ms_and_stage_a_tens_of_ms() {
     for gauge in [20_000.0, 100_000.0, 400_000.0] {
         for (m, h) in [(10.0, 0.05), (30.0, 0.2), (55.0, 0.5)] {
             let s = summary(m, h, gauge);
-            assert!((0.002..0.010).contains(&s.first_peak_width_s), "{m} kg {h} m {gauge} Pa: width {}", s.first_peak_width_s);
-            assert!((0.005..0.08).contains(&s.stage_a_end_s), "{m} kg {h} m {gauge} Pa: stage A {}", s.stage_a_end_s);
+            assert!(
+                (0.002..0.010).contains(&s.first_peak_width_s),
+                "{m} kg {h} m {gauge} Pa: width {}",
+                s.first_peak_width_s
+            );
+            assert!(
+                (0.005..0.08).contains(&s.stage_a_end_s),
+                "{m} kg {h} m {gauge} Pa: stage A {}",
+                s.stage_a_end_s
+            );
         }
     }
 }
@@ -375,14 +548,33 @@ fn first_peak_lasts_a_few_ms_and_stage_a_tens_of_ms() {
 fn stage_ratio_grows_with_mass_and_height_and_exceeds_5_in_the_high_energy_corner() {
     let masses = [10.0, 30.0, 50.0, 70.0, 90.0];
     let heights = [0.1, 0.3, 0.5, 0.7, 0.9];
-    let r: Vec<Vec<f64>> = masses.iter().map(|&m| heights.iter().map(|&h| summary(m, h, 20_000.0).stage_ratio).collect()).collect();
+    let r: Vec<Vec<f64>> = masses
+        .iter()
+        .map(|&m| {
+            heights
+                .iter()
+                .map(|&h| summary(m, h, 20_000.0).stage_ratio)
+                .collect()
+        })
+        .collect();
     for (i, row) in r.iter().enumerate() {
-        assert!(row.windows(2).all(|w| w[1] > w[0]), "ratio vs height at {} kg: {row:?}", masses[i]);
+        assert!(
+            row.windows(2).all(|w| w[1] > w[0]),
+            "ratio vs height at {} kg: {row:?}",
+            masses[i]
+        );
     }
     for j in 0..heights.len() {
-        assert!(r.windows(2).all(|w| w[1][j] > w[0][j]), "ratio vs mass at {} m", heights[j]);
+        assert!(
+            r.windows(2).all(|w| w[1][j] > w[0][j]),
+            "ratio vs mass at {} m",
+            heights[j]
+        );
     }
     let corner = summary(190.0, 1.9, 20_000.0).stage_ratio;
     assert!(corner > 5.0, "high-energy corner: {corner}");
-    assert!(summary(10.0, 0.1, 20_000.0).stage_ratio < 1.0, "light slow impacts keep stage A dominant");
+    assert!(
+        summary(10.0, 0.1, 20_000.0).stage_ratio < 1.0,
+        "light slow impacts keep stage A dominant"
+    );
 }
