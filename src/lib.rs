@@ -14,13 +14,21 @@
 //! - [`simulate`]: scenario in, sampled [`signal::Trace`] out.
 //! - [`signal`]: traces, noise, resampling, pre-trigger; [`signal::analysis`] is the stage
 //!   A/B analysis of Section 4.
+//! - [`identify`]: the feature extractor, the response-map (Section 6) and peak-to-peak
+//!   (Section 5) methods.
+//! - [`maps`]: the response-map file format, building maps from simulations or labelled
+//!   traces, loading them from bytes.
 //! - [`study`]: parameter sweeps such as the ratio map of Figs. 4 and 7, and their plots.
 //! - `main.rs`: the CLI, a thin adapter that parses flags, opens files and prints.
 //!
-//! Data flows one way: rig + impact -> `simulate` -> `Trace` -> `analysis` / studies.
+//! Data flows one way: rig + impact -> `simulate` -> `Trace` -> `analysis` / studies, and
+//! trace -> `identify::features` -> (`response_map` with a `maps::MapFile` | `peak_to_peak`)
+//! -> `identify::Identification`.
 //! Nothing in the library touches files, the network or the clock.
 
 pub mod error;
+pub mod identify;
+pub mod maps;
 pub mod model;
 pub mod rig;
 pub mod signal;

@@ -5,10 +5,17 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
+use impactometer::identify::{self, features::FeatureSet, Method, TraceInput};
+use impactometer::maps::{self, MapFile, SimulationSpec};
 use impactometer::rig::{Impact, Rig};
 use impactometer::signal::{analysis, Noise};
 use impactometer::simulate::{self, Scenario, StopRule, ValveSpec};
 use impactometer::study::ratio_map;
+
+/// The default map, embedded so the binary works without the maps/ folder.
+pub const EMBEDDED_MAP: &[u8] = include_bytes!("../maps/reference.json");
+/// Where the default map lives in the repository.
+const DEFAULT_MAP_PATH: &str = "maps/reference.json";
 
 #[derive(Parser)]
 #[command(
@@ -25,6 +32,54 @@ struct Cli {
 enum Format {
     Json,
     Csv,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum MethodArg {
+    Auto,
+    ResponseMap,
+    PeakToPeak,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum FeatureSetArg {
+    Peaks,
+    MaxIntegral,
+    Waveform,
+}
+
+#[derive(Subcommand)]
+enum MapCommand {
+    /// Build a response map by simulation (default: the reference map) or from labelled traces.
+    Build {
+        /// Where to write the map.
+        #[arg(long, short, default_value = DEFAULT_MAP_PATH)]
+        output: PathBuf,
+        /// Map id.
+        #[arg(long, default_value = "reference")]
+        id: String,
+        /// Rig file (JSON, partial).
+        #[arg(long)]
+        rig: Option<PathBuf>,
+        /// Build from labelled measured traces instead: a JSON array of
+        /// {"name", "mass_kg", "velocity_m_s" | "drop_height_m", "trace": {...}}.
+        #[arg(long)]
+        from_traces: Option<PathBuf>,
+        /// Pressure axis MIN,MAX,N (Pa), evenly spaced (default: the reference nodes).
+        #[arg(long, value_parser = parse_axis)]
+        pressure_pa: Option<(f64, f64, usize)>,
+        /// Mass axis MIN,MAX,N (kg).
+        #[arg(long, value_parser = parse_axis)]
+        mass_kg: Option<(f64, f64, usize)>,
+        /// Drop-height axis MIN,MAX,N (m), converted to evenly spaced velocities.
+        #[arg(long, value_parser = parse_axis)]
+        drop_height_m: Option<(f64, f64, usize)>,
+    },
+    /// Load a map file, check it and print its header.
+    Check {
+        /// The map file.
+        file: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -77,6 +132,26 @@ enum Command {
         #[arg(long)]
         plot: Option<PathBuf>,
     },
+    /// Build or check response maps.
+    Map {
+        #[command(subcommand)]
+        command: MapCommand,
+    },
+    /// Identify the impact in a trace file (JSON: sample_rate_hz, force_n, optional
+    /// piston_acceleration_m_s2, optional initial_gauge_pressure_pa) and print the result.
+    Identify {
+        /// The trace file.
+        trace: PathBuf,
+        /// Map file (default: maps/reference.json, or the embedded map when absent).
+        #[arg(long)]
+        map: Option<PathBuf>,
+        /// Method.
+        #[arg(long, value_enum, default_value_t = MethodArg::Auto)]
+        method: MethodArg,
+        /// Features of the response map's objective.
+        #[arg(long, value_enum, default_value_t = FeatureSetArg::Waveform)]
+        feature_set: FeatureSetArg,
+    },
     /// The ratio of stage-B to stage-A peak forces over a mass x drop-height grid (Figs. 4, 7).
     RatioMap {
         /// Initial gauge pressure (Pa).
@@ -109,6 +184,40 @@ fn parse_range(s: &str) -> Result<(f64, f64, usize), String> {
         return Err("expected 0 < MIN <= MAX and 1 <= N <= 200".into());
     }
     Ok((lo, hi, n))
+}
+
+fn parse_axis(s: &str) -> Result<(f64, f64, usize), String> {
+    let p: Vec<&str> = s.split(',').collect();
+    if p.len() != 3 {
+        return Err("expected MIN,MAX,N".into());
+    }
+    let lo: f64 = p[0].trim().parse().map_err(|e| format!("MIN: {e}"))?;
+    let hi: f64 = p[1].trim().parse().map_err(|e| format!("MAX: {e}"))?;
+    let n: usize = p[2].trim().parse().map_err(|e| format!("N: {e}"))?;
+    Ok((lo, hi, n))
+}
+
+fn load_map(path: &Option<PathBuf>) -> Result<MapFile, String> {
+    let (bytes, name) = match path {
+        Some(p) => (
+            std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?,
+            p.display().to_string(),
+        ),
+        None => match std::fs::read(DEFAULT_MAP_PATH) {
+            Ok(b) => (b, DEFAULT_MAP_PATH.to_string()),
+            Err(_) => (EMBEDDED_MAP.to_vec(), "embedded".to_string()),
+        },
+    };
+    MapFile::from_bytes(&bytes, &name).map_err(|e| e.to_string())
+}
+
+fn progress_bar(n: usize, what: &str) -> Result<indicatif::ProgressBar, String> {
+    Ok(indicatif::ProgressBar::new(n as u64).with_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{bar:40}} {{pos}}/{{len}} {what}, {{elapsed}} (eta {{eta}})"
+        ))
+        .map_err(|e| e.to_string())?,
+    ))
 }
 
 fn read_rig(path: &Option<PathBuf>) -> Result<Rig, String> {
@@ -206,6 +315,136 @@ fn run(cli: Cli) -> Result<(), String> {
                 }
             };
             write_out(&output, &text)
+        }
+        Command::Map {
+            command: MapCommand::Check { file },
+        } => {
+            let m = load_map(&Some(file))?;
+            let r = &m.map;
+            println!(
+                "{}: {} | pressure {}..{} Pa ({}), mass {}..{} kg ({}), velocity {:.4}..{:.4} m/s ({}), {} features | {}",
+                m.id, m.description, r.pressure.min(), r.pressure.max(), r.pressure.len(), r.mass.min(), r.mass.max(), r.mass.len(),
+                r.velocity.min(), r.velocity.max(), r.velocity.len(), r.features, m.checksum
+            );
+            Ok(())
+        }
+        Command::Map {
+            command:
+                MapCommand::Build {
+                    output,
+                    id,
+                    rig,
+                    from_traces,
+                    pressure_pa,
+                    mass_kg,
+                    drop_height_m,
+                },
+        } => {
+            let rig = read_rig(&rig)?;
+            let cfg = identify::features::FeatureConfig::default();
+            let t0 = std::time::Instant::now();
+            let map = match from_traces {
+                Some(p) => {
+                    let text =
+                        std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+                    let set: Vec<maps::LabelledTrace> =
+                        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
+                    maps::build_from_measurements(
+                        &id,
+                        &format!(
+                            "built from {} labelled traces in {}",
+                            set.len(),
+                            p.display()
+                        ),
+                        &rig,
+                        &cfg,
+                        &set,
+                    )
+                    .map_err(|e| e.to_string())?
+                }
+                None => {
+                    let mut spec = SimulationSpec::reference(&rig);
+                    if let Some((a, b, n)) = pressure_pa {
+                        spec.pressure_nodes_pa = maps::Range {
+                            min: a,
+                            max: b,
+                            count: n,
+                        }
+                        .nodes();
+                    }
+                    if let Some((a, b, n)) = mass_kg {
+                        spec.mass_kg = maps::Range {
+                            min: a,
+                            max: b,
+                            count: n,
+                        };
+                    }
+                    if let Some((a, b, n)) = drop_height_m {
+                        if !(a > 0.0 && b >= a) {
+                            return Err("--drop-height-m: need 0 < MIN <= MAX".into());
+                        }
+                        spec.velocity_m_s = maps::Range {
+                            min: impactometer::rig::velocity_from_drop_height(a),
+                            max: impactometer::rig::velocity_from_drop_height(b),
+                            count: n,
+                        };
+                    }
+                    let bar = progress_bar(spec.scenarios(), "scenarios")?;
+                    let description = format!(
+                        "simulated response map: {}-{} kPa, {}-{} kg, {:.3}-{:.3} m/s",
+                        spec.pressure_nodes_pa[0] / 1e3,
+                        spec.pressure_nodes_pa[spec.pressure_nodes_pa.len() - 1] / 1e3,
+                        spec.mass_kg.min,
+                        spec.mass_kg.max,
+                        spec.velocity_m_s.min,
+                        spec.velocity_m_s.max
+                    );
+                    let m =
+                        maps::build_from_simulation(&id, &description, &rig, &cfg, &spec, || {
+                            bar.inc(1)
+                        })
+                        .map_err(|e| e.to_string())?;
+                    bar.finish();
+                    m
+                }
+            };
+            std::fs::write(&output, map.to_bytes())
+                .map_err(|e| format!("{}: {e}", output.display()))?;
+            eprintln!(
+                "wrote {} ({}) in {:.2} s",
+                output.display(),
+                map.checksum,
+                t0.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
+        Command::Identify {
+            trace,
+            map,
+            method,
+            feature_set,
+        } => {
+            let map = load_map(&map)?;
+            let text =
+                std::fs::read_to_string(&trace).map_err(|e| format!("{}: {e}", trace.display()))?;
+            let input: TraceInput =
+                serde_json::from_str(&text).map_err(|e| format!("{}: {e}", trace.display()))?;
+            let opts = identify::Options {
+                method: match method {
+                    MethodArg::Auto => Method::Auto,
+                    MethodArg::ResponseMap => Method::ResponseMap,
+                    MethodArg::PeakToPeak => Method::PeakToPeak,
+                },
+                feature_set: match feature_set {
+                    FeatureSetArg::Peaks => FeatureSet::Peaks,
+                    FeatureSetArg::MaxIntegral => FeatureSet::MaxIntegral,
+                    FeatureSetArg::Waveform => FeatureSet::Waveform,
+                },
+            };
+            let r = identify::identify(&input, &map, &opts).map_err(|e| e.to_string())?;
+            let mut s = serde_json::to_string_pretty(&r).map_err(|e| e.to_string())?;
+            s.push('\n');
+            write_out(&None, &s)
         }
         Command::RatioMap {
             pressure_pa,

@@ -1,4 +1,5 @@
 //! Parameter sweeps over the simulator and their figures.
 
+pub mod identification;
 pub mod plot;
 pub mod ratio_map;

@@ -1,0 +1,482 @@
+//! The one feature extractor: onset detection and the features of Section 6.2, from the
+//! contact force alone. Map building, batch identification and studies all call
+//! [`extract`], so a map can never disagree with the extractor that reads it.
+//!
+//! # Steps
+//!
+//! 1. **Noise**: sigma = 1.4826 MAD(second differences) / sqrt(6), robust to the signal and
+//!    to contact jumps; no baseline needed.
+//! 2. **Offset and onset**: a DAQ trace starts with a pre-trigger baseline of unknown length
+//!    and an offset. The first sample above 5% of the trace's range marks the rise; the
+//!    samples ending 1 ms before it are the baseline (mean = offset). Without a baseline
+//!    (fewer than 8 samples) the offset is taken as 0: the trace starts at contact.
+//! 3. **First peak**: hysteresis peak detection on a centred moving average (0.2 ms): a
+//!    maximum is confirmed once the force has fallen 5% of it below; the amplitude is the
+//!    vertex of a least-squares parabola fitted to the raw samples within +-0.4 ms (a raw
+//!    `max` of noisy samples is biased upwards by about 2-3 sigma).
+//! 4. **Reference instant** t_ref: where the rising edge crosses 50% of the first peak,
+//!    interpolated between samples. It is independent of where contact falls between two
+//!    samples and lies above the Kelvin-Voigt force jump at contact (c V0, ~18% of the peak).
+//! 5. **Window** [t_ref - lead, t_ref - lead + t_end]: force integral (Eq. 23: Y2) and its
+//!    mean over `bins` equal sub-windows (the early waveform), integrated exactly on the
+//!    linear interpolant of the samples; maximum force in the window (Eq. 23: Y1); second
+//!    peak by the same hysteresis after the first trough.
+
+use serde::{Deserialize, Serialize};
+
+use super::IdentifyError;
+
+/// Options of the extractor; stored in every map so that maps and identification agree.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FeatureConfig {
+    /// t_end: length of the feature window (s).
+    pub window_s: f64,
+    /// How far before t_ref the window starts (s); covers the rise from contact.
+    pub lead_s: f64,
+    /// Number of equal sub-windows whose mean force forms the waveform features.
+    pub bins: usize,
+    /// Fraction of the first peak that defines t_ref on the rising edge.
+    pub reference_level: f64,
+}
+
+impl Default for FeatureConfig {
+    fn default() -> Self {
+        FeatureConfig {
+            window_s: 0.0195,
+            lead_s: 0.001,
+            bins: 12,
+            reference_level: 0.5,
+        }
+    }
+}
+
+impl FeatureConfig {
+    /// Validates the options.
+    pub fn validate(&self) -> Result<(), crate::error::InvalidField> {
+        use crate::error::InvalidField;
+        if !(self.window_s.is_finite() && (0.002..=0.2).contains(&self.window_s)) {
+            return Err(InvalidField::new(
+                "features.window_s",
+                format!("got {}, accepted: [0.002, 0.2] s", self.window_s),
+            ));
+        }
+        if !(self.lead_s.is_finite() && (0.0..=0.005).contains(&self.lead_s)) {
+            return Err(InvalidField::new(
+                "features.lead_s",
+                format!("got {}, accepted: [0, 0.005] s", self.lead_s),
+            ));
+        }
+        if !(1..=64).contains(&self.bins) {
+            return Err(InvalidField::new(
+                "features.bins",
+                format!("got {}, accepted: 1 to 64", self.bins),
+            ));
+        }
+        if !(self.reference_level.is_finite() && (0.05..=0.95).contains(&self.reference_level)) {
+            return Err(InvalidField::new(
+                "features.reference_level",
+                format!("got {}, accepted: [0.05, 0.95]", self.reference_level),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Names of the stored features, in map order.
+    pub fn names(&self) -> Vec<String> {
+        let mut v: Vec<String> = [
+            "first_peak_n",
+            "second_peak_n",
+            "max_force_n",
+            "integral_n_s",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        v.extend((0..self.bins).map(|k| format!("bin_{k}_mean_force_n")));
+        v
+    }
+
+    /// Number of stored features.
+    pub fn len(&self) -> usize {
+        4 + self.bins
+    }
+
+    /// Always false: there are at least 5 features.
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+}
+
+/// Index of the first-peak amplitude in the feature vector.
+pub const F_FIRST_PEAK: usize = 0;
+/// Index of the second-peak amplitude.
+pub const F_SECOND_PEAK: usize = 1;
+/// Index of the maximum force in the window.
+pub const F_MAX: usize = 2;
+/// Index of the force integral over the window.
+pub const F_INTEGRAL: usize = 3;
+/// Index of the first waveform bin.
+pub const F_BINS: usize = 4;
+
+/// Which features the least-squares objective of Eq. 21 uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum FeatureSet {
+    /// Section 6.2, first set: amplitudes of the first two peaks.
+    Peaks,
+    /// Section 6.2, second set (Eq. 23): maximum force and force integral over [0, t_end].
+    MaxIntegral,
+    /// Beyond the paper: the first peak and the mean force in each sub-window, i.e. the early
+    /// waveform itself. Default: measurably more accurate in mass (see the study).
+    #[default]
+    Waveform,
+}
+
+impl FeatureSet {
+    /// Whether all features share one unit (N), so that Eq. 21 can use one common scale.
+    pub fn common_scale(&self) -> bool {
+        matches!(self, FeatureSet::Waveform)
+    }
+
+    /// Indices into the stored feature vector.
+    pub fn indices(&self, cfg: &FeatureConfig) -> Vec<usize> {
+        match self {
+            FeatureSet::Peaks => vec![F_FIRST_PEAK, F_SECOND_PEAK],
+            FeatureSet::MaxIntegral => vec![F_MAX, F_INTEGRAL],
+            FeatureSet::Waveform => std::iter::once(F_FIRST_PEAK)
+                .chain(F_BINS..F_BINS + cfg.bins)
+                .collect(),
+        }
+    }
+}
+
+/// What the extractor read from one trace. Times are seconds from the trace's first sample.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Features {
+    /// Feature values in [`FeatureConfig::names`] order (NaN = not found).
+    #[serde(skip)]
+    pub values: Vec<f64>,
+    /// Their standard deviations from the sensor noise, same order.
+    #[serde(skip)]
+    pub sigmas: Vec<f64>,
+    /// Estimated first contact (s).
+    pub onset_s: f64,
+    /// t_ref (s).
+    pub reference_s: f64,
+    /// Feature window (s).
+    pub window_start_s: f64,
+    /// End of the feature window (s).
+    pub window_end_s: f64,
+    /// First-peak time (s).
+    pub first_peak_s: f64,
+    /// Second-peak time (s), if one was found and confirmed.
+    pub second_peak_s: Option<f64>,
+    /// When the second peak was confirmed (s).
+    pub second_peak_confirmed_s: Option<f64>,
+    /// Force offset removed (N).
+    pub offset_n: f64,
+    /// Estimated sensor noise RMS (N).
+    pub noise_rms_n: f64,
+    /// Samples in the pre-trigger baseline.
+    pub baseline_samples: usize,
+}
+
+impl Features {
+    /// When the given feature set is complete (s from the first sample).
+    pub fn complete_s(&self, set: FeatureSet) -> Option<f64> {
+        match set {
+            FeatureSet::Peaks => self.second_peak_confirmed_s,
+            _ => Some(self.window_end_s),
+        }
+    }
+}
+
+fn moving_average(x: &[f64], half: usize) -> Vec<f64> {
+    let n = x.len();
+    let mut prefix = Vec::with_capacity(n + 1);
+    prefix.push(0.0);
+    for v in x {
+        prefix.push(prefix[prefix.len() - 1] + v);
+    }
+    (0..n)
+        .map(|i| {
+            let lo = i.saturating_sub(half);
+            let hi = (i + half + 1).min(n);
+            (prefix[hi] - prefix[lo]) / (hi - lo) as f64
+        })
+        .collect()
+}
+
+/// Robust white-noise RMS from the second differences.
+pub fn noise_rms(x: &[f64]) -> f64 {
+    if x.len() < 3 {
+        return 0.0;
+    }
+    let mut d: Vec<f64> = x
+        .windows(3)
+        .map(|w| (w[0] - 2.0 * w[1] + w[2]).abs())
+        .collect();
+    let mid = d.len() / 2;
+    let (_, m, _) = d.select_nth_unstable_by(mid, f64::total_cmp);
+    1.4826 * *m / 6f64.sqrt()
+}
+
+/// Least-squares parabola through x[c-h..=c+h]; returns (vertex position in samples, value).
+pub fn fit_peak(x: &[f64], c: usize, h: usize) -> (f64, f64) {
+    let lo = c.saturating_sub(h);
+    let hi = (c + h).min(x.len() - 1);
+    if hi - lo < 2 {
+        return (c as f64, x[c]);
+    }
+    // Normal equations of y = a + b u + q u^2, u = i - c.
+    let (mut s0, mut s1, mut s2, mut s3, mut s4) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut t0, mut t1, mut t2) = (0.0, 0.0, 0.0);
+    for (i, &y) in x.iter().enumerate().take(hi + 1).skip(lo) {
+        let u = i as f64 - c as f64;
+        let u2 = u * u;
+        s0 += 1.0;
+        s1 += u;
+        s2 += u2;
+        s3 += u2 * u;
+        s4 += u2 * u2;
+        t0 += y;
+        t1 += u * y;
+        t2 += u2 * y;
+    }
+    let m = nalgebra::Matrix3::new(s0, s1, s2, s1, s2, s3, s2, s3, s4);
+    let Some(sol) = m.lu().solve(&nalgebra::Vector3::new(t0, t1, t2)) else {
+        return (c as f64, x[c]);
+    };
+    let (a, b, q) = (sol[0], sol[1], sol[2]);
+    if q >= 0.0 {
+        return (c as f64, x[c]);
+    }
+    let u = (-b / (2.0 * q)).clamp(-(h as f64), h as f64);
+    (c as f64 + u, a + b * u + q * u * u)
+}
+
+/// Exact integral (in sample units) of the linear interpolant of x over [a, b] (fractional
+/// sample indices); x is taken as 0 before the first sample.
+pub fn integrate_linear(x: &[f64], a: f64, b: f64) -> f64 {
+    let n = x.len();
+    if n == 0 || b <= a {
+        return 0.0;
+    }
+    let at = |p: f64| -> f64 {
+        if p < 0.0 {
+            // Zero before the trace; the linear ramp from 0 at -1 to x[0] at 0.
+            return if p <= -1.0 { 0.0 } else { x[0] * (1.0 + p) };
+        }
+        let i = (p.floor() as usize).min(n - 1);
+        if i + 1 >= n {
+            return x[n - 1];
+        }
+        let f = p - i as f64;
+        x[i] * (1.0 - f) + x[i + 1] * f
+    };
+    let mut total = 0.0;
+    let mut p = a;
+    while p < b {
+        let next = (p.floor() + 1.0).min(b);
+        total += 0.5 * (at(p) + at(next)) * (next - p);
+        p = next;
+    }
+    total
+}
+
+/// State of the hysteresis detector.
+fn next_max(s: &[f64], from: usize, hyst: f64) -> Option<(usize, usize)> {
+    let mut best = from;
+    for i in from..s.len() {
+        if s[i] > s[best] {
+            best = i;
+        } else if s[i] < s[best] - hyst {
+            return Some((best, i));
+        }
+    }
+    None
+}
+
+fn next_min(s: &[f64], from: usize, hyst: f64) -> Option<(usize, usize)> {
+    let mut best = from;
+    for i in from..s.len() {
+        if s[i] < s[best] {
+            best = i;
+        } else if s[i] > s[best] + hyst {
+            return Some((best, i));
+        }
+    }
+    None
+}
+
+/// Extracts the features from a force trace sampled at `fs` Hz.
+pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, IdentifyError> {
+    let n = force.len();
+    let dt = 1.0 / fs;
+    if n < 32 {
+        return Err(IdentifyError::TooShort(format!(
+            "{n} samples; at least 32 are needed"
+        )));
+    }
+    let sigma = noise_rms(force);
+    let half_smooth = ((1e-4 * fs).round() as usize).max(1);
+    let s_raw = moving_average(force, half_smooth);
+    let head = s_raw[..8].iter().sum::<f64>() / 8.0;
+    let top = s_raw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let range = top - head;
+    if !(range > 8.0 * sigma) || range <= 0.0 {
+        return Err(IdentifyError::NoImpact(
+            "the force never rises clearly above its noise".into(),
+        ));
+    }
+    let rise = s_raw
+        .iter()
+        .position(|&v| v > head + 0.05 * range)
+        .unwrap_or(0);
+    let guard = ((2.5e-4 * fs).round() as usize).max(2);
+    let baseline = rise.saturating_sub(guard);
+    let offset = if baseline >= 8 {
+        force[..baseline].iter().sum::<f64>() / baseline as f64
+    } else {
+        0.0
+    };
+    let f: Vec<f64> = force.iter().map(|v| v - offset).collect();
+    let s: Vec<f64> = s_raw.iter().map(|v| v - offset).collect();
+
+    // First peak (hysteresis on the smoothed force, parabola on the raw samples).
+    let hyst = |peak: f64| 0.05 * peak.abs().max(8.0 * sigma);
+    let (p1_guess, _) = next_max(&s, rise, hyst(top - offset)).ok_or_else(|| {
+        IdentifyError::TooShort("the trace ends before the first force peak is complete".into())
+    })?;
+    // Refine the hysteresis with the first peak's own amplitude.
+    let (p1_idx, p1_confirm) =
+        next_max(&s, rise, hyst(s[p1_guess])).unwrap_or((p1_guess, p1_guess));
+    let fit_half = ((4e-4 * fs).round() as usize).max(2);
+    let (p1_pos, p1) = fit_peak(&f, p1_idx, fit_half);
+    if p1 <= 0.0 {
+        return Err(IdentifyError::NoImpact("no positive force peak".into()));
+    }
+    // t_ref: the rising edge crossing reference_level * p1 (smoothed, interpolated).
+    let level = cfg.reference_level * p1;
+    let mut k = p1_idx;
+    while k > 0 && s[k] > level {
+        k -= 1;
+    }
+    let t_ref_idx = if s[k + 1] != s[k] {
+        k as f64 + (level - s[k]) / (s[k + 1] - s[k])
+    } else {
+        k as f64
+    };
+    // Onset: walk back to the noise floor.
+    let floor = (3.0 * sigma).max(0.02 * p1);
+    let mut o = k;
+    while o > 0 && s[o] > floor {
+        o -= 1;
+    }
+    let start_idx = t_ref_idx - cfg.lead_s * fs;
+    let end_idx = start_idx + cfg.window_s * fs;
+    if end_idx > (n - 1) as f64 {
+        return Err(IdentifyError::TooShort(format!(
+            "the trace ends {:.2} ms after the impact onset; the features need {:.2} ms",
+            (n - 1 - o) as f64 * dt * 1e3,
+            (end_idx - o as f64) * dt * 1e3
+        )));
+    }
+    let integral = integrate_linear(&f, start_idx, end_idx) * dt;
+    let bin_len = (end_idx - start_idx) / cfg.bins as f64;
+    let bins: Vec<f64> = (0..cfg.bins)
+        .map(|b| {
+            let a = start_idx + b as f64 * bin_len;
+            integrate_linear(&f, a, a + bin_len) / bin_len
+        })
+        .collect();
+
+    // Second peak: the trough after the first, then the next confirmed maximum.
+    let mut second = None;
+    if let Some((tr, tr_confirm)) = next_min(&s, p1_confirm.max(p1_idx), hyst(p1)) {
+        let _ = tr;
+        if let Some((p2_idx, p2_confirm)) = next_max(&s, tr_confirm, hyst(p1)) {
+            let (pos, val) = fit_peak(&f, p2_idx, fit_half);
+            second = Some((pos, val, (p2_confirm.max(p2_idx + fit_half)) as f64));
+        }
+    }
+    // Maximum force within the window: the larger fitted peak inside it, else the raw max.
+    let mut fmax = p1;
+    if let Some((pos, val, _)) = second {
+        if pos <= end_idx && val > fmax {
+            fmax = val;
+        }
+    }
+    let lo = start_idx.max(0.0).ceil() as usize;
+    let hi = (end_idx.floor() as usize).min(n - 1);
+    let smax = s[lo..=hi].iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if smax > fmax * 1.02 {
+        fmax = smax;
+    }
+
+    let bin_samples = bin_len.max(1.0);
+    let fit_n = (2 * fit_half + 1) as f64;
+    let mut values = vec![p1, f64::NAN, fmax, integral];
+    let mut sigmas = vec![
+        sigma * (2.25 / fit_n).sqrt(),
+        sigma * (2.25 / fit_n).sqrt(),
+        sigma * (2.25 / fit_n).sqrt(),
+        sigma * dt * (end_idx - start_idx).sqrt(),
+    ];
+    if let Some((_, val, _)) = second {
+        values[F_SECOND_PEAK] = val;
+    }
+    values.extend_from_slice(&bins);
+    sigmas.extend(std::iter::repeat_n(sigma / bin_samples.sqrt(), cfg.bins));
+    Ok(Features {
+        values,
+        sigmas,
+        onset_s: o as f64 * dt,
+        reference_s: t_ref_idx * dt,
+        window_start_s: start_idx * dt,
+        window_end_s: end_idx * dt,
+        first_peak_s: p1_pos * dt,
+        second_peak_s: second.map(|(p, _, _)| p * dt),
+        second_peak_confirmed_s: second.map(|(_, _, c)| c * dt),
+        offset_n: offset,
+        noise_rms_n: sigma,
+        baseline_samples: if baseline >= 8 { baseline } else { 0 },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn linear_integral_is_exact_for_linear_data() {
+        let x: Vec<f64> = (0..100).map(|i| 2.0 * i as f64 + 1.0).collect();
+        // Integral of 2u + 1 from 3.25 to 40.5.
+        let exact = (40.5f64 * 40.5 + 40.5) - (3.25 * 3.25 + 3.25);
+        assert!((integrate_linear(&x, 3.25, 40.5) - exact).abs() < 1e-9);
+    }
+
+    #[test]
+    fn parabola_fit_recovers_the_vertex() {
+        let x: Vec<f64> = (0..50)
+            .map(|i| 100.0 - 0.5 * (i as f64 - 20.3).powi(2))
+            .collect();
+        let (pos, val) = fit_peak(&x, 20, 6);
+        assert!((pos - 20.3).abs() < 1e-9 && (val - 100.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn noise_estimate_ignores_a_smooth_signal() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
+        let x: Vec<f64> = (0..5000)
+            .map(|i| {
+                1000.0 * (i as f64 * 0.01).sin() + 3.0 * StandardNormal.sample(&mut rng) as f64
+            })
+            .collect();
+        let s = noise_rms(&x);
+        assert!((s / 3.0 - 1.0).abs() < 0.08, "{s}");
+    }
+}

@@ -1,0 +1,402 @@
+//! Impact identification: from a measured trace, the striking mass and its velocity.
+//!
+//! - [`features`]: the one extractor (onset, offset, peaks, window integrals).
+//! - [`response_map`]: Section 6, features against an interpolated map (Eq. 21-23).
+//! - [`peak_to_peak`]: Section 5, impulse between the instants of zero relative velocity
+//!   (Eqs. 12-19).
+//!
+//! [`identify`] runs either method on a validated [`TraceInput`] against a [`crate::maps::MapFile`].
+
+pub mod features;
+pub mod peak_to_peak;
+pub mod response_map;
+
+use nalgebra::Matrix2;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::error::InvalidField;
+use crate::maps::MapFile;
+use crate::rig::{drop_height_from_velocity, GRAVITY_M_S2};
+use features::{FeatureSet, Features};
+use response_map::Target;
+
+/// Why a trace could not be identified.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum IdentifyError {
+    /// A request field is invalid.
+    #[error(transparent)]
+    Invalid(#[from] InvalidField),
+    /// The trace is too short for the features.
+    #[error("trace too short: {0}")]
+    TooShort(String),
+    /// No impact is visible in the force.
+    #[error("no impact found: {0}")]
+    NoImpact(String),
+    /// The method does not apply to this trace; the reason says why.
+    #[error("method not applicable: {0}")]
+    NotApplicable(String),
+}
+
+/// Most samples accepted in one trace.
+pub const MAX_TRACE_SAMPLES: usize = 1_000_000;
+/// Sampling rates accepted (Hz).
+pub const TRACE_RATE_RANGE_HZ: (f64, f64) = (1.0e3, 1.0e6);
+
+/// A measured trace as a lab sends it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TraceInput {
+    /// Sampling rate of both channels (Hz).
+    pub sample_rate_hz: f64,
+    /// Contact force from the sensor on the rod (N), pre-trigger baseline included.
+    pub force_n: Vec<f64>,
+    /// Piston acceleration (m/s^2), same length; needed by the peak-to-peak method.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub piston_acceleration_m_s2: Option<Vec<f64>>,
+    /// Initial gauge pressure of the lower chamber (Pa); default: the map's rig.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial_gauge_pressure_pa: Option<f64>,
+}
+
+impl TraceInput {
+    /// Checks lengths, rates and finiteness; names the field.
+    pub fn validate(&self) -> Result<(), InvalidField> {
+        let (lo, hi) = TRACE_RATE_RANGE_HZ;
+        if !(self.sample_rate_hz.is_finite() && (lo..=hi).contains(&self.sample_rate_hz)) {
+            return Err(InvalidField::new(
+                "sample_rate_hz",
+                format!("got {}, accepted: [{lo}, {hi}] Hz", self.sample_rate_hz),
+            ));
+        }
+        let n = self.force_n.len();
+        if !(32..=MAX_TRACE_SAMPLES).contains(&n) {
+            return Err(InvalidField::new(
+                "force_n",
+                format!("got {n} samples, accepted: 32 to {MAX_TRACE_SAMPLES}"),
+            ));
+        }
+        if let Some(i) = self.force_n.iter().position(|v| !v.is_finite()) {
+            return Err(InvalidField::new(
+                format!("force_n[{i}]"),
+                "not a finite number",
+            ));
+        }
+        if let Some(a) = &self.piston_acceleration_m_s2 {
+            if a.len() != n {
+                return Err(InvalidField::new(
+                    "piston_acceleration_m_s2",
+                    format!(
+                        "got {} samples, accepted: the same number as force_n ({n})",
+                        a.len()
+                    ),
+                ));
+            }
+            if let Some(i) = a.iter().position(|v| !v.is_finite()) {
+                return Err(InvalidField::new(
+                    format!("piston_acceleration_m_s2[{i}]"),
+                    "not a finite number",
+                ));
+            }
+        }
+        if let Some(p) = self.initial_gauge_pressure_pa {
+            if !(p.is_finite() && p > -1.0e5 && p <= 1.0e7) {
+                return Err(InvalidField::new(
+                    "initial_gauge_pressure_pa",
+                    format!("got {p}, accepted: (-1e5, 1e7] Pa"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Which method to use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// The response map when the map covers the pressure, else peak-to-peak when the
+    /// acceleration is present.
+    #[default]
+    Auto,
+    /// Section 6.
+    ResponseMap,
+    /// Section 5.
+    PeakToPeak,
+}
+
+/// Options of one identification.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct Options {
+    /// Method.
+    pub method: Method,
+    /// Features of the response map's objective.
+    pub feature_set: FeatureSet,
+}
+
+/// One-sigma uncertainties.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Uncertainty {
+    /// Of the mass (kg).
+    pub mass_kg: f64,
+    /// Of the velocity (m/s).
+    pub velocity_m_s: f64,
+    /// Of the drop height (m).
+    pub drop_height_m: f64,
+    /// Of the energy (J).
+    pub energy_j: f64,
+}
+
+/// Where the answer sits relative to the map's ranges.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub struct Boundary {
+    /// At or below the smallest mass of the map.
+    pub mass_low: bool,
+    /// At or above the largest mass.
+    pub mass_high: bool,
+    /// At or below the smallest velocity.
+    pub velocity_low: bool,
+    /// At or above the largest velocity.
+    pub velocity_high: bool,
+}
+
+impl Boundary {
+    /// True when any side is touched.
+    pub fn any(&self) -> bool {
+        self.mass_low || self.mass_high || self.velocity_low || self.velocity_high
+    }
+}
+
+/// The answer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Identification {
+    /// Method used.
+    pub method: Method,
+    /// Map used (response map; the calibration's map for peak-to-peak).
+    pub map_id: String,
+    /// M1 (kg).
+    pub mass_kg: f64,
+    /// V0 (m/s).
+    pub velocity_m_s: f64,
+    /// V0^2 / (2 g) (m).
+    pub drop_height_m: f64,
+    /// M1 V0^2 / 2 (J).
+    pub energy_j: f64,
+    /// One-sigma uncertainties from the features' local sensitivity and the noise.
+    pub uncertainty: Uncertainty,
+    /// L of Eq. 21 at the answer (response map); 0 for peak-to-peak.
+    pub residual: f64,
+    /// Whether the answer is on the map's boundary (or outside it, for peak-to-peak).
+    pub boundary: Boundary,
+    /// Time into the impact (from onset) at which the features were complete (s).
+    pub decision_time_s: f64,
+    /// Estimated first contact, from the trace's first sample (s).
+    pub onset_s: f64,
+    /// Pressure the answer assumes (Pa).
+    pub initial_gauge_pressure_pa: f64,
+    /// `request` or `map_default`.
+    pub pressure_source: String,
+    /// Feature set used (response map).
+    pub feature_set: Option<FeatureSet>,
+    /// The extractor's reading of the trace.
+    pub features: Features,
+    /// Anything the user should know about this answer.
+    pub warnings: Vec<String>,
+}
+
+fn energy_and_uncertainty(m: f64, v: f64, cov: &Matrix2<f64>) -> (f64, Uncertainty) {
+    let e = 0.5 * m * v * v;
+    let (sm2, sv2, cmv) = (cov[(0, 0)].max(0.0), cov[(1, 1)].max(0.0), cov[(0, 1)]);
+    let (de_dm, de_dv) = (0.5 * v * v, m * v);
+    let se2 = de_dm * de_dm * sm2 + de_dv * de_dv * sv2 + 2.0 * de_dm * de_dv * cmv;
+    (
+        e,
+        Uncertainty {
+            mass_kg: sm2.sqrt(),
+            velocity_m_s: sv2.sqrt(),
+            drop_height_m: v / GRAVITY_M_S2 * sv2.sqrt(),
+            energy_j: se2.max(0.0).sqrt(),
+        },
+    )
+}
+
+/// Identifies the impact in `input` with `map`.
+pub fn identify(
+    input: &TraceInput,
+    map: &MapFile,
+    opts: &Options,
+) -> Result<Identification, IdentifyError> {
+    input.validate()?;
+    let fs = input.sample_rate_hz;
+    let cfg = &map.features;
+    let feat = features::extract(&input.force_n, fs, cfg)?;
+    let (pressure, pressure_source) = match input.initial_gauge_pressure_pa {
+        Some(p) => (p, "request"),
+        None => (map.rig.initial_gauge_pressure_pa, "map_default"),
+    };
+    let rm = &map.map;
+    let p_tol = 1e-6 * (1.0 + pressure.abs());
+    let in_range = pressure >= rm.pressure.min() - p_tol && pressure <= rm.pressure.max() + p_tol;
+    let method = match opts.method {
+        Method::Auto if in_range => Method::ResponseMap,
+        Method::Auto if input.piston_acceleration_m_s2.is_some() => Method::PeakToPeak,
+        Method::Auto => {
+            return Err(IdentifyError::NotApplicable(format!(
+                "initial_gauge_pressure_pa {pressure} is outside map '{}' ({} to {} Pa) and no piston_acceleration_m_s2 was sent for the peak-to-peak method",
+                map.id,
+                rm.pressure.min(),
+                rm.pressure.max()
+            )))
+        }
+        m => m,
+    };
+    let mut warnings = Vec::new();
+    if pressure_source == "map_default" {
+        warnings.push(format!(
+            "initial_gauge_pressure_pa not given: assumed the map rig's {} Pa",
+            map.rig.initial_gauge_pressure_pa
+        ));
+    }
+    if feat.baseline_samples == 0 {
+        warnings.push("no pre-trigger baseline: the force offset is assumed to be 0".into());
+    }
+    match method {
+        Method::ResponseMap => {
+            if !in_range {
+                return Err(IdentifyError::NotApplicable(format!(
+                    "initial_gauge_pressure_pa {pressure} is outside map '{}' ({} to {} Pa)",
+                    map.id,
+                    rm.pressure.min(),
+                    rm.pressure.max()
+                )));
+            }
+            let idx = opts.feature_set.indices(cfg);
+            let measured: Vec<f64> = idx.iter().map(|&k| feat.values[k]).collect();
+            if let Some(j) = measured.iter().position(|v| !v.is_finite()) {
+                return Err(IdentifyError::NotApplicable(format!(
+                    "feature {} not found in the trace (for example no second peak); try feature_set waveform",
+                    cfg.names()[idx[j]]
+                )));
+            }
+            let target = Target::new(&idx, &measured, opts.feature_set.common_scale());
+            let sol = rm.solve(pressure, &target).ok_or_else(|| {
+                IdentifyError::NotApplicable("the map has no valid node for these features".into())
+            })?;
+            // Uncertainty: (J^T Sigma^-1 J)^-1, scaled by the reduced chi-square when the
+            // residual exceeds what the noise explains.
+            let k = idx.len();
+            let (mut y, mut dm, mut dv) = (vec![0.0; k], vec![0.0; k], vec![0.0; k]);
+            rm.eval(
+                pressure,
+                sol.mass_kg,
+                sol.velocity_m_s,
+                &idx,
+                &mut y,
+                &mut dm,
+                &mut dv,
+            );
+            let mut fisher = Matrix2::zeros();
+            let mut chi2 = 0.0;
+            for j in 0..k {
+                let sigma = feat.sigmas[idx[j]].max(1e-4 * measured[j].abs()).max(1e-12);
+                let g = nalgebra::Vector2::new(dm[j], dv[j]) / sigma;
+                fisher += g * g.transpose();
+                let r = (measured[j] - y[j]) / sigma;
+                chi2 += r * r;
+            }
+            let dof = (k as f64 - 2.0).max(1.0);
+            let cov = fisher
+                .try_inverse()
+                .unwrap_or(Matrix2::from_diagonal_element(f64::INFINITY))
+                * (chi2 / dof).max(1.0);
+            let (energy, unc) = energy_and_uncertainty(sol.mass_kg, sol.velocity_m_s, &cov);
+            let eps_m = 1e-6 * (rm.mass.max() - rm.mass.min());
+            let eps_v = 1e-6 * (rm.velocity.max() - rm.velocity.min());
+            let boundary = Boundary {
+                mass_low: sol.mass_kg <= rm.mass.min() + eps_m,
+                mass_high: sol.mass_kg >= rm.mass.max() - eps_m,
+                velocity_low: sol.velocity_m_s <= rm.velocity.min() + eps_v,
+                velocity_high: sol.velocity_m_s >= rm.velocity.max() - eps_v,
+            };
+            if boundary.any() {
+                warnings.push(
+                    "the answer sits on the map's boundary: the impact may lie outside the map"
+                        .into(),
+                );
+            }
+            let complete = feat
+                .complete_s(opts.feature_set)
+                .unwrap_or(feat.window_end_s);
+            Ok(Identification {
+                method,
+                map_id: map.id.clone(),
+                mass_kg: sol.mass_kg,
+                velocity_m_s: sol.velocity_m_s,
+                drop_height_m: drop_height_from_velocity(sol.velocity_m_s),
+                energy_j: energy,
+                uncertainty: unc,
+                residual: sol.residual,
+                boundary,
+                decision_time_s: complete - feat.onset_s,
+                onset_s: feat.onset_s,
+                initial_gauge_pressure_pa: pressure,
+                pressure_source: pressure_source.into(),
+                feature_set: Some(opts.feature_set),
+                features: feat,
+                warnings,
+            })
+        }
+        _ => {
+            let accel = input.piston_acceleration_m_s2.as_deref().ok_or_else(|| {
+                IdentifyError::NotApplicable(
+                    "the peak-to-peak method needs piston_acceleration_m_s2".into(),
+                )
+            })?;
+            let r =
+                peak_to_peak::identify_with(&input.force_n, accel, fs, &feat, &map.peak_to_peak)?;
+            // Uncertainty from the calibration's mean error on labelled impacts (the method's
+            // error is dominated by the instants, not by white noise).
+            let rel = if map.peak_to_peak.mean_mass_error.is_finite() {
+                map.peak_to_peak.mean_mass_error.max(0.005)
+            } else {
+                0.05
+            };
+            let cov = Matrix2::new(
+                (rel * r.mass_kg).powi(2),
+                0.0,
+                0.0,
+                (0.005 * r.velocity_m_s).powi(2),
+            );
+            let (energy, unc) = energy_and_uncertainty(r.mass_kg, r.velocity_m_s, &cov);
+            let boundary = Boundary {
+                mass_low: r.mass_kg < rm.mass.min(),
+                mass_high: r.mass_kg > rm.mass.max(),
+                velocity_low: r.velocity_m_s < rm.velocity.min(),
+                velocity_high: r.velocity_m_s > rm.velocity.max(),
+            };
+            let complete = r.t11_s
+                + (feat.second_peak_confirmed_s.unwrap_or(r.t11_s)
+                    - feat.second_peak_s.unwrap_or(r.t11_s))
+                .max(0.0);
+            Ok(Identification {
+                method,
+                map_id: map.id.clone(),
+                mass_kg: r.mass_kg,
+                velocity_m_s: r.velocity_m_s,
+                drop_height_m: drop_height_from_velocity(r.velocity_m_s),
+                energy_j: energy,
+                uncertainty: unc,
+                residual: 0.0,
+                boundary,
+                decision_time_s: complete - feat.onset_s,
+                onset_s: feat.onset_s,
+                initial_gauge_pressure_pa: pressure,
+                pressure_source: pressure_source.into(),
+                feature_set: None,
+                features: feat,
+                warnings,
+            })
+        }
+    }
+}
