@@ -127,3 +127,65 @@ fn ratio_map_writes_csv_and_svg() {
     assert!(svg.starts_with("<svg"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn identify_works_from_anywhere_with_the_embedded_map() {
+    let dir = std::env::temp_dir().join(format!("impactometer-id-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let sim = bin()
+        .args([
+            "simulate",
+            "--mass-kg",
+            "30",
+            "--drop-height-m",
+            "0.2",
+            "--pressure-pa",
+            "150000",
+            "--duration-s",
+            "0.05",
+            "--pretrigger-s",
+            "0.003",
+        ])
+        .output()
+        .unwrap();
+    assert!(sim.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&sim.stdout).unwrap();
+    let trace = serde_json::json!({
+        "sample_rate_hz": v["sample_rate_hz"],
+        "force_n": v["contact_force_n"],
+        "piston_acceleration_m_s2": v["piston_acceleration_m_s2"],
+        "initial_gauge_pressure_pa": 150000.0,
+    });
+    let path = dir.join("trace.json");
+    std::fs::write(&path, serde_json::to_vec(&trace).unwrap()).unwrap();
+    // Run outside the repository: no maps/ folder, so the embedded map is used.
+    let out = bin()
+        .current_dir(&dir)
+        .arg("identify")
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["map_id"], "reference");
+    assert!(
+        (r["mass_kg"].as_f64().unwrap() / 30.0 - 1.0).abs() < 0.02,
+        "{r}"
+    );
+    let out = bin()
+        .current_dir(&dir)
+        .args(["identify", "--method", "peak-to-peak"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -325,7 +325,7 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
     let head = s_raw[..8].iter().sum::<f64>() / 8.0;
     let top = s_raw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let range = top - head;
-    if !(range > 8.0 * sigma) || range <= 0.0 {
+    if range.is_nan() || range <= 8.0 * sigma || range <= 0.0 {
         return Err(IdentifyError::NoImpact(
             "the force never rises clearly above its noise".into(),
         ));
@@ -473,7 +473,11 @@ mod tests {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
         let x: Vec<f64> = (0..5000)
             .map(|i| {
-                1000.0 * (i as f64 * 0.01).sin() + 3.0 * StandardNormal.sample(&mut rng) as f64
+                1000.0 * (i as f64 * 0.01).sin()
+                    + 3.0 * {
+                        let z: f64 = StandardNormal.sample(&mut rng);
+                        z
+                    }
             })
             .collect();
         let s = noise_rms(&x);

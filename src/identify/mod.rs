@@ -230,7 +230,6 @@ pub fn identify(
     input.validate()?;
     let fs = input.sample_rate_hz;
     let cfg = &map.features;
-    let feat = features::extract(&input.force_n, fs, cfg)?;
     let (pressure, pressure_source) = match input.initial_gauge_pressure_pa {
         Some(p) => (p, "request"),
         None => (map.rig.initial_gauge_pressure_pa, "map_default"),
@@ -258,6 +257,18 @@ pub fn identify(
             map.rig.initial_gauge_pressure_pa
         ));
     }
+    // Peak-to-peak needs only the peaks: a short window, so short traces qualify.
+    let feat = match method {
+        Method::PeakToPeak => features::extract(
+            &input.force_n,
+            fs,
+            &features::FeatureConfig {
+                window_s: 0.002,
+                ..*cfg
+            },
+        )?,
+        _ => features::extract(&input.force_n, fs, cfg)?,
+    };
     if feat.baseline_samples == 0 {
         warnings.push("no pre-trigger baseline: the force offset is assumed to be 0".into());
     }

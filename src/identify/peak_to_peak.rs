@@ -172,7 +172,7 @@ fn identify_prepared(
     let v2_01 = ca.integral(start, i01) * dt;
     let v2_11 = ca.integral(start, i11) * dt;
     let denom = GRAVITY_M_S2 * (t11 - t01) - (v2_11 - v2_01);
-    if !(denom > 1e-6) || !(impulse > 0.0) {
+    if denom.is_nan() || impulse.is_nan() || denom <= 1e-6 || impulse <= 0.0 {
         return Err(na(format!(
             "ill-conditioned: velocity change {:.3e} m/s between the instants leaves no mass to solve for",
             denom

@@ -205,6 +205,7 @@ impl ResponseMap {
     }
 
     /// Interpolated features `idx` at (p, m, v), with their derivatives in m and v.
+    #[allow(clippy::too_many_arguments)]
     pub fn eval(
         &self,
         p: f64,
@@ -242,8 +243,8 @@ impl ResponseMap {
     /// L of Eq. 21 for interpolated features `y`.
     fn objective(t: &Target, y: &[f64]) -> f64 {
         let mut l = 0.0;
-        for j in 0..y.len() {
-            let r = (t.measured[j] - y[j]) / t.scale[j];
+        for ((yj, m), s) in y.iter().zip(t.measured).zip(&t.scale) {
+            let r = (m - yj) / s;
             l += r * r;
         }
         if l.is_finite() {

@@ -13,7 +13,7 @@
 //!   "values":     flat, pressure-major, then mass, velocity, feature; null = feature absent,
 //!   "peak_to_peak": the calibrated time shifts of Section 5.2,
 //!   "generation": how it was made (simulation settings, or the source measurements),
-//!   "checksum":   "sha256:<hex>" of the document serialised with "checksum": "" }
+//!   "checksum":   "sha256:<hex>" of the document with "checksum": "", keys sorted, compact }
 //! ```
 //!
 //! Values are rounded to 7 significant digits, so a document re-serialises to the same bytes
@@ -282,11 +282,20 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-fn checksum_of(doc: &Document) -> String {
-    let mut d = doc.clone();
-    d.checksum = String::new();
-    let text = serde_json::to_vec(&d).unwrap_or_default();
+/// SHA-256 of the canonical form: the document with `"checksum": ""`, keys sorted, compact
+/// JSON (what any JSON tool gives with sorted keys), so the checksum can be checked without
+/// this program.
+fn checksum_of_value(v: &serde_json::Value) -> String {
+    let mut v = v.clone();
+    if let Some(o) = v.as_object_mut() {
+        o.insert("checksum".into(), serde_json::Value::String(String::new()));
+    }
+    let text = serde_json::to_vec(&v).unwrap_or_default();
     format!("sha256:{}", hex(&Sha256::digest(&text)))
+}
+
+fn checksum_of(doc: &Document) -> String {
+    checksum_of_value(&serde_json::to_value(doc).unwrap_or_default())
 }
 
 impl MapFile {
@@ -607,13 +616,14 @@ pub fn build_from_measurements(
             .map_err(|e| at(e.to_string()))?;
         rows.push((p, m, v, f.values));
     }
-    let axis = |get: &dyn Fn(&(f64, f64, f64, Vec<f64>)) -> f64| -> Vec<f64> {
+    type Row = (f64, f64, f64, Vec<f64>);
+    let axis = |get: fn(&Row) -> f64| -> Vec<f64> {
         let mut v: Vec<f64> = rows.iter().map(get).map(round_sig).collect();
         v.sort_by(f64::total_cmp);
         v.dedup_by(|a, b| key(*a) == key(*b));
         v
     };
-    let (ps, ms, vs) = (axis(&|r| r.0), axis(&|r| r.1), axis(&|r| r.2));
+    let (ps, ms, vs) = (axis(|r| r.0), axis(|r| r.1), axis(|r| r.2));
     if ms.len() < 2 || vs.len() < 2 {
         return Err(BuildError(
             "need at least two masses and two velocities".into(),
