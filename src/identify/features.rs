@@ -193,19 +193,52 @@ impl Features {
 }
 
 fn moving_average(x: &[f64], half: usize) -> Vec<f64> {
+    // Centred running sum; the window shrinks at the ends.
     let n = x.len();
-    let mut prefix = Vec::with_capacity(n + 1);
-    prefix.push(0.0);
-    for v in x {
-        prefix.push(prefix[prefix.len() - 1] + v);
+    let w = 2 * half + 1;
+    if n < w {
+        return (0..n)
+            .map(|i| {
+                let (lo, hi) = (i.saturating_sub(half), (i + half + 1).min(n));
+                x[lo..hi].iter().sum::<f64>() / (hi - lo) as f64
+            })
+            .collect();
     }
-    (0..n)
-        .map(|i| {
-            let lo = i.saturating_sub(half);
-            let hi = (i + half + 1).min(n);
-            (prefix[hi] - prefix[lo]) / (hi - lo) as f64
-        })
-        .collect()
+    let mut out = vec![0.0; n];
+    let mut sum: f64 = x[..half].iter().sum();
+    for i in 0..=half {
+        sum += x[i + half];
+        out[i] = sum / (i + half + 1) as f64;
+    }
+    let full = 1.0 / w as f64;
+    for i in half + 1..n - half {
+        sum += x[i + half] - x[i - half - 1];
+        out[i] = sum * full;
+    }
+    for i in (n - half).max(half + 1)..n {
+        sum -= x[i - half - 1];
+        out[i] = sum / (n - i + half) as f64;
+    }
+    out
+}
+
+/// Largest value (NaN-free input), in four independent lanes so that it vectorises.
+fn fast_max(x: &[f64]) -> f64 {
+    let mut m = [f64::NEG_INFINITY; 4];
+    let chunks = x.chunks_exact(4);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for j in 0..4 {
+            m[j] = if c[j] > m[j] { c[j] } else { m[j] };
+        }
+    }
+    let mut best = m[0].max(m[1]).max(m[2].max(m[3]));
+    for &v in rest {
+        if v > best {
+            best = v;
+        }
+    }
+    best
 }
 
 /// Robust white-noise RMS from the second differences.
@@ -254,6 +287,60 @@ pub fn fit_peak(x: &[f64], c: usize, h: usize) -> (f64, f64) {
     }
     let u = (-b / (2.0 * q)).clamp(-(h as f64), h as f64);
     (c as f64 + u, a + b * u + q * u * u)
+}
+
+/// Running integral of the linear interpolant of (x - offset), in sample units, so that an
+/// integral between two fractional sample positions costs O(1). Before the first sample the
+/// signal ramps linearly from 0 at index -1, and is 0 before that (as [`integrate_linear`]).
+pub struct Cumulative<'a> {
+    x: &'a [f64],
+    offset: f64,
+    c: Vec<f64>,
+}
+
+impl<'a> Cumulative<'a> {
+    /// Prefix integrals of x - offset.
+    pub fn new(x: &'a [f64], offset: f64) -> Cumulative<'a> {
+        let mut c = Vec::with_capacity(x.len());
+        let mut acc = 0.0;
+        c.push(0.0);
+        for w in x.windows(2) {
+            acc += 0.5 * (w[0] + w[1]) - offset;
+            c.push(acc);
+        }
+        Cumulative { x, offset, c }
+    }
+
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    /// True without samples.
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+
+    fn at(&self, p: f64) -> f64 {
+        let n = self.x.len();
+        if n < 2 {
+            return 0.0;
+        }
+        let x = |i: usize| self.x[i] - self.offset;
+        if p < 0.0 {
+            let q = (1.0 + p).max(0.0);
+            return -0.5 * x(0) * (1.0 - q * q);
+        }
+        let p = p.min((n - 1) as f64);
+        let i = (p.floor() as usize).min(n - 2);
+        let f = p - i as f64;
+        self.c[i] + x(i) * f + 0.5 * (x(i + 1) - x(i)) * f * f
+    }
+
+    /// Integral over [a, b] in sample units.
+    pub fn integral(&self, a: f64, b: f64) -> f64 {
+        self.at(b) - self.at(a)
+    }
 }
 
 /// Exact integral (in sample units) of the linear interpolant of x over [a, b] (fractional
@@ -319,17 +406,24 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
             "{n} samples; at least 32 are needed"
         )));
     }
-    let sigma = noise_rms(force);
     let half_smooth = ((1e-4 * fs).round() as usize).max(1);
+    // Only the part of the trace up to 20 ms past the feature window (45 ms at least, for the
+    // second peak) is ever looked at:
+    // find the rise on the raw samples, and smooth up to there.
+    let raw_head = force[..8].iter().sum::<f64>() / 8.0;
+    let raw_top = fast_max(force);
+    let raw_rise = force
+        .iter()
+        .position(|&v| v > raw_head + 0.05 * (raw_top - raw_head))
+        .unwrap_or(0);
+    let limit = (raw_rise + ((cfg.lead_s + cfg.window_s + 0.02).max(0.045) * fs).ceil() as usize)
+        .clamp(32, n);
+    let force = &force[..limit];
+    let n = limit;
     let s_raw = moving_average(force, half_smooth);
     let head = s_raw[..8].iter().sum::<f64>() / 8.0;
-    let top = s_raw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let top = fast_max(&s_raw);
     let range = top - head;
-    if range.is_nan() || range <= 8.0 * sigma || range <= 0.0 {
-        return Err(IdentifyError::NoImpact(
-            "the force never rises clearly above its noise".into(),
-        ));
-    }
     let rise = s_raw
         .iter()
         .position(|&v| v > head + 0.05 * range)
@@ -341,8 +435,31 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
     } else {
         0.0
     };
-    let f: Vec<f64> = force.iter().map(|v| v - offset).collect();
-    let s: Vec<f64> = s_raw.iter().map(|v| v - offset).collect();
+    // Noise: the baseline's own scatter when there are enough samples, else the robust
+    // estimate from second differences.
+    let sigma = if baseline >= 32 {
+        let var = force[..baseline]
+            .iter()
+            .map(|v| (v - offset) * (v - offset))
+            .sum::<f64>()
+            / (baseline - 1) as f64;
+        var.sqrt()
+    } else {
+        noise_rms(force)
+    };
+    if range.is_nan() || range <= 8.0 * sigma || range <= 0.0 {
+        return Err(IdentifyError::NoImpact(
+            "the force never rises clearly above its noise".into(),
+        ));
+    }
+    let mut s = s_raw;
+    for v in s.iter_mut() {
+        *v -= offset;
+    }
+    let fit = |c: usize, h: usize| {
+        let (pos, val) = fit_peak(force, c, h);
+        (pos, val - offset)
+    };
 
     // First peak (hysteresis on the smoothed force, parabola on the raw samples).
     let hyst = |peak: f64| 0.05 * peak.abs().max(8.0 * sigma);
@@ -353,7 +470,7 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
     let (p1_idx, p1_confirm) =
         next_max(&s, rise, hyst(s[p1_guess])).unwrap_or((p1_guess, p1_guess));
     let fit_half = ((4e-4 * fs).round() as usize).max(2);
-    let (p1_pos, p1) = fit_peak(&f, p1_idx, fit_half);
+    let (p1_pos, p1) = fit(p1_idx, fit_half);
     if p1 <= 0.0 {
         return Err(IdentifyError::NoImpact("no positive force peak".into()));
     }
@@ -383,12 +500,13 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
             (end_idx - o as f64) * dt * 1e3
         )));
     }
-    let integral = integrate_linear(&f, start_idx, end_idx) * dt;
+    let cum = Cumulative::new(&force[..(end_idx.ceil() as usize + 2).min(n)], offset);
+    let integral = cum.integral(start_idx, end_idx) * dt;
     let bin_len = (end_idx - start_idx) / cfg.bins as f64;
     let bins: Vec<f64> = (0..cfg.bins)
         .map(|b| {
             let a = start_idx + b as f64 * bin_len;
-            integrate_linear(&f, a, a + bin_len) / bin_len
+            cum.integral(a, a + bin_len) / bin_len
         })
         .collect();
 
@@ -397,7 +515,7 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
     if let Some((tr, tr_confirm)) = next_min(&s, p1_confirm.max(p1_idx), hyst(p1)) {
         let _ = tr;
         if let Some((p2_idx, p2_confirm)) = next_max(&s, tr_confirm, hyst(p1)) {
-            let (pos, val) = fit_peak(&f, p2_idx, fit_half);
+            let (pos, val) = fit(p2_idx, fit_half);
             second = Some((pos, val, (p2_confirm.max(p2_idx + fit_half)) as f64));
         }
     }
@@ -410,7 +528,7 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
     }
     let lo = start_idx.max(0.0).ceil() as usize;
     let hi = (end_idx.floor() as usize).min(n - 1);
-    let smax = s[lo..=hi].iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let smax = fast_max(&s[lo..=hi]);
     if smax > fmax * 1.02 {
         fmax = smax;
     }
@@ -455,6 +573,28 @@ mod tests {
         // Integral of 2u + 1 from 3.25 to 40.5.
         let exact = (40.5f64 * 40.5 + 40.5) - (3.25 * 3.25 + 3.25);
         assert!((integrate_linear(&x, 3.25, 40.5) - exact).abs() < 1e-9);
+        let c = Cumulative::new(&x, 0.0);
+        assert!((c.integral(3.25, 40.5) - exact).abs() < 1e-9);
+        for (a, b) in [(-3.0, 2.5), (-0.4, 0.3), (-2.0, -0.5)] {
+            assert!(
+                (c.integral(a, b) - integrate_linear(&x, a, b)).abs() < 1e-12,
+                "[{a}, {b}]"
+            );
+        }
+    }
+
+    #[test]
+    fn moving_average_matches_the_definition() {
+        let x: Vec<f64> = (0..50).map(|i| ((i * 7919) % 13) as f64).collect();
+        for n in [50usize, 7, 3] {
+            let x = &x[..n];
+            let m = moving_average(x, 3);
+            for i in 0..n {
+                let (lo, hi) = (i.saturating_sub(3), (i + 4).min(n));
+                let direct = x[lo..hi].iter().sum::<f64>() / (hi - lo) as f64;
+                assert!((m[i] - direct).abs() < 1e-12, "{n}: {i}");
+            }
+        }
     }
 
     #[test]

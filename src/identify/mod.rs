@@ -291,22 +291,17 @@ pub fn identify(
                 )));
             }
             let target = Target::new(&idx, &measured, opts.feature_set.common_scale());
-            let sol = rm.solve(pressure, &target).ok_or_else(|| {
-                IdentifyError::NotApplicable("the map has no valid node for these features".into())
-            })?;
+            let (sol, sens) = rm
+                .solve_with_sensitivity(pressure, &target)
+                .ok_or_else(|| {
+                    IdentifyError::NotApplicable(
+                        "the map has no valid node for these features".into(),
+                    )
+                })?;
             // Uncertainty: (J^T Sigma^-1 J)^-1, scaled by the reduced chi-square when the
             // residual exceeds what the noise explains.
             let k = idx.len();
-            let (mut y, mut dm, mut dv) = (vec![0.0; k], vec![0.0; k], vec![0.0; k]);
-            rm.eval(
-                pressure,
-                sol.mass_kg,
-                sol.velocity_m_s,
-                &idx,
-                &mut y,
-                &mut dm,
-                &mut dv,
-            );
+            let (y, dm, dv) = (&sens.features, &sens.d_mass, &sens.d_velocity);
             let mut fisher = Matrix2::zeros();
             let mut chi2 = 0.0;
             for j in 0..k {

@@ -26,7 +26,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::features::{extract, FeatureConfig, Features};
+use super::features::{extract, Cumulative, FeatureConfig, Features};
 use super::IdentifyError;
 use crate::rig::GRAVITY_M_S2;
 
@@ -109,41 +109,6 @@ pub fn identify_with(
     identify_prepared(&cf, &ca, fs, feat, cal)
 }
 
-/// Running integral of the linear interpolant of (x - offset), in sample units, so that an
-/// integral between two fractional sample positions costs O(1).
-pub struct Cumulative {
-    x: Vec<f64>,
-    c: Vec<f64>,
-}
-
-impl Cumulative {
-    /// Prefix integrals of x - offset.
-    pub fn new(x: &[f64], offset: f64) -> Cumulative {
-        let x: Vec<f64> = x.iter().map(|v| v - offset).collect();
-        let mut c = Vec::with_capacity(x.len());
-        let mut acc = 0.0;
-        c.push(0.0);
-        for w in x.windows(2) {
-            acc += 0.5 * (w[0] + w[1]);
-            c.push(acc);
-        }
-        Cumulative { x, c }
-    }
-
-    fn at(&self, p: f64) -> f64 {
-        let n = self.x.len();
-        let p = p.clamp(0.0, (n - 1) as f64);
-        let i = (p.floor() as usize).min(n.saturating_sub(2));
-        let f = p - i as f64;
-        self.c[i] + self.x[i] * f + 0.5 * (self.x[i + 1] - self.x[i]) * f * f
-    }
-
-    /// Integral over [a, b] in sample units.
-    pub fn integral(&self, a: f64, b: f64) -> f64 {
-        self.at(b) - self.at(a)
-    }
-}
-
 fn identify_prepared(
     cf: &Cumulative,
     ca: &Cumulative,
@@ -159,7 +124,7 @@ fn identify_prepared(
     };
     let t01 = feat.first_peak_s + cal.first_shift_s;
     let t11 = p2_s + cal.second_shift_s;
-    let n = cf.x.len();
+    let n = cf.len();
     if t11 * fs > (n - 1) as f64 || t11 <= t01 {
         return Err(na(
             "the trace ends before the second instant of zero relative velocity".into(),

@@ -19,7 +19,7 @@
 //!
 //! # Solvers
 //!
-//! - [`ResponseMap::solve`]: the best grid node at the measured pressure as the start, then
+//! - [`ResponseMap::solve`]: the best of a coarse pass over the grid nodes at the measured pressure as the start, then
 //!   Levenberg-Marquardt in the box of the map's mass and velocity ranges.
 //! - [`DenseGrid`]: the paper's baseline, the map densified to N x N by the same interpolant
 //!   and searched exhaustively. It is the test oracle of the continuous solver.
@@ -155,7 +155,114 @@ pub struct ResponseMap {
     /// Features per node.
     pub features: usize,
     /// values[((ip * nm + im) * nv + iv) * features + k]; NaN where a feature does not exist.
-    pub values: Vec<f64>,
+    /// Stored as f32 (the files hold 7 significant digits): half the memory traffic per solve.
+    pub values: Vec<f32>,
+}
+
+/// The map at one pressure, for a subset of features: what [`ResponseMap::solve`] works on.
+/// Nodes are interpolated along pressure on first use only, so a solve reads the few
+/// hundred node values it needs rather than whole pressure planes of the map.
+pub struct Slice<'m> {
+    map: &'m ResponseMap,
+    idx: &'m [usize],
+    wp: Weights,
+    k: usize,
+    scratch: Scratch,
+}
+
+/// Reusable buffers of a [`Slice`], kept per thread so that a solve allocates nothing: the
+/// node values, and per node the epoch in which they were computed (so nothing needs
+/// clearing between solves).
+#[derive(Default)]
+struct Scratch {
+    values: Vec<f64>,
+    epoch_of: Vec<u64>,
+    epoch: u64,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::Cell<Option<Scratch>> = const { std::cell::Cell::new(None) };
+}
+
+impl<'m> Slice<'m> {
+    /// The map at pressure p, for the features `idx`.
+    pub fn new(map: &'m ResponseMap, p: f64, idx: &'m [usize]) -> Slice<'m> {
+        let (nodes, k) = (map.mass.len() * map.velocity.len(), idx.len());
+        let mut scratch = SCRATCH.with(|c| c.take()).unwrap_or_default();
+        scratch.epoch += 1;
+        if scratch.values.len() < nodes * k {
+            scratch.values.resize(nodes * k, 0.0);
+        }
+        if scratch.epoch_of.len() < nodes {
+            scratch.epoch_of.resize(nodes, 0);
+        }
+        Slice {
+            map,
+            idx,
+            wp: map.pressure_weights(p),
+            k,
+            scratch,
+        }
+    }
+
+    fn node(&mut self, im: usize, iv: usize) -> &[f64] {
+        let n = im * self.map.velocity.len() + iv;
+        let dst = n * self.k;
+        let sc = &mut self.scratch;
+        if sc.epoch_of[n] != sc.epoch {
+            let out = &mut sc.values[dst..dst + self.k];
+            out.fill(0.0);
+            for (ip, a, _) in self.wp.iter() {
+                let src = self.map.base(ip, im, iv);
+                for (o, &f) in out.iter_mut().zip(self.idx) {
+                    *o += a * self.map.values[src + f] as f64;
+                }
+            }
+            sc.epoch_of[n] = sc.epoch;
+        }
+        &sc.values[dst..dst + self.k]
+    }
+
+    /// Features and their derivatives in m and v at (m, v).
+    pub fn eval(&mut self, m: f64, v: f64, y: &mut [f64], dm: &mut [f64], dv: &mut [f64]) {
+        let (wm, wv) = (self.map.mass.weights(m), self.map.velocity.weights(v));
+        y.fill(0.0);
+        dm.fill(0.0);
+        dv.fill(0.0);
+        for (im, b, db) in wm.iter() {
+            for (iv, c, dc) in wv.iter() {
+                let (w, wdm, wdv) = (b * c, db * c, b * dc);
+                let node = self.node(im, iv);
+                for j in 0..node.len() {
+                    y[j] += w * node[j];
+                    dm[j] += wdm * node[j];
+                    dv[j] += wdv * node[j];
+                }
+            }
+        }
+    }
+
+    /// Node (im, iv) with the smallest L, over every `stride`-th node.
+    pub fn best_node(&mut self, t: &Target, stride: usize) -> Option<(usize, usize, f64)> {
+        let (nm, nv) = (self.map.mass.len(), self.map.velocity.len());
+        let mut best: Option<(usize, usize, f64)> = None;
+        for im in (0..nm).step_by(stride) {
+            for iv in (0..nv).step_by(stride) {
+                let l = ResponseMap::objective(t, self.node(im, iv));
+                if l.is_finite() && best.is_none_or(|b| l < b.2) {
+                    best = Some((im, iv, l));
+                }
+            }
+        }
+        best
+    }
+}
+
+impl Drop for Slice<'_> {
+    fn drop(&mut self) {
+        let scratch = std::mem::take(&mut self.scratch);
+        SCRATCH.with(|c| c.set(Some(scratch)));
+    }
 }
 
 /// The continuous solver's answer.
@@ -169,6 +276,17 @@ pub struct Solution {
     pub residual: f64,
     /// Levenberg-Marquardt iterations used.
     pub iterations: usize,
+}
+
+/// The interpolated features at the answer and their derivatives, for the uncertainty.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sensitivity {
+    /// Y(p, m, v) for the target's features.
+    pub features: Vec<f64>,
+    /// dY/dm.
+    pub d_mass: Vec<f64>,
+    /// dY/dv.
+    pub d_velocity: Vec<f64>,
 }
 
 /// A measured feature vector and its normalisation.
@@ -230,7 +348,7 @@ impl ResponseMap {
                     let base = self.base(ip, im, iv);
                     let (w, wdm, wdv) = (a * b * c, a * db * c, a * b * dc);
                     for (j, &k) in idx.iter().enumerate() {
-                        let val = self.values[base + k];
+                        let val = self.values[base + k] as f64;
                         y[j] += w * val;
                         dm[j] += wdm * val;
                         dv[j] += wdv * val;
@@ -258,18 +376,18 @@ impl ResponseMap {
         self.pressure.weights(p)
     }
 
-    /// Node (im, iv) with the smallest L at pressure p.
-    pub fn best_node(&self, p: f64, t: &Target) -> Option<(usize, usize, f64)> {
+    /// Node (im, iv) with the smallest L at pressure p, over every `stride`-th node.
+    pub fn best_node(&self, p: f64, t: &Target, stride: usize) -> Option<(usize, usize, f64)> {
         let wp = self.pressure_weights(p);
         let mut y = vec![0.0; t.indices.len()];
         let mut best: Option<(usize, usize, f64)> = None;
-        for im in 0..self.mass.len() {
-            for iv in 0..self.velocity.len() {
+        for im in (0..self.mass.len()).step_by(stride) {
+            for iv in (0..self.velocity.len()).step_by(stride) {
                 y.fill(0.0);
                 for (ip, a, _) in wp.iter() {
                     let base = self.base(ip, im, iv);
                     for (j, &k) in t.indices.iter().enumerate() {
-                        y[j] += a * self.values[base + k];
+                        y[j] += a * self.values[base + k] as f64;
                     }
                 }
                 let l = Self::objective(t, &y);
@@ -283,7 +401,20 @@ impl ResponseMap {
 
     /// Minimises Eq. 21 over the interpolated map at pressure p (continuous in m and v).
     pub fn solve(&self, p: f64, t: &Target) -> Option<Solution> {
-        let (im, iv, _) = self.best_node(p, t)?;
+        self.solve_with_sensitivity(p, t).map(|(s, _)| s)
+    }
+
+    /// [`ResponseMap::solve`], also returning the features and their derivatives at the answer.
+    pub fn solve_with_sensitivity(&self, p: f64, t: &Target) -> Option<(Solution, Sensitivity)> {
+        let mut slice = Slice::new(self, p, t.indices);
+        // Start from the best node of a coarse pass (every third node on fine grids); LM does
+        // the rest.
+        let stride = if self.mass.len() > 12 && self.velocity.len() > 12 {
+            3
+        } else {
+            1
+        };
+        let (im, iv, _) = slice.best_node(t, stride)?;
         let k = t.indices.len();
         let (m_lo, m_hi, v_lo, v_hi) = (
             self.mass.min(),
@@ -299,16 +430,8 @@ impl ResponseMap {
             (self.mass.0[im] - m_lo) / sm,
             (self.velocity.0[iv] - v_lo) / sv,
         );
-        let eval_at = |th: &Vector2<f64>, y: &mut [f64], dm: &mut [f64], dv: &mut [f64]| {
-            self.eval(
-                p,
-                m_lo + th[0] * sm,
-                v_lo + th[1] * sv,
-                t.indices,
-                y,
-                dm,
-                dv,
-            );
+        let mut eval_at = |th: &Vector2<f64>, y: &mut [f64], dm: &mut [f64], dv: &mut [f64]| {
+            slice.eval(m_lo + th[0] * sm, v_lo + th[1] * sv, y, dm, dv);
             Self::objective(t, y)
         };
         let mut l = eval_at(&theta, &mut y, &mut dm, &mut dv);
@@ -350,7 +473,8 @@ impl ResponseMap {
                     std::mem::swap(&mut dm, &mut dm2);
                     std::mem::swap(&mut dv, &mut dv2);
                     lambda = (lambda / 3.0).max(1e-9);
-                    accepted = moved > 1e-12;
+                    // Converged once a step moves less than 1e-8 of the box.
+                    accepted = moved > 1e-8;
                     break;
                 }
                 lambda *= 4.0;
@@ -359,12 +483,19 @@ impl ResponseMap {
                 break;
             }
         }
-        Some(Solution {
-            mass_kg: m_lo + theta[0] * sm,
-            velocity_m_s: v_lo + theta[1] * sv,
-            residual: l,
-            iterations,
-        })
+        Some((
+            Solution {
+                mass_kg: m_lo + theta[0] * sm,
+                velocity_m_s: v_lo + theta[1] * sv,
+                residual: l,
+                iterations,
+            },
+            Sensitivity {
+                features: y,
+                d_mass: dm,
+                d_velocity: dv,
+            },
+        ))
     }
 }
 

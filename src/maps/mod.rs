@@ -16,8 +16,9 @@
 //!   "checksum":   "sha256:<hex>" of the document with "checksum": "", keys sorted, compact }
 //! ```
 //!
-//! Values are rounded to 7 significant digits, so a document re-serialises to the same bytes
-//! and the checksum is reproducible.
+//! Feature values are rounded to 6 significant digits (exact in f32, how they are held in
+//! memory), other numbers to 7, so a document re-serialises to the same bytes and the checksum
+//! is reproducible.
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -278,6 +279,14 @@ fn round_sig(x: f64) -> f64 {
     format!("{x:.6e}").parse().unwrap_or(x)
 }
 
+/// Six significant digits: what an f32 holds exactly through a decimal round trip.
+fn round_sig6(x: f64) -> f64 {
+    if !x.is_finite() || x == 0.0 {
+        return x;
+    }
+    format!("{x:.5e}").parse().unwrap_or(x)
+}
+
 fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
@@ -325,7 +334,7 @@ impl MapFile {
                 .map
                 .values
                 .iter()
-                .map(|&v| v.is_finite().then(|| round_sig(v)))
+                .map(|&v| v.is_finite().then(|| round_sig6(v as f64)))
                 .collect(),
             peak_to_peak: Calibration {
                 first_shift_s: round_sig(self.peak_to_peak.first_shift_s),
@@ -443,7 +452,7 @@ impl MapFile {
                 values: doc
                     .values
                     .into_iter()
-                    .map(|v| v.unwrap_or(f64::NAN))
+                    .map(|v| v.map_or(f32::NAN, |x| x as f32))
                     .collect(),
             },
             peak_to_peak: doc.peak_to_peak,
@@ -567,7 +576,7 @@ pub fn build_from_simulation<P: Fn() + Sync>(
             mass: Axis(ms),
             velocity: Axis(vs),
             features: cfg.len(),
-            values: values.into_iter().flatten().collect(),
+            values: values.into_iter().flatten().map(|v| v as f32).collect(),
         },
         peak_to_peak: calibration,
         generation: Generation::Simulation {
@@ -651,10 +660,10 @@ pub fn build_from_measurements(
             ps[ip], ms[im], vs[iv]
         )));
     }
-    let values: Vec<f64> = sum
+    let values: Vec<f32> = sum
         .iter()
         .enumerate()
-        .map(|(i, s)| s / count[i / k] as f64)
+        .map(|(i, s)| (s / count[i / k] as f64) as f32)
         .collect();
     let labelled: Vec<Labelled> = set
         .iter()

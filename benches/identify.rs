@@ -1,0 +1,106 @@
+//! Criterion benches of identification (issue targets: one identification from a 50 ms,
+//! 50 kHz trace, feature extraction included, <= 20 us median; the paper's brute force over a
+//! 3000 x 3000 densified map in the same run for the ratio; map building per scenario).
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use impactometer::identify::features::{self, FeatureSet};
+use impactometer::identify::response_map::{DenseGrid, Target};
+use impactometer::identify::{self, Method, Options};
+use impactometer::maps::{self, MapFile, Range, SimulationSpec};
+use impactometer::rig::Rig;
+use impactometer::study::identification::{measure, Impact, Measurement};
+use std::hint::black_box;
+
+fn bench(c: &mut Criterion) {
+    let bytes =
+        std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/maps/reference.json")).expect("map");
+    let map = MapFile::from_bytes(&bytes, "reference").expect("valid map");
+    let imp = Impact {
+        pressure_pa: 100_000.0,
+        mass_kg: 31.7,
+        velocity_m_s: 2.23,
+    };
+    let trace = measure(&map.rig, &imp, &Measurement::default(), 3).expect("trace");
+    assert!(
+        trace.force_n.len() >= 2550,
+        "a 50 ms trace plus pre-trigger"
+    );
+
+    let mut g = c.benchmark_group("identify");
+    // Baseline for machine-independent ratios: one pass summing the force samples.
+    g.bench_function("baseline_one_pass_over_the_trace", |b| {
+        b.iter(|| black_box(&trace.force_n).iter().sum::<f64>())
+    });
+    for (name, set) in [
+        ("waveform", FeatureSet::Waveform),
+        ("peaks", FeatureSet::Peaks),
+        ("max_integral", FeatureSet::MaxIntegral),
+    ] {
+        let opts = Options {
+            method: Method::ResponseMap,
+            feature_set: set,
+        };
+        g.bench_function(format!("response_map_{name}_50ms_50kHz"), |b| {
+            b.iter(|| identify::identify(black_box(&trace), &map, &opts).expect("identifies"))
+        });
+    }
+    let p2p = Options {
+        method: Method::PeakToPeak,
+        ..Options::default()
+    };
+    g.bench_function("peak_to_peak_50ms_50kHz", |b| {
+        b.iter(|| identify::identify(black_box(&trace), &map, &p2p).expect("identifies"))
+    });
+    g.bench_function("feature_extraction_only", |b| {
+        b.iter(|| {
+            features::extract(black_box(&trace.force_n), 50_000.0, &map.features).expect("features")
+        })
+    });
+
+    // The paper's baseline: exhaustive search of a densified map, same features, same trace.
+    let feat = features::extract(&trace.force_n, 50_000.0, &map.features).expect("features");
+    for (name, set, n) in [
+        ("peaks", FeatureSet::Peaks, 3000),
+        ("waveform", FeatureSet::Waveform, 1000),
+    ] {
+        let idx = set.indices(&map.features);
+        let y: Vec<f64> = idx.iter().map(|&k| feat.values[k]).collect();
+        let target = Target::new(&idx, &y, set.common_scale());
+        let dense = DenseGrid::new(&map.map, 100_000.0, &idx, n, n);
+        g.bench_function(format!("brute_force_{name}_{n}x{n}"), |b| {
+            b.iter(|| dense.search(black_box(&target)).expect("found"))
+        });
+        g.bench_function(format!("continuous_{name}_solve_only"), |b| {
+            b.iter(|| map.map.solve(100_000.0, black_box(&target)).expect("found"))
+        });
+    }
+    g.finish();
+
+    // Map building: 1 pressure x 10 x 10 scenarios (the paper's map size), in parallel.
+    let mut g = c.benchmark_group("map_build");
+    g.sample_size(10);
+    let spec = SimulationSpec {
+        pressure_nodes_pa: vec![100_000.0],
+        mass_kg: Range {
+            min: 10.0,
+            max: 50.0,
+            count: 10,
+        },
+        velocity_m_s: Range {
+            min: 0.99,
+            max: 3.13,
+            count: 10,
+        },
+        ..SimulationSpec::reference(&Rig::default())
+    };
+    g.bench_function("100_scenarios_parallel", |b| {
+        b.iter(|| {
+            maps::build_from_simulation("b", "b", &Rig::default(), &map.features, &spec, || {})
+                .expect("builds")
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
