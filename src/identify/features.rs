@@ -589,10 +589,10 @@ mod tests {
         for n in [50usize, 7, 3] {
             let x = &x[..n];
             let m = moving_average(x, 3);
-            for i in 0..n {
+            for (i, mi) in m.iter().enumerate() {
                 let (lo, hi) = (i.saturating_sub(3), (i + 4).min(n));
                 let direct = x[lo..hi].iter().sum::<f64>() / (hi - lo) as f64;
-                assert!((m[i] - direct).abs() < 1e-12, "{n}: {i}");
+                assert!((mi - direct).abs() < 1e-12, "{n}: {i}");
             }
         }
     }
