@@ -48,6 +48,22 @@ enum FeatureSetArg {
     Waveform,
 }
 
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum StudyName {
+    /// Fig. 13: error vs. noise on force, acceleration, both.
+    Noise,
+    /// Fig. 14: error vs. sampling rate.
+    SamplingRate,
+    /// Fig. 15: error and time vs. map density (brute force and continuous).
+    MapDensity,
+    /// Fig. 16: error vs. the force window t_end.
+    Window,
+    /// Fig. 12: error vs. mass, pressure and velocity.
+    ImpactParameters,
+    /// All of the above.
+    All,
+}
+
 #[derive(Subcommand)]
 enum MapCommand {
     /// Build a response map by simulation (default: the reference map) or from labelled traces.
@@ -151,6 +167,21 @@ enum Command {
         /// Features of the response map's objective.
         #[arg(long, value_enum, default_value_t = FeatureSetArg::Waveform)]
         feature_set: FeatureSetArg,
+    },
+    /// Sensitivity studies of the identification (the seed's Figs. 12-16): CSV + SVG each.
+    Study {
+        /// Which study.
+        #[arg(value_enum, default_value_t = StudyName::All)]
+        name: StudyName,
+        /// Output folder.
+        #[arg(long, default_value = "docs/figures/studies")]
+        output_dir: PathBuf,
+        /// Impacts per point (the paper used 125).
+        #[arg(long, default_value_t = 125)]
+        impacts: usize,
+        /// Map file (default: maps/reference.json, or the embedded map).
+        #[arg(long)]
+        map: Option<PathBuf>,
     },
     /// The ratio of stage-B to stage-A peak forces over a mass x drop-height grid (Figs. 4, 7).
     RatioMap {
@@ -445,6 +476,76 @@ fn run(cli: Cli) -> Result<(), String> {
             let mut s = serde_json::to_string_pretty(&r).map_err(|e| e.to_string())?;
             s.push('\n');
             write_out(&None, &s)
+        }
+        Command::Study {
+            name,
+            output_dir,
+            impacts,
+            map,
+        } => {
+            use impactometer::study::sensitivity as st;
+            if !(1..=5000).contains(&impacts) {
+                return Err("--impacts: accepted 1 to 5000".into());
+            }
+            let map = load_map(&map)?;
+            std::fs::create_dir_all(&output_dir)
+                .map_err(|e| format!("{}: {e}", output_dir.display()))?;
+            let start = std::time::Instant::now();
+            let clock = move || start.elapsed().as_secs_f64();
+            let paper = st::paper_impacts(impacts, 125);
+            let want = |n: StudyName| name == StudyName::All || name == n;
+            let mut tables = Vec::new();
+            if want(StudyName::Noise) {
+                tables.push(st::noise(
+                    &map,
+                    &paper,
+                    &[0.0, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1],
+                ));
+            }
+            if want(StudyName::SamplingRate) {
+                tables.push(st::sampling_rate(
+                    &map,
+                    &paper,
+                    &[10e3, 20e3, 30e3, 40e3, 50e3, 75e3, 100e3],
+                ));
+            }
+            if want(StudyName::MapDensity) {
+                let (a, b) = st::map_density(
+                    &map,
+                    &[10, 25, 50, 100, 250, 500, 1000, 2000, 3000],
+                    impacts.min(50),
+                    &clock,
+                )?;
+                tables.push(a);
+                tables.push(b);
+            }
+            if want(StudyName::Window) {
+                tables.push(st::window(
+                    &map,
+                    &[
+                        0.005, 0.0075, 0.01, 0.0125, 0.015, 0.0175, 0.0195, 0.025, 0.03, 0.04,
+                    ],
+                    impacts.min(50),
+                )?);
+            }
+            if want(StudyName::ImpactParameters) {
+                let many = impactometer::study::identification::default_impacts(impacts * 2, 12);
+                tables.extend(st::impact_parameters(&map, &many, 5));
+            }
+            for t in &tables {
+                let (csv, svg) = (
+                    output_dir.join(format!("{}.csv", t.name)),
+                    output_dir.join(format!("{}.svg", t.name)),
+                );
+                std::fs::write(&csv, t.to_csv()).map_err(|e| format!("{}: {e}", csv.display()))?;
+                std::fs::write(&svg, t.to_svg()?).map_err(|e| format!("{}: {e}", svg.display()))?;
+                println!("== {} -> {}", t.title, svg.display());
+                for line in &t.distributions {
+                    println!("   {line}");
+                }
+            }
+            eprintln!("studies done in {:.1} s", clock());
+            Ok(())
         }
         Command::RatioMap {
             pressure_pa,

@@ -3,3 +3,4 @@
 pub mod identification;
 pub mod plot;
 pub mod ratio_map;
+pub mod sensitivity;
