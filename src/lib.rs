@@ -26,6 +26,7 @@
 //! -> `identify::Identification`.
 //! Nothing in the library touches files, the network or the clock.
 
+pub mod api;
 pub mod error;
 pub mod identify;
 pub mod maps;

@@ -98,8 +98,47 @@ enum MapCommand {
     },
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum LogFormat {
+    Human,
+    Json,
+}
+
 #[derive(Subcommand)]
 enum Command {
+    /// Run the HTTP service on the maps folder (or the embedded map).
+    Serve {
+        /// Listen address.
+        #[arg(long, env = "IMPACTOMETER_ADDR", default_value = "127.0.0.1:8080")]
+        addr: String,
+        /// Folder of map files (*.json); when absent, the map embedded in the binary.
+        #[arg(long, env = "IMPACTOMETER_MAPS", default_value = "maps")]
+        maps: PathBuf,
+        /// Largest request body (bytes).
+        #[arg(long, env = "IMPACTOMETER_BODY_LIMIT_BYTES", default_value_t = 32 * 1024 * 1024)]
+        body_limit_bytes: usize,
+        /// Time limit of one request (s).
+        #[arg(long, env = "IMPACTOMETER_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
+        request_timeout_s: f64,
+        /// Concurrent computations (default: 2 per core).
+        #[arg(long, env = "IMPACTOMETER_COMPUTE_SLOTS")]
+        compute_slots: Option<usize>,
+        /// Requests in flight before new ones are shed with 503.
+        #[arg(long, env = "IMPACTOMETER_MAX_IN_FLIGHT", default_value_t = 1024)]
+        max_in_flight: usize,
+        /// API key required by POST /v1/maps (header X-Api-Key or Authorization: Bearer).
+        #[arg(long, env = "IMPACTOMETER_API_KEY")]
+        api_key: Option<String>,
+        /// Log format.
+        #[arg(long, env = "IMPACTOMETER_LOG_FORMAT", value_enum, default_value_t = LogFormat::Human)]
+        log_format: LogFormat,
+    },
+    /// Write the OpenAPI document (what openapi/openapi.json holds).
+    Openapi {
+        /// Write here instead of standard output.
+        #[arg(long, short)]
+        output: Option<PathBuf>,
+    },
     /// Simulate one impact on the rig and print the channels and the scenario analysis.
     Simulate {
         /// Striking mass M1 (kg).
@@ -272,8 +311,107 @@ fn write_out(output: &Option<PathBuf>, text: &str) -> Result<(), String> {
     }
 }
 
+/// Loads every *.json map of `dir` (sorted by name), or the embedded map when `dir` does not
+/// exist. Any bad file stops startup with its name and the problem.
+fn load_maps_dir(dir: &std::path::Path) -> Result<Vec<MapFile>, String> {
+    if !dir.exists() {
+        tracing::warn!(folder = %dir.display(), "maps folder absent: serving the embedded reference map");
+        return Ok(vec![
+            MapFile::from_bytes(EMBEDDED_MAP, "embedded").map_err(|e| e.to_string())?
+        ]);
+    }
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| format!("{}: {e}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .collect();
+    files.sort();
+    let mut maps: Vec<MapFile> = Vec::new();
+    for f in files {
+        let bytes = std::fs::read(&f).map_err(|e| format!("{}: {e}", f.display()))?;
+        let m = MapFile::from_bytes(&bytes, &f.display().to_string()).map_err(|e| e.to_string())?;
+        if maps.iter().any(|o| o.id == m.id) {
+            return Err(format!(
+                "map {}: id {:?} is used by another file",
+                f.display(),
+                m.id
+            ));
+        }
+        let r = &m.map;
+        tracing::info!(
+            file = %f.display(), id = %m.id, checksum = %m.checksum,
+            pressure_pa = %format!("{}..{}", r.pressure.min(), r.pressure.max()),
+            mass_kg = %format!("{}..{}", r.mass.min(), r.mass.max()),
+            velocity_m_s = %format!("{:.3}..{:.3}", r.velocity.min(), r.velocity.max()),
+            "map loaded"
+        );
+        maps.push(m);
+    }
+    if maps.is_empty() {
+        tracing::warn!(folder = %dir.display(), "no map in the folder: serving the embedded reference map");
+        maps.push(MapFile::from_bytes(EMBEDDED_MAP, "embedded").map_err(|e| e.to_string())?);
+    }
+    Ok(maps)
+}
+
 fn run(cli: Cli) -> Result<(), String> {
     match cli.command {
+        Command::Serve {
+            addr,
+            maps,
+            body_limit_bytes,
+            request_timeout_s,
+            compute_slots,
+            max_in_flight,
+            api_key,
+            log_format,
+        } => {
+            let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info".into());
+            match log_format {
+                LogFormat::Human => tracing_subscriber::fmt().with_env_filter(filter).init(),
+                LogFormat::Json => tracing_subscriber::fmt()
+                    .json()
+                    .with_env_filter(filter)
+                    .init(),
+            }
+            if !(request_timeout_s.is_finite()
+                && request_timeout_s > 0.0
+                && request_timeout_s <= 3600.0)
+            {
+                return Err("--request-timeout-s: accepted (0, 3600]".into());
+            }
+            if body_limit_bytes < 1024 {
+                return Err("--body-limit-bytes: accepted at least 1024".into());
+            }
+            let loaded = load_maps_dir(&maps)?;
+            let mut config = impactometer::api::Config {
+                body_limit_bytes,
+                request_timeout: std::time::Duration::from_secs_f64(request_timeout_s),
+                max_in_flight,
+                api_key: api_key.filter(|k| !k.is_empty()),
+                ..Default::default()
+            };
+            if let Some(n) = compute_slots {
+                config.compute_slots = n.max(1);
+            }
+            let state = impactometer::api::AppState::new(loaded, config);
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()
+                .map_err(|e| e.to_string())?;
+            rt.block_on(async move {
+                let listener = tokio::net::TcpListener::bind(&addr).await.map_err(|e| format!("--addr {addr}: {e}"))?;
+                let local = listener.local_addr().map_err(|e| e.to_string())?;
+                tracing::info!(addr = %local, maps = state.maps.read().map(|m| m.len()).unwrap_or(0), "impactometer listening");
+                impactometer::api::run(listener, impactometer::api::app(state), impactometer::api::shutdown_signal())
+                    .await
+                    .map_err(|e| e.to_string())?;
+                tracing::info!("stopped");
+                Ok::<(), String>(())
+            })
+        }
+        Command::Openapi { output } => write_out(&output, &impactometer::api::openapi_json()),
         Command::Simulate {
             mass_kg,
             velocity_m_s,

@@ -19,7 +19,7 @@ pub const MAX_SAMPLES: usize = 500_000;
 pub const MAX_SCHEDULE_POINTS: usize = 1000;
 
 /// How the exhaust valve opens over time.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ValveSpec {
     /// Shut throughout: the gas spring.
@@ -134,7 +134,7 @@ impl ValveControl for ValveSpec {
 }
 
 /// When a simulation ends.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum StopRule {
     /// At `duration_s`.
@@ -146,7 +146,7 @@ pub enum StopRule {
 }
 
 /// One simulated impact test.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Scenario {
     /// What hits the absorber.

@@ -44,7 +44,7 @@ pub const MAX_TRACE_SAMPLES: usize = 1_000_000;
 pub const TRACE_RATE_RANGE_HZ: (f64, f64) = (1.0e3, 1.0e6);
 
 /// A measured trace as a lab sends it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TraceInput {
     /// Sampling rate of both channels (Hz).
@@ -112,7 +112,7 @@ impl TraceInput {
 }
 
 /// Which method to use.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
     /// The response map when the map covers the pressure, else peak-to-peak when the
@@ -126,7 +126,7 @@ pub enum Method {
 }
 
 /// Options of one identification.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Options {
     /// Method.
@@ -136,7 +136,7 @@ pub struct Options {
 }
 
 /// One-sigma uncertainties.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Uncertainty {
     /// Of the mass (kg).
     pub mass_kg: f64,
@@ -149,7 +149,7 @@ pub struct Uncertainty {
 }
 
 /// Where the answer sits relative to the map's ranges.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 pub struct Boundary {
     /// At or below the smallest mass of the map.
     pub mass_low: bool,
@@ -169,7 +169,7 @@ impl Boundary {
 }
 
 /// The answer.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Identification {
     /// Method used.
     pub method: Method,

@@ -49,7 +49,7 @@ pub struct MapError {
 }
 
 /// A grid axis given as (min, max, count), evenly spaced.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Range {
     /// Lowest node.
     pub min: f64,
@@ -71,7 +71,7 @@ impl Range {
 }
 
 /// Settings of a map built by simulation.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SimulationSpec {
     /// Initial gauge pressure nodes (Pa), strictly increasing.
@@ -170,7 +170,7 @@ pub fn reference_pressures(rig: &Rig, max_pa: f64) -> Vec<f64> {
 }
 
 /// One labelled measured trace of a map built from measurements.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LabelledTrace {
     /// Where it came from (file name, test id).
@@ -189,7 +189,7 @@ pub struct LabelledTrace {
 }
 
 /// Provenance of a measured node.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct SourceTrace {
     /// Name given with the trace.
     pub name: String,
@@ -202,7 +202,7 @@ pub struct SourceTrace {
 }
 
 /// How a map was made.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(tag = "source", rename_all = "snake_case")]
 pub enum Generation {
     /// Simulated on the project's simulator.

@@ -40,7 +40,7 @@ pub trait OdeSystem<const N: usize, const E: usize> {
 }
 
 /// Integration options.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Tolerances {
     /// Relative tolerance (see the module's error norm).
@@ -137,7 +137,17 @@ impl<const N: usize> Dense<N> {
 }
 
 /// Statistics of one integration.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    utoipa::ToSchema,
+)]
 pub struct Stats {
     /// Accepted steps.
     pub accepted_steps: usize,

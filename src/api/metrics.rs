@@ -1,0 +1,127 @@
+//! Prometheus text-format metrics: request counts and latency histograms per route,
+//! identifications per method, maps loaded.
+
+use std::collections::BTreeMap;
+use std::fmt::Write;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+
+/// Latency histogram bucket bounds (s).
+const BUCKETS: [f64; 14] = [
+    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 5.0,
+];
+
+#[derive(Default)]
+struct Histogram {
+    counts: [u64; BUCKETS.len()],
+    sum: f64,
+    count: u64,
+}
+
+#[derive(Default)]
+struct Inner {
+    requests: BTreeMap<(String, String, u16), u64>,
+    latency: BTreeMap<String, Histogram>,
+}
+
+/// The server's metrics registry.
+#[derive(Default)]
+pub struct Metrics {
+    inner: Mutex<Inner>,
+    identify_response_map: AtomicU64,
+    identify_peak_to_peak: AtomicU64,
+    maps_loaded: AtomicU64,
+}
+
+impl Metrics {
+    /// Records one finished request.
+    pub fn observe(&self, route: &str, method: &str, status: u16, seconds: f64) {
+        let mut g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        *g.requests
+            .entry((route.to_string(), method.to_string(), status))
+            .or_default() += 1;
+        let h = g.latency.entry(route.to_string()).or_default();
+        for (i, b) in BUCKETS.iter().enumerate() {
+            if seconds <= *b {
+                h.counts[i] += 1;
+            }
+        }
+        h.sum += seconds;
+        h.count += 1;
+    }
+
+    /// Counts one identification by method.
+    pub fn identified(&self, method: crate::identify::Method) {
+        match method {
+            crate::identify::Method::PeakToPeak => &self.identify_peak_to_peak,
+            _ => &self.identify_response_map,
+        }
+        .fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Sets the number of loaded maps.
+    pub fn set_maps_loaded(&self, n: usize) {
+        self.maps_loaded.store(n as u64, Ordering::Relaxed);
+    }
+
+    /// The Prometheus text exposition.
+    pub fn render(&self) -> String {
+        let g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "# HELP impactometer_http_requests_total HTTP requests by route, method and status."
+        );
+        let _ = writeln!(s, "# TYPE impactometer_http_requests_total counter");
+        for ((route, method, status), n) in &g.requests {
+            let _ = writeln!(s, "impactometer_http_requests_total{{route=\"{route}\",method=\"{method}\",status=\"{status}\"}} {n}");
+        }
+        let _ = writeln!(
+            s,
+            "# HELP impactometer_http_request_duration_seconds Request latency by route."
+        );
+        let _ = writeln!(
+            s,
+            "# TYPE impactometer_http_request_duration_seconds histogram"
+        );
+        for (route, h) in &g.latency {
+            for (i, b) in BUCKETS.iter().enumerate() {
+                let _ = writeln!(s, "impactometer_http_request_duration_seconds_bucket{{route=\"{route}\",le=\"{b}\"}} {}", h.counts[i]);
+            }
+            let _ = writeln!(s, "impactometer_http_request_duration_seconds_bucket{{route=\"{route}\",le=\"+Inf\"}} {}", h.count);
+            let _ = writeln!(
+                s,
+                "impactometer_http_request_duration_seconds_sum{{route=\"{route}\"}} {}",
+                h.sum
+            );
+            let _ = writeln!(
+                s,
+                "impactometer_http_request_duration_seconds_count{{route=\"{route}\"}} {}",
+                h.count
+            );
+        }
+        let _ = writeln!(
+            s,
+            "# HELP impactometer_identifications_total Identifications by method."
+        );
+        let _ = writeln!(s, "# TYPE impactometer_identifications_total counter");
+        let _ = writeln!(
+            s,
+            "impactometer_identifications_total{{method=\"response_map\"}} {}",
+            self.identify_response_map.load(Ordering::Relaxed)
+        );
+        let _ = writeln!(
+            s,
+            "impactometer_identifications_total{{method=\"peak_to_peak\"}} {}",
+            self.identify_peak_to_peak.load(Ordering::Relaxed)
+        );
+        let _ = writeln!(s, "# HELP impactometer_maps_loaded Response maps loaded.");
+        let _ = writeln!(s, "# TYPE impactometer_maps_loaded gauge");
+        let _ = writeln!(
+            s,
+            "impactometer_maps_loaded {}",
+            self.maps_loaded.load(Ordering::Relaxed)
+        );
+        s
+    }
+}
