@@ -319,6 +319,10 @@ where
             Ok(v) => Ok(ApiJson(v)),
             Err(e) => Err(match e.classify() {
                 serde_json::error::Category::Data => ApiError::schema(e.to_string()),
+                // Valid JSON syntax, but a number no f64 can hold (JSON has no NaN or Inf).
+                _ if e.to_string().starts_with("number out of range") => {
+                    ApiError::schema(format!("{e}: numbers must be finite"))
+                }
                 _ => ApiError::malformed(e.to_string()),
             }),
         }
