@@ -133,6 +133,12 @@ enum Command {
         #[arg(long, env = "IMPACTOMETER_LOG_FORMAT", value_enum, default_value_t = LogFormat::Human)]
         log_format: LogFormat,
     },
+    /// Probe a running server's /healthz (exit 0 when healthy): the container's HEALTHCHECK.
+    Healthcheck {
+        /// The server's listen address; 0.0.0.0 is probed on 127.0.0.1.
+        #[arg(long, env = "IMPACTOMETER_ADDR", default_value = "127.0.0.1:8080")]
+        addr: String,
+    },
     /// Write the OpenAPI document (what openapi/openapi.json holds).
     Openapi {
         /// Write here instead of standard output.
@@ -410,6 +416,33 @@ fn run(cli: Cli) -> Result<(), String> {
                 tracing::info!("stopped");
                 Ok::<(), String>(())
             })
+        }
+        Command::Healthcheck { addr } => {
+            use std::io::{Read, Write};
+            let addr = addr
+                .replace("0.0.0.0", "127.0.0.1")
+                .replace("[::]", "[::1]");
+            let sock: std::net::SocketAddr = std::net::ToSocketAddrs::to_socket_addrs(&addr)
+                .map_err(|e| format!("--addr {addr}: {e}"))?
+                .next()
+                .ok_or_else(|| format!("--addr {addr}: no address"))?;
+            let timeout = std::time::Duration::from_secs(2);
+            let mut s = std::net::TcpStream::connect_timeout(&sock, timeout)
+                .map_err(|e| format!("{sock}: {e}"))?;
+            s.set_read_timeout(Some(timeout))
+                .map_err(|e| e.to_string())?;
+            s.write_all(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n")
+                .map_err(|e| e.to_string())?;
+            let mut head = [0u8; 12];
+            s.read_exact(&mut head).map_err(|e| e.to_string())?;
+            if &head[9..12] == b"200" {
+                Ok(())
+            } else {
+                Err(format!(
+                    "{sock}: /healthz answered {}",
+                    String::from_utf8_lossy(&head)
+                ))
+            }
         }
         Command::Openapi { output } => write_out(&output, &impactometer::api::openapi_json()),
         Command::Simulate {

@@ -609,3 +609,55 @@ async fn openapi_examples_are_valid_requests() {
     let _ = Arc::new(());
     drop(srv.stop);
 }
+
+#[test]
+fn the_container_uses_the_readmes_build_step_and_flags_the_binary_knows() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let dockerfile = std::fs::read_to_string(format!("{root}/docker/Dockerfile")).unwrap();
+    let readme = std::fs::read_to_string(format!("{root}/README.md")).unwrap();
+    assert!(
+        dockerfile.contains("RUN cargo build --release --locked"),
+        "the image builds with the README's command"
+    );
+    assert!(
+        readme.contains("cargo build --release --locked"),
+        "the README shows the image's build command"
+    );
+    // Every IMPACTOMETER_* variable the image and compose file set is one `serve` reads.
+    let help = String::from_utf8(bin().args(["serve", "--help"]).output().unwrap().stdout).unwrap();
+    let compose = std::fs::read_to_string(format!("{root}/docker/compose.yaml")).unwrap();
+    for text in [&dockerfile, &compose] {
+        for var in text
+            .split(|c: char| !(c.is_ascii_uppercase() || c == '_'))
+            .filter(|w| w.starts_with("IMPACTOMETER_"))
+        {
+            assert!(
+                help.contains(var),
+                "{var} is not a flag's environment variable:\n{help}"
+            );
+        }
+    }
+    assert!(dockerfile.contains("HEALTHCHECK") && dockerfile.contains("\"healthcheck\""));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_healthcheck_command_probes_a_running_server() {
+    let srv = start(Config::default()).await;
+    let addr = srv.addr.to_string().replace("127.0.0.1", "0.0.0.0");
+    let ok = tokio::task::spawn_blocking(move || {
+        bin()
+            .arg("healthcheck")
+            .env("IMPACTOMETER_ADDR", addr)
+            .status()
+            .unwrap()
+    })
+    .await
+    .unwrap();
+    assert!(ok.success());
+    let down = bin()
+        .args(["healthcheck", "--addr", "127.0.0.1:1"])
+        .status()
+        .unwrap();
+    assert!(!down.success());
+    drop(srv.stop);
+}

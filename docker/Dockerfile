@@ -1,0 +1,31 @@
+# impactometer service image. Build from the repository root:
+#   docker build -f docker/Dockerfile -t impactometer .
+# The build step is the README's: cargo build --release --locked
+
+# -- build stage: the same toolchain as the project's machines, locked dependencies --------
+FROM rust:1.95-bookworm AS build
+WORKDIR /src
+COPY Cargo.toml Cargo.lock ./
+COPY src ./src
+COPY benches ./benches
+COPY tests ./tests
+COPY maps ./maps
+RUN cargo build --release --locked --bin impactometer
+
+# -- runtime stage: small, non-root, the maps baked in (a volume can replace them) ---------
+FROM debian:bookworm-slim
+RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin impactometer
+COPY --from=build /src/target/release/impactometer /usr/local/bin/impactometer
+COPY maps /opt/impactometer/maps
+ENV IMPACTOMETER_ADDR=0.0.0.0:8080 \
+    IMPACTOMETER_MAPS=/opt/impactometer/maps \
+    IMPACTOMETER_LOG_FORMAT=json
+VOLUME ["/opt/impactometer/maps"]
+EXPOSE 8080
+USER 10001
+# The binary probes its own /healthz (no curl in the image).
+HEALTHCHECK --interval=10s --timeout=3s --start-period=5s --retries=3 CMD ["impactometer", "healthcheck"]
+# SIGTERM: stop accepting, finish in-flight requests, exit 0.
+STOPSIGNAL SIGTERM
+ENTRYPOINT ["impactometer"]
+CMD ["serve"]
