@@ -76,6 +76,20 @@ fn bench(c: &mut Criterion) {
     }
     g.finish();
 
+    // A valve recommendation from the strategy map (issue target: <= 5 us median).
+    let sbytes = std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/maps/strategies/reference.json"
+    ))
+    .expect("strategy map");
+    let sm = impactometer::strategy::map::StrategyMap::from_bytes(&sbytes, "strategy")
+        .expect("valid strategy map");
+    let mut g = c.benchmark_group("strategy");
+    g.bench_function("recommendation_from_strategy_map", |b| {
+        b.iter(|| sm.recommend(black_box(123_000.0), black_box(41.3), black_box(2.37)))
+    });
+    g.finish();
+
     // Map building: 1 pressure x 10 x 10 scenarios (the paper's map size), in parallel.
     let mut g = c.benchmark_group("map_build");
     g.sample_size(10);

@@ -42,10 +42,11 @@ def main():
             failed += 1
             continue
         u = r["uncertainty"]
+        valve = r.get("valve_strategy") or {}
         print(
             f"{path}: {r['mass_kg']:.2f} +- {u['mass_kg']:.2f} kg at {r['velocity_m_s']:.4f} +- {u['velocity_m_s']:.4f} m/s "
             f"({r['energy_j']:.1f} J), method {r['method']}, decided {1e3 * r['decision_time_s']:.1f} ms into the impact, "
-            f"valve: {r['valve_strategy']['strategy']}"
+            f"valve: {valve.get('strategy', 'none')} ({valve.get('note', 'no strategy map')})"
         )
     sys.exit(1 if failed else 0)
 

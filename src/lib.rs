@@ -35,6 +35,7 @@ pub mod rig;
 pub mod signal;
 pub mod simulate;
 pub mod solver;
+pub mod strategy;
 pub mod study;
 
 pub use error::{InvalidField, SimError};

@@ -271,7 +271,26 @@ pub fn run(
     tol: &Tolerances,
     stop: StopRule,
 ) -> Result<Simulation, SimError> {
-    let model = Model::new(rig, mass_kg, velocity_m_s, valve);
+    run_model(
+        &Model::new(rig, mass_kg, velocity_m_s, valve),
+        valve,
+        duration_s,
+        sample_rate_hz,
+        tol,
+        stop,
+    )
+}
+
+/// [`run`] for a model already built (for example with a valve lag, see
+/// [`Model::with_valve_lag`]); `valve` supplies the time breakpoints.
+pub fn run_model(
+    model: &Model,
+    valve: &dyn ValveControl,
+    duration_s: f64,
+    sample_rate_hz: f64,
+    tol: &Tolerances,
+    stop: StopRule,
+) -> Result<Simulation, SimError> {
     let y0 = model.initial_state()?;
     let active = model.initial_active(&y0);
     let n = (duration_s * sample_rate_hz + 1e-9).floor() as usize + 1;
@@ -279,7 +298,7 @@ pub fn run(
     let mut trace = Trace::with_capacity(sample_rate_hz, n);
     let mut k = 0usize;
     let (_, _, _, stats) = solver::integrate(
-        &model,
+        model,
         0.0,
         y0,
         active,
@@ -294,7 +313,7 @@ pub fn run(
                     break;
                 }
                 let y = dense.eval(t.min(tb));
-                trace.push_state(&model, t, &y, act);
+                trace.push_state(model, t, &y, act);
                 k += 1;
             }
             if stop == StopRule::MassReversal {

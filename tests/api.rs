@@ -121,8 +121,17 @@ struct Server {
     task: tokio::task::JoinHandle<std::io::Result<()>>,
 }
 
+fn strategy_map() -> impactometer::strategy::map::StrategyMap {
+    let bytes = std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/maps/strategies/reference.json"
+    ))
+    .unwrap();
+    impactometer::strategy::map::StrategyMap::from_bytes(&bytes, "strategy").unwrap()
+}
+
 async fn start(config: Config) -> Server {
-    let state = AppState::new(vec![reference()], config);
+    let state = AppState::with_strategy(vec![reference()], Some(strategy_map()), config);
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
@@ -196,7 +205,49 @@ async fn every_endpoint_answers_as_documented() {
     );
     assert!((id["velocity_m_s"].as_f64().unwrap() / 2.0 - 1.0).abs() < 0.005);
     assert!(id["compute_time_us"].as_f64().unwrap() > 0.0);
-    assert_eq!(id["valve_strategy"]["strategy"], "closed");
+    let strat = id["valve_strategy"]["strategy"].as_str().unwrap();
+    assert!(
+        ["closed", "constant_opening", "real_time"].contains(&strat),
+        "{id}"
+    );
+    assert_eq!(id["valve_strategy"]["source"], "strategy_map");
+
+    // Strategy: from the map, and simulated with the force histories.
+    let r = post_json(
+        a,
+        "/v1/strategy",
+        &json!({"mass_kg": 55.0, "drop_height_m": 0.5, "initial_gauge_pressure_pa": 100000.0}),
+    )
+    .await;
+    let rec = r.json();
+    assert_eq!(rec["recommendation"]["source"], "strategy_map", "{rec}");
+    assert!(rec["histories"].is_null());
+    let r = post_json(
+        a,
+        "/v1/strategy",
+        &json!({"mass_kg": 55.0, "drop_height_m": 0.5, "simulate": true}),
+    )
+    .await;
+    let sim = r.json();
+    assert_eq!(sim["recommendation"]["source"], "optimized");
+    assert!(
+        sim["histories"]["closed_contact_force_n"]
+            .as_array()
+            .unwrap()
+            .len()
+            > 100
+    );
+    assert!(
+        sim["recommendation"]["real_time"]["peak_force_n"].as_f64()
+            <= sim["recommendation"]["closed"]["peak_force_n"].as_f64()
+    );
+    post_json(
+        a,
+        "/v1/strategy",
+        &json!({"mass_kg": -1.0, "velocity_m_s": 1.0}),
+    )
+    .await
+    .problem(422, "/problems/invalid-field");
     assert!(id["uncertainty"]["mass_kg"].as_f64().unwrap() > 0.0);
     let mut body = trace_body(true);
     body["method"] = json!("peak_to_peak");
@@ -594,7 +645,7 @@ fn committed_openapi_document_matches_the_code() {
 async fn openapi_examples_are_valid_requests() {
     let srv = start(Config::default()).await;
     let doc: Value = serde_json::from_str(&api::openapi_json()).unwrap();
-    for path in ["/v1/identify", "/v1/simulate"] {
+    for path in ["/v1/identify", "/v1/simulate", "/v1/strategy"] {
         let ex =
             &doc["paths"][path]["post"]["requestBody"]["content"]["application/json"]["example"];
         assert!(ex.is_object(), "{path} has an example");

@@ -19,6 +19,7 @@ use crate::signal::analysis::{self, Summary};
 use crate::signal::Trace;
 use crate::simulate::{self, Scenario};
 use crate::solver::Stats;
+use crate::strategy::{self, Recommendation, StrategyOptions};
 
 /// A trace to identify.
 #[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
@@ -45,15 +46,50 @@ pub struct IdentifyRequest {
     pub map_id: Option<String>,
 }
 
-/// What the valve should do for the rest of the impact.
+/// A valve strategy for one impact.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-pub struct ValveRecommendation {
-    /// Strategy: `closed` until the strategy issue lands.
-    pub strategy: String,
-    /// Valve opening in [0, 1].
-    pub opening: f64,
-    /// Why.
-    pub reason: String,
+#[serde(deny_unknown_fields)]
+pub struct StrategyRequest {
+    /// Striking mass (kg).
+    pub mass_kg: f64,
+    /// Impact velocity (m/s); or `drop_height_m`.
+    #[serde(default)]
+    pub velocity_m_s: Option<f64>,
+    /// Drop height (m).
+    #[serde(default)]
+    pub drop_height_m: Option<f64>,
+    /// Initial gauge pressure (Pa); default: the reference rig's.
+    #[serde(default)]
+    pub initial_gauge_pressure_pa: Option<f64>,
+    /// Decision instant, valve lag, stroke margin, regulator gain.
+    #[serde(default)]
+    pub options: Option<StrategyOptions>,
+    /// Optimise by direct simulation and return the three force histories (slower), instead
+    /// of interpolating the strategy map.
+    #[serde(default)]
+    pub simulate: bool,
+}
+
+/// The contact force under each strategy, sampled at 10 kHz from first contact.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Histories {
+    /// Sampling rate (Hz).
+    pub sample_rate_hz: f64,
+    /// Valve closed (N).
+    pub closed_contact_force_n: Vec<f64>,
+    /// Best constant opening (N).
+    pub constant_opening_contact_force_n: Vec<f64>,
+    /// Real-time control (N).
+    pub real_time_contact_force_n: Vec<f64>,
+}
+
+/// The recommendation, and the force histories when simulated.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct StrategyResponse {
+    /// The recommended strategy and the three predictions.
+    pub recommendation: Recommendation,
+    /// Force histories (with `simulate: true`).
+    pub histories: Option<Histories>,
 }
 
 /// The identification, with the server's compute time and the valve recommendation.
@@ -64,8 +100,9 @@ pub struct IdentifyResponse {
     pub identification: Identification,
     /// Server-side compute time of the identification (us).
     pub compute_time_us: f64,
-    /// The recommended valve strategy.
-    pub valve_strategy: ValveRecommendation,
+    /// The recommended valve strategy (from the strategy map), null when no strategy map fits
+    /// the map's rig.
+    pub valve_strategy: Option<Recommendation>,
 }
 
 /// A simulation's channels, scenario analysis and solver statistics.
@@ -206,6 +243,7 @@ pub async fn identify(
         method: req.method.unwrap_or_default(),
         feature_set: req.feature_set.unwrap_or_default(),
     };
+    let map_rig = map.rig;
     let (result, micros) = state
         .compute(move || {
             let t0 = std::time::Instant::now();
@@ -213,16 +251,108 @@ pub async fn identify(
             (r, t0.elapsed().as_secs_f64() * 1e6)
         })
         .await?;
-    let identification = result?;
+    let mut identification = result?;
     state.metrics.identified(identification.method);
+    let valve_strategy = match &state.strategy {
+        Some(sm) if same_rig(&sm.rig, &map_rig) => {
+            let mut rec = sm.recommend(
+                identification.initial_gauge_pressure_pa,
+                identification.mass_kg,
+                identification.velocity_m_s,
+            );
+            if identification.decision_time_s > sm.options.decision_time_s + 1e-3 {
+                rec.note = format!(
+                    "the features were complete at {:.1} ms, later than the {:.1} ms the strategy map assumes: {}",
+                    identification.decision_time_s * 1e3,
+                    sm.options.decision_time_s * 1e3,
+                    rec.note
+                );
+            }
+            Some(rec)
+        }
+        _ => {
+            identification
+                .warnings
+                .push("no strategy map for this map's rig: no valve recommendation".into());
+            None
+        }
+    };
     Ok(Json(IdentifyResponse {
         identification,
         compute_time_us: micros,
-        valve_strategy: ValveRecommendation {
-            strategy: "closed".into(),
-            opening: 0.0,
-            reason: "valve strategies are not implemented yet: keep the valve closed (the gas spring of the identification stage)".into(),
-        },
+        valve_strategy,
+    }))
+}
+
+/// Rigs equal in everything but the charge (the strategy map spans pressures).
+fn same_rig(a: &Rig, b: &Rig) -> bool {
+    let mut a = *a;
+    a.initial_gauge_pressure_pa = b.initial_gauge_pressure_pa;
+    a == *b
+}
+
+/// Recommend a valve strategy for an impact: interpolated from the strategy map, or optimised
+/// by direct simulation with the force histories (`simulate: true`, Fig. 17b).
+#[utoipa::path(
+    post, path = "/v1/strategy", tag = "strategy",
+    request_body(content = StrategyRequest),
+    responses(
+        (status = 200, description = "The recommendation (and histories)", body = StrategyResponse),
+        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid impact or options, no strategy map loaded, or the simulation failed", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Overloaded or timed out", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn strategy(
+    State(state): State<Arc<AppState>>,
+    ApiJson(req): ApiJson<StrategyRequest>,
+) -> Result<Json<StrategyResponse>, ApiError> {
+    let (m, v) = crate::rig::Impact {
+        mass_kg: req.mass_kg,
+        velocity_m_s: req.velocity_m_s,
+        drop_height_m: req.drop_height_m,
+    }
+    .resolve()?;
+    let mut rig = Rig::default();
+    if let Some(p) = req.initial_gauge_pressure_pa {
+        rig.initial_gauge_pressure_pa = p;
+    }
+    rig.validate()
+        .map_err(|e| ApiError::invalid(format!("rig.{}", e.field), e.message))?;
+    if !req.simulate {
+        let sm = state.strategy.clone().ok_or_else(|| {
+            ApiError::invalid("simulate", "no strategy map is loaded: send simulate: true")
+        })?;
+        if req.options.is_some_and(|o| o != sm.options) {
+            return Err(ApiError::invalid("options", "the strategy map was made with other options: send simulate: true to optimise with these"));
+        }
+        return Ok(Json(StrategyResponse {
+            recommendation: sm.recommend(rig.initial_gauge_pressure_pa, m, v),
+            histories: None,
+        }));
+    }
+    let opts = req.options.unwrap_or_default();
+    opts.validate(&rig)?;
+    let (rec, hist) = state
+        .compute(move || -> Result<_, crate::SimError> {
+            let rec = strategy::optimize(&rig, m, v, &opts)?;
+            let [c, k, r] = strategy::histories(&rig, m, v, &rec, &opts)?;
+            Ok((
+                rec,
+                Histories {
+                    sample_rate_hz: c.sample_rate_hz,
+                    closed_contact_force_n: c.contact_force_n,
+                    constant_opening_contact_force_n: k.contact_force_n,
+                    real_time_contact_force_n: r.contact_force_n,
+                },
+            ))
+        })
+        .await??;
+    Ok(Json(StrategyResponse {
+        recommendation: rec,
+        histories: Some(hist),
     }))
 }
 
@@ -537,11 +667,12 @@ pub async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {
         description = "On-line impact load identification for an instrumented pneumatic absorber: the striking mass and velocity from the first milliseconds of contact force, simulations of the rig, response maps. Errors are RFC 9457 problem+json.",
         license(name = "MIT OR Apache-2.0")
     ),
-    paths(identify, simulate, list_maps, get_map, post_map, get_rig, healthz, readyz, metrics, openapi_json),
+    paths(identify, simulate, strategy, list_maps, get_map, post_map, get_rig, healthz, readyz, metrics, openapi_json),
     components(schemas(Problem)),
     tags(
         (name = "identification", description = "Mass and velocity from a measured trace"),
         (name = "simulation", description = "The rig's simulator"),
+        (name = "strategy", description = "Valve strategies for adaptive impact absorption"),
         (name = "maps", description = "Response maps"),
         (name = "operations", description = "Health, metrics, this document"),
     )
@@ -573,7 +704,11 @@ fn example_trace() -> serde_json::Value {
 pub fn openapi() -> utoipa::openapi::OpenApi {
     let mut doc = ApiDoc::openapi();
     doc.info.version = env!("CARGO_PKG_VERSION").to_string();
-    let examples: [(&str, serde_json::Value); 3] = [
+    let examples: [(&str, serde_json::Value); 4] = [
+        (
+            "/v1/strategy",
+            serde_json::json!({"mass_kg": 55.0, "drop_height_m": 0.5, "initial_gauge_pressure_pa": 100000.0}),
+        ),
         ("/v1/identify", example_trace()),
         (
             "/v1/simulate",

@@ -89,11 +89,22 @@ pub struct AppState {
     pub compute: Arc<Semaphore>,
     /// Metrics registry.
     pub metrics: Metrics,
+    /// The strategy map behind the valve recommendations, when one is loaded.
+    pub strategy: Option<Arc<crate::strategy::map::StrategyMap>>,
 }
 
 impl AppState {
     /// State over the given maps; the first is the default unless one is named `reference`.
     pub fn new(maps: Vec<MapFile>, config: Config) -> Arc<AppState> {
+        Self::with_strategy(maps, None, config)
+    }
+
+    /// State over the given maps and strategy map.
+    pub fn with_strategy(
+        maps: Vec<MapFile>,
+        strategy: Option<crate::strategy::map::StrategyMap>,
+        config: Config,
+    ) -> Arc<AppState> {
         let default_map = maps
             .iter()
             .find(|m| m.id == "reference")
@@ -112,6 +123,7 @@ impl AppState {
             compute: Arc::new(Semaphore::new(config.compute_slots.max(1))),
             config,
             metrics,
+            strategy: strategy.map(Arc::new),
         })
     }
 
@@ -209,6 +221,7 @@ pub fn app(state: Arc<AppState>) -> Router {
     let api = Router::new()
         .route("/v1/identify", post(handlers::identify))
         .route("/v1/simulate", post(handlers::simulate))
+        .route("/v1/strategy", post(handlers::strategy))
         .route(
             "/v1/maps",
             get(handlers::list_maps).post(handlers::post_map),

@@ -272,7 +272,7 @@ pub struct MapFile {
     pub checksum: String,
 }
 
-fn round_sig(x: f64) -> f64 {
+pub(crate) fn round_sig(x: f64) -> f64 {
     if !x.is_finite() || x == 0.0 {
         return x;
     }
@@ -294,7 +294,7 @@ fn hex(bytes: &[u8]) -> String {
 /// SHA-256 of the canonical form: the document with `"checksum": ""`, keys sorted, compact
 /// JSON (what any JSON tool gives with sorted keys), so the checksum can be checked without
 /// this program.
-fn checksum_of_value(v: &serde_json::Value) -> String {
+pub(crate) fn checksum_of_value(v: &serde_json::Value) -> String {
     let mut v = v.clone();
     if let Some(o) = v.as_object_mut() {
         o.insert("checksum".into(), serde_json::Value::String(String::new()));

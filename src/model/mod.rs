@@ -3,10 +3,13 @@
 //!
 //! # State
 //!
-//! `y = [x, dx/dt, u2, du2/dt, p1, m1, p2, m2]` with x = u1 - u2 - d0 the bumper indentation
+//! `y = [x, dx/dt, u2, du2/dt, p1, m1, p2, m2, o]` with x = u1 - u2 - d0 the bumper indentation
 //! (d0 = 0: t = 0 is first contact). Integrating x rather than u1 puts the error control on
 //! the quantity the contact force is made of (a few mm), not on u1 (up to the stroke).
-//! Chamber states are (pressure, gas mass); the temperature follows from Eq. 7.
+//! Chamber states are (pressure, gas mass); the temperature follows from Eq. 7. o is the valve's
+//! actual opening: with a lag time constant tau > 0 it follows the command as
+//! do/dt = (command - o) / tau (a piezo valve's first-order response); with tau = 0 the opening
+//! is the command itself and o stays unused.
 //!
 //! # Modes and events
 //!
@@ -22,7 +25,7 @@ use crate::rig::{ContactModel, FrictionModel, Rig, GRAVITY_M_S2};
 use crate::solver::OdeSystem;
 
 /// Number of state variables.
-pub const N: usize = 8;
+pub const N: usize = 9;
 /// Number of event functions.
 pub const EVENTS: usize = 4;
 
@@ -42,6 +45,8 @@ pub const M1: usize = 5;
 pub const P2: usize = 6;
 /// Index of the lower-chamber gas mass m2.
 pub const M2: usize = 7;
+/// Index of the valve's actual opening (used when the valve has a lag).
+pub const VALVE: usize = 8;
 
 /// Event 0: x (contact geometrically possible while > 0).
 pub const EV_GAP: usize = 0;
@@ -55,7 +60,7 @@ pub const EV_BOTTOM: usize = 3;
 /// The exhaust valve's opening in [0, 1] as a function of time and state: the seam where a
 /// schedule or a feedback controller drives the valve.
 pub trait ValveControl: Sync {
-    /// Opening at time t (s) in state y; clamped to [0, 1] by the model.
+    /// Commanded opening at time t (s) in state y; clamped to [0, 1] by the model.
     fn opening(&self, t: f64, y: &[f64; N]) -> f64;
     /// Times at which the opening has a kink or jump; the integrator stops exactly there.
     fn breakpoints(&self) -> Vec<f64> {
@@ -100,6 +105,8 @@ pub struct Evaluation {
     pub upper_pressure_rate_pa_s: f64,
     /// dp2/dt (Pa/s), Eqs. 9-10.
     pub lower_pressure_rate_pa_s: f64,
+    /// do/dt of the lagged valve (1/s).
+    pub valve_opening_rate_s: f64,
 }
 
 /// The rig and one impact, ready to be integrated.
@@ -115,6 +122,8 @@ pub struct Model<'a> {
     scale: [f64; N],
     /// False only for limiting-case checks: no pneumatic force, frozen chamber states.
     gas: bool,
+    /// First-order lag of the valve (s); 0 = the opening is the command.
+    valve_lag_s: f64,
 }
 
 impl<'a> Model<'a> {
@@ -129,6 +138,7 @@ impl<'a> Model<'a> {
             valve,
             scale: [1.0; N],
             gas: true,
+            valve_lag_s: 0.0,
         };
         if let Ok(y0) = m.initial_state() {
             // Characteristic magnitudes for the absolute error tolerance of each component.
@@ -141,9 +151,17 @@ impl<'a> Model<'a> {
                 y0[M1],
                 rig.ambient_pressure_pa,
                 y0[M2],
+                1.0,
             ];
         }
         m
+    }
+
+    /// The same model with a first-order valve lag of `tau_s` seconds (the opening follows the
+    /// command as do/dt = (command - o) / tau).
+    pub fn with_valve_lag(mut self, tau_s: f64) -> Self {
+        self.valve_lag_s = tau_s.max(0.0);
+        self
     }
 
     /// The same model with the pneumatics switched off (F_P = 0, chambers frozen): the
@@ -206,6 +224,7 @@ impl<'a> Model<'a> {
             pa * v1 / (rg * ta),
             p2,
             p2 * v2 / (rg * ta),
+            0.0,
         ])
     }
 
@@ -301,7 +320,15 @@ impl<'a> Model<'a> {
             r.upper_flow.quadratic_resistance_pa_s2_kg2,
         );
         // The exhaust valve: isentropic nozzle, either direction.
-        let opening = self.valve.opening(t, y).clamp(0.0, 1.0);
+        let command = self.valve.opening(t, y).clamp(0.0, 1.0);
+        let (opening, opening_rate) = if self.valve_lag_s > 0.0 {
+            (
+                y[VALVE].clamp(0.0, 1.0),
+                (command - y[VALVE]) / self.valve_lag_s,
+            )
+        } else {
+            (command, 0.0)
+        };
         let area = opening * r.valve.max_area_m2 * r.valve.discharge_coefficient;
         let mdot2 = if area > 0.0 {
             if p2 > pa {
@@ -338,6 +365,7 @@ impl<'a> Model<'a> {
             lower_inflow_kg_s: mdot2,
             upper_pressure_rate_pa_s: dp1,
             lower_pressure_rate_pa_s: dp2,
+            valve_opening_rate_s: opening_rate,
         }
     }
 }
@@ -353,6 +381,7 @@ impl OdeSystem<N, EVENTS> for Model<'_> {
         dy[M1] = e.upper_inflow_kg_s;
         dy[P2] = e.lower_pressure_rate_pa_s;
         dy[M2] = e.lower_inflow_kg_s;
+        dy[VALVE] = e.valve_opening_rate_s;
     }
 
     fn events(&self, _t: f64, y: &[f64; N], g: &mut [f64; EVENTS]) {

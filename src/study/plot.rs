@@ -100,6 +100,7 @@ fn err<E: std::fmt::Debug>(e: E) -> String {
 }
 
 /// A heat map of `values[i][j]` at (xs[i], ys[j]) with labelled contour lines.
+#[allow(clippy::too_many_arguments)]
 pub fn heat_map(
     title: &str,
     x_label: &str,
@@ -108,6 +109,7 @@ pub fn heat_map(
     ys: &[f64],
     values: &[Vec<f64>],
     levels: &[f64],
+    level_name: &str,
 ) -> Result<String, String> {
     let mut svg = String::new();
     {
@@ -161,7 +163,7 @@ pub fn heat_map(
                         .map(|s| PathElement::new(s.to_vec(), color.stroke_width(2))),
                 )
                 .map_err(err)?
-                .label(format!("ratio = {level}"))
+                .label(format!("{level_name} = {level}"))
                 .legend(move |(x, y)| {
                     PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
                 });
@@ -327,7 +329,7 @@ mod tests {
         let xs = vec![1.0, 2.0, 3.0];
         let ys = vec![0.1, 0.2];
         let values = vec![vec![0.5, 1.5], vec![1.0, 2.0], vec![2.0, 3.0]];
-        let svg = heat_map("t", "x", "y", &xs, &ys, &values, &[1.0]).unwrap();
+        let svg = heat_map("t", "x", "y", &xs, &ys, &values, &[1.0], "ratio").unwrap();
         assert!(svg.starts_with("<svg") && svg.contains("ratio = 1"));
     }
 }

@@ -170,6 +170,7 @@ impl RatioMap {
             &self.grid.drop_heights_m,
             &values,
             &[1.0, 2.0, 3.0, 5.0],
+            "ratio",
         )
     }
 }

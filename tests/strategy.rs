@@ -1,0 +1,202 @@
+//! Valve strategies (seed Section 7): ordering of the three strategies, no new bottoming, the
+//! plain-words cases, the valve lag, and the strategy map against direct optimisation.
+
+use impactometer::model::{Model, VALVE};
+use impactometer::rig::Rig;
+use impactometer::simulate::{self, StopRule};
+use impactometer::solver::Tolerances;
+use impactometer::strategy::map::{StrategyGrid, StrategyMap};
+use impactometer::strategy::{optimize, Command, StrategyOptions};
+use impactometer::study::identification::default_impacts;
+
+fn rig_at(p: f64) -> Rig {
+    Rig {
+        initial_gauge_pressure_pa: p,
+        ..Rig::default()
+    }
+}
+
+#[test]
+fn real_time_is_never_worse_than_constant_which_is_never_worse_than_closed() {
+    let opts = StrategyOptions::default();
+    for imp in default_impacts(24, 17) {
+        let rig = rig_at(imp.pressure_pa);
+        let r = optimize(&rig, imp.mass_kg, imp.velocity_m_s, &opts).unwrap();
+        let (c, k, t) = (
+            r.closed.peak_force_n,
+            r.constant_opening.peak_force_n,
+            r.real_time.peak_force_n,
+        );
+        assert!(
+            k <= c * (1.0 + 1e-9),
+            "{imp:?}: constant {k} above closed {c}"
+        );
+        assert!(
+            t <= k * (1.0 + 1e-9),
+            "{imp:?}: real-time {t} above constant {k}"
+        );
+        // No recommended strategy bottoms out where the closed valve does not.
+        if !r.closed.bottomed_out {
+            assert!(
+                !r.constant_opening.bottomed_out && !r.real_time.bottomed_out,
+                "{imp:?}"
+            );
+            assert!(r.real_time.stroke_used_m <= rig.stroke_m - opts.stroke_margin_m + 1e-9);
+        }
+    }
+}
+
+#[test]
+fn a_heavy_fast_impact_on_a_soft_spring_is_cushioned_substantially() {
+    let r = optimize(&rig_at(100_000.0), 55.0, 3.13, &StrategyOptions::default()).unwrap();
+    assert!(
+        r.strategy == "real_time" || r.strategy == "constant_opening",
+        "{r:?}"
+    );
+    assert!(r.real_time.reduction > 0.2, "{}", r.real_time.reduction);
+    assert!(r.real_time.peak_deceleration_m_s2 < r.closed.peak_deceleration_m_s2);
+}
+
+#[test]
+fn the_recommendation_says_when_no_strategy_helps_or_the_rig_is_exceeded() {
+    let opts = StrategyOptions::default();
+    let over = optimize(&rig_at(20_000.0), 190.0, 6.0, &opts).unwrap();
+    assert!(over.closed.bottomed_out);
+    assert_eq!(over.strategy, "closed");
+    assert!(over.note.contains("exceeds the rig"), "{}", over.note);
+    let light = optimize(&rig_at(400_000.0), 10.0, 1.0, &opts).unwrap();
+    assert_eq!(light.strategy, "closed");
+    assert!(light.note.contains("no strategy"), "{}", light.note);
+}
+
+#[test]
+fn the_valve_follows_its_command_with_a_first_order_lag() {
+    let tau = 0.003;
+    let cmd = Command {
+        from_s: 0.01,
+        opening: 0.8,
+        set_point_pa: None,
+        gain: 0.0,
+    };
+    let model = Model::new(&Rig::default(), 30.0, 2.0, &cmd).with_valve_lag(tau);
+    let sim = simulate::run_model(
+        &model,
+        &cmd,
+        0.03,
+        50_000.0,
+        &Tolerances {
+            rtol: 1e-9,
+            atol: 1e-9,
+            ..Tolerances::default()
+        },
+        StopRule::Duration,
+    )
+    .unwrap();
+    let t = &sim.trace;
+    for (i, &time) in t.time_s.iter().enumerate() {
+        let expected = if time < 0.01 {
+            0.0
+        } else {
+            0.8 * (1.0 - (-(time - 0.01) / tau).exp())
+        };
+        assert!(
+            (t.valve_opening[i] - expected).abs() < 1e-6,
+            "t = {time}: {} vs {expected}",
+            t.valve_opening[i]
+        );
+    }
+    assert_eq!(VALVE, 8);
+}
+
+fn committed() -> StrategyMap {
+    let bytes = std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/maps/strategies/reference.json"
+    ))
+    .unwrap();
+    StrategyMap::from_bytes(&bytes, "maps/strategies/reference.json").unwrap()
+}
+
+#[test]
+fn the_strategy_map_agrees_with_direct_optimisation_at_held_out_points() {
+    let sm = committed();
+    let opts = sm.options;
+    let mut worst = 0.0f64;
+    for imp in default_impacts(20, 31) {
+        let direct = optimize(
+            &rig_at(imp.pressure_pa),
+            imp.mass_kg,
+            imp.velocity_m_s,
+            &opts,
+        )
+        .unwrap();
+        let map = sm.recommend(imp.pressure_pa, imp.mass_kg, imp.velocity_m_s);
+        // The predicted peak force of each strategy, relative to the closed valve's.
+        for (a, b) in [
+            (map.closed.peak_force_n, direct.closed.peak_force_n),
+            (
+                map.constant_opening.peak_force_n,
+                direct.constant_opening.peak_force_n,
+            ),
+            (map.real_time.peak_force_n, direct.real_time.peak_force_n),
+        ] {
+            worst = worst.max((a - b).abs() / direct.closed.peak_force_n);
+        }
+    }
+    // Stated tolerance: 10% of the closed-valve peak force (the map has 10 x 10 nodes per
+    // pressure over 10-55 kg and 1-3.1 m/s).
+    assert!(worst < 0.10, "worst disagreement {worst}");
+}
+
+#[test]
+fn committed_strategy_map_matches_what_the_build_command_produces() {
+    let sm = committed();
+    assert_eq!(
+        sm.grid,
+        StrategyGrid::reference(),
+        "the reference grid changed: run `impactometer strategy-map build`"
+    );
+    let rebuilt = StrategyMap::build(
+        "reference",
+        &Rig::default(),
+        &StrategyOptions::default(),
+        &StrategyGrid::reference(),
+        || {},
+    )
+    .unwrap();
+    let bytes = std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/maps/strategies/reference.json"
+    ))
+    .unwrap();
+    assert!(
+        rebuilt.to_bytes() == bytes,
+        "maps/strategies/reference.json drifted: run `impactometer strategy-map build`"
+    );
+}
+
+#[test]
+fn corrupt_strategy_maps_are_rejected_with_the_file_name() {
+    let bytes = std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/maps/strategies/reference.json"
+    ))
+    .unwrap();
+    let e = StrategyMap::from_bytes(&bytes[..bytes.len() - 10], "s.json").unwrap_err();
+    assert!(e.file == "s.json" && e.problem.contains("truncated"));
+    let mut c = bytes.clone();
+    let k = (bytes.len() / 2..bytes.len())
+        .find(|&i| bytes[i].is_ascii_digit() && bytes[i] != b'9')
+        .unwrap();
+    c[k] += 1;
+    assert!(StrategyMap::from_bytes(&c, "s.json")
+        .unwrap_err()
+        .problem
+        .contains("checksum"));
+    let response_map =
+        std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/maps/reference.json")).unwrap();
+    assert!(StrategyMap::from_bytes(&response_map, "r.json")
+        .unwrap_err()
+        .problem
+        .contains("not a strategy map"));
+}
