@@ -151,7 +151,7 @@ impl<'a> Model<'a> {
                 y0[M1],
                 rig.ambient_pressure_pa,
                 y0[M2],
-                1.0,
+                f64::INFINITY,
             ];
         }
         m
@@ -161,6 +161,12 @@ impl<'a> Model<'a> {
     /// command as do/dt = (command - o) / tau).
     pub fn with_valve_lag(mut self, tau_s: f64) -> Self {
         self.valve_lag_s = tau_s.max(0.0);
+        // The opening state joins the error control only when it moves.
+        self.scale[VALVE] = if self.valve_lag_s > 0.0 {
+            1.0
+        } else {
+            f64::INFINITY
+        };
         self
     }
 

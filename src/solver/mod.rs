@@ -11,7 +11,8 @@
 //!
 //! A step is accepted when `sqrt(mean_i (e_i / (atol * s_i + rtol * max(|y0_i|, |y1_i|)))^2) <= 1`,
 //! where e is the difference of the 5th and 4th order solutions and s_i the system's
-//! characteristic magnitude of component i ([`OdeSystem::scale`]). So `atol` is relative to
+//! characteristic magnitude of component i ([`OdeSystem::scale`]); the mean runs over the
+//! components with a finite s_i. So `atol` is relative to
 //! those magnitudes, and `rtol` to the current values.
 //!
 //! # Events
@@ -31,7 +32,8 @@ pub trait OdeSystem<const N: usize, const E: usize> {
     fn rhs(&self, t: f64, y: &[f64; N], active: &[bool; E], dy: &mut [f64; N]);
     /// The event functions g(t, y).
     fn events(&self, t: f64, y: &[f64; N], g: &mut [f64; E]);
-    /// Characteristic magnitude of each component, for the absolute tolerance.
+    /// Characteristic magnitude of each component, for the absolute tolerance; infinite for a
+    /// component that takes no part in the error control (a frozen state).
     fn scale(&self) -> [f64; N];
     /// Rejects states outside the physical domain.
     fn check(&self, _t: f64, _y: &[f64; N]) -> Result<(), SimError> {
@@ -228,6 +230,7 @@ where
     F: FnMut(&Dense<N>, f64, f64, &[bool; E]) -> Control,
 {
     let scale = sys.scale();
+    let controlled = scale.iter().filter(|s| s.is_finite()).count().max(1) as f64;
     let mut stats = Stats::default();
     let mut t = t0;
     let mut y = y0;
@@ -314,10 +317,13 @@ where
         for i in 0..N {
             let e =
                 h * (E1 * k1[i] + E3 * k3[i] + E4 * k4[i] + E5 * k5[i] + E6 * k6[i] + E7 * k7[i]);
+            if !scale[i].is_finite() {
+                continue;
+            }
             let sc = tol.atol * scale[i] + tol.rtol * y[i].abs().max(y1[i].abs());
             err += (e / sc) * (e / sc);
         }
-        let err = (err / N as f64).sqrt();
+        let err = (err / controlled).sqrt();
         if !err.is_finite() || err > 1.0 {
             stats.rejected_steps += 1;
             let fac = if err.is_finite() {
