@@ -303,6 +303,44 @@ pub(crate) fn checksum_of_value(v: &serde_json::Value) -> String {
     format!("sha256:{}", hex(&Sha256::digest(&text)))
 }
 
+/// Parses a map file's JSON and checks the envelope every map file of the project shares: the
+/// `format` string, the `format_version`, and the checksum of the canonical document.
+pub(crate) fn open_envelope(
+    bytes: &[u8],
+    file: &str,
+    format: &str,
+    version: u32,
+    what: &str,
+    rebuild: &str,
+) -> Result<serde_json::Value, MapError> {
+    let err = |problem: String| MapError {
+        file: file.to_string(),
+        problem,
+    };
+    let value: serde_json::Value = serde_json::from_slice(bytes)
+        .map_err(|e| err(format!("corrupt or truncated JSON ({e})")))?;
+    let found = value.get("format").and_then(|v| v.as_str());
+    if found != Some(format) {
+        return Err(err(format!(
+            "not {what} (format {found:?}, expected \"{format}\")"
+        )));
+    }
+    let v = value.get("format_version").and_then(|v| v.as_u64());
+    if v != Some(version as u64) {
+        return Err(err(format!(
+            "format_version {v:?} is not supported (this build reads {version}); rebuild with `{rebuild}`"
+        )));
+    }
+    let expected = checksum_of_value(&value);
+    let stated = value.get("checksum").and_then(|v| v.as_str()).unwrap_or("");
+    if stated != expected {
+        return Err(err(format!(
+            "checksum mismatch (file says {stated}, content gives {expected}): the file is corrupt or was edited"
+        )));
+    }
+    Ok(value)
+}
+
 fn checksum_of(doc: &Document) -> String {
     checksum_of_value(&serde_json::to_value(doc).unwrap_or_default())
 }
@@ -362,30 +400,16 @@ impl MapFile {
             file: file.to_string(),
             problem,
         };
-        let value: serde_json::Value = serde_json::from_slice(bytes)
-            .map_err(|e| err(format!("corrupt or truncated JSON ({e})")))?;
-        match value.get("format").and_then(|v| v.as_str()) {
-            Some(FORMAT) => {}
-            other => {
-                return Err(err(format!(
-                    "not a response map (format {other:?}, expected \"{FORMAT}\")"
-                )))
-            }
-        }
-        match value.get("format_version").and_then(|v| v.as_u64()) {
-            Some(v) if v == FORMAT_VERSION as u64 => {}
-            other => {
-                return Err(err(format!(
-                    "format_version {other:?} is not supported (this build reads {FORMAT_VERSION}); rebuild the map with `impactometer map build`"
-                )))
-            }
-        }
+        let value = open_envelope(
+            bytes,
+            file,
+            FORMAT,
+            FORMAT_VERSION,
+            "a response map",
+            "impactometer map build",
+        )?;
         let doc: Document =
             serde_json::from_value(value).map_err(|e| err(format!("invalid document: {e}")))?;
-        let expected = checksum_of(&doc);
-        if doc.checksum != expected {
-            return Err(err(format!("checksum mismatch (file says {}, content gives {expected}): the file is corrupt or was edited", doc.checksum)));
-        }
         doc.rig.validate().map_err(|e| err(format!("rig.{e}")))?;
         doc.features
             .config

@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{assemble, optimize, Prediction, Recommendation, StrategyOptions};
-use crate::maps::{checksum_of_value, round_sig, MapError, Range};
+use crate::maps::{checksum_of_value, open_envelope, round_sig, MapError, Range};
 use crate::rig::{velocity_from_drop_height, Rig};
 
 /// The `format` string of a strategy map.
@@ -216,27 +216,14 @@ impl StrategyMap {
             file: file.to_string(),
             problem,
         };
-        let value: serde_json::Value = serde_json::from_slice(bytes)
-            .map_err(|e| err(format!("corrupt or truncated JSON ({e})")))?;
-        if value.get("format").and_then(|v| v.as_str()) != Some(FORMAT) {
-            return Err(err(format!(
-                "not a strategy map (expected format \"{FORMAT}\")"
-            )));
-        }
-        if value.get("format_version").and_then(|v| v.as_u64()) != Some(FORMAT_VERSION as u64) {
-            return Err(err(format!("format_version is not {FORMAT_VERSION}; rebuild with `impactometer strategy-map build`")));
-        }
-        let expected = checksum_of_value(&value);
-        let stated = value
-            .get("checksum")
-            .and_then(|v| v.as_str())
-            .unwrap_or("")
-            .to_string();
-        if stated != expected {
-            return Err(err(format!(
-                "checksum mismatch (file says {stated}, content gives {expected})"
-            )));
-        }
+        let value = open_envelope(
+            bytes,
+            file,
+            FORMAT,
+            FORMAT_VERSION,
+            "a strategy map",
+            "impactometer strategy-map build",
+        )?;
         let d: Document =
             serde_json::from_value(value).map_err(|e| err(format!("invalid document: {e}")))?;
         d.rig.validate().map_err(|e| err(format!("rig.{e}")))?;
