@@ -29,6 +29,7 @@
 pub mod api;
 pub mod error;
 pub mod identify;
+pub mod ingest;
 pub mod maps;
 pub mod model;
 pub mod rig;
