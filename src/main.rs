@@ -251,11 +251,19 @@ enum Command {
         #[command(subcommand)]
         command: MapCommand,
     },
-    /// Identify the impact in a trace file (JSON: sample_rate_hz, force_n, optional
-    /// piston_acceleration_m_s2, optional initial_gauge_pressure_pa) and print the result.
+    /// Identify the impact in a trace file and print the result: JSON (sample_rate_hz, force_n,
+    /// optional piston_acceleration_m_s2, optional initial_gauge_pressure_pa), CSV (.csv: a
+    /// header row of channel names, a time_s column or --sample-rate-hz) or UFF dataset 58/58b
+    /// (.uff, .unv).
     Identify {
         /// The trace file.
         trace: PathBuf,
+        /// Sampling rate (Hz), for a CSV without a time_s column.
+        #[arg(long)]
+        sample_rate_hz: Option<f64>,
+        /// Initial gauge pressure (Pa); overrides the file's.
+        #[arg(long)]
+        pressure_pa: Option<f64>,
         /// Map file (default: maps/reference.json, or the embedded map when absent).
         #[arg(long)]
         map: Option<PathBuf>,
@@ -874,15 +882,29 @@ fn run(cli: Cli) -> Result<(), String> {
         }
         Command::Identify {
             trace,
+            sample_rate_hz,
+            pressure_pa,
             map,
             method,
             feature_set,
         } => {
             let map = load_map(&map)?;
-            let text =
-                std::fs::read_to_string(&trace).map_err(|e| format!("{}: {e}", trace.display()))?;
-            let input: TraceInput =
-                serde_json::from_str(&text).map_err(|e| format!("{}: {e}", trace.display()))?;
+            let bytes = std::fs::read(&trace).map_err(|e| format!("{}: {e}", trace.display()))?;
+            let ext = trace
+                .extension()
+                .and_then(|e| e.to_str())
+                .unwrap_or("")
+                .to_ascii_lowercase();
+            let mut input: TraceInput = match ext.as_str() {
+                "csv" => impactometer::ingest::csv(&bytes, sample_rate_hz, pressure_pa),
+                "uff" | "unv" => impactometer::ingest::uff(&bytes, pressure_pa),
+                _ => serde_json::from_slice(&bytes)
+                    .map_err(|e| impactometer::InvalidField::new("file", e.to_string())),
+            }
+            .map_err(|e| format!("{}: {e}", trace.display()))?;
+            if pressure_pa.is_some() {
+                input.initial_gauge_pressure_pa = pressure_pa;
+            }
             let opts = identify::Options {
                 method: match method {
                     MethodArg::Auto => Method::Auto,

@@ -712,3 +712,56 @@ async fn the_healthcheck_command_probes_a_running_server() {
     assert!(!down.success());
     drop(srv.stop);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn identify_accepts_csv_and_uff_like_json() {
+    let srv = start(Config::default()).await;
+    let a = srv.addr;
+    let fx = |n: &str| {
+        std::fs::read(format!("{}/tests/fixtures/{n}", env!("CARGO_MANIFEST_DIR"))).unwrap()
+    };
+    let j: Value = serde_json::from_slice(&fx("trace-30kg-0.2m-150kPa.json")).unwrap();
+    let reference = post_json(a, "/v1/identify", &j).await.json();
+    let q = "/v1/identify?initial_gauge_pressure_pa=150000";
+    for (ct, file) in [
+        ("text/csv", "trace-30kg-0.2m-150kPa.csv"),
+        ("application/x-uff", "trace-30kg-0.2m-150kPa.uff"),
+        ("application/x-uff", "trace-30kg-0.2m-150kPa-58b.uff"),
+    ] {
+        let r = send(a, "POST", q, &[("Content-Type", ct)], &fx(file)).await;
+        assert_eq!(
+            r.status,
+            200,
+            "{file}: {}",
+            String::from_utf8_lossy(&r.body)
+        );
+        let v = r.json();
+        assert!(
+            (v["mass_kg"].as_f64().unwrap() / reference["mass_kg"].as_f64().unwrap() - 1.0).abs()
+                < 1e-6,
+            "{file}"
+        );
+    }
+    let good = fx("trace-30kg-0.2m-150kPa.uff");
+    let p = send(
+        a,
+        "POST",
+        q,
+        &[("Content-Type", "application/x-uff")],
+        &good[..good.len() / 3],
+    )
+    .await
+    .problem(422, "/problems/invalid-field");
+    assert_eq!(p["field"], "record 1", "{p}");
+    let p = send(
+        a,
+        "POST",
+        "/v1/identify?sample_rate_hz=abc",
+        &[("Content-Type", "text/csv")],
+        b"contact_force_n\n1\n",
+    )
+    .await
+    .problem(422, "/problems/invalid-field");
+    assert_eq!(p["field"], "sample_rate_hz");
+    drop(srv.stop);
+}

@@ -6,7 +6,11 @@ use impactometer::ingest;
 use impactometer::maps::MapFile;
 
 fn fixture(name: &str) -> Vec<u8> {
-    std::fs::read(format!("{}/tests/fixtures/{name}", env!("CARGO_MANIFEST_DIR"))).unwrap()
+    std::fs::read(format!(
+        "{}/tests/fixtures/{name}",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap()
 }
 
 fn json_trace() -> TraceInput {
@@ -14,16 +18,28 @@ fn json_trace() -> TraceInput {
 }
 
 fn map() -> MapFile {
-    MapFile::from_bytes(&std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/maps/reference.json")).unwrap(), "reference").unwrap()
+    MapFile::from_bytes(
+        &std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/maps/reference.json")).unwrap(),
+        "reference",
+    )
+    .unwrap()
 }
 
 fn same_channels(a: &TraceInput, b: &TraceInput) {
-    assert!((a.sample_rate_hz / b.sample_rate_hz - 1.0).abs() < 1e-9, "{} vs {}", a.sample_rate_hz, b.sample_rate_hz);
+    assert!(
+        (a.sample_rate_hz / b.sample_rate_hz - 1.0).abs() < 1e-9,
+        "{} vs {}",
+        a.sample_rate_hz,
+        b.sample_rate_hz
+    );
     assert_eq!(a.force_n.len(), b.force_n.len());
     for (x, y) in a.force_n.iter().zip(&b.force_n) {
         assert!((x - y).abs() < 1e-6 * y.abs().max(1.0), "{x} vs {y}");
     }
-    let (aa, ba) = (a.piston_acceleration_m_s2.as_ref().unwrap(), b.piston_acceleration_m_s2.as_ref().unwrap());
+    let (aa, ba) = (
+        a.piston_acceleration_m_s2.as_ref().unwrap(),
+        b.piston_acceleration_m_s2.as_ref().unwrap(),
+    );
     for (x, y) in aa.iter().zip(ba) {
         assert!((x - y).abs() < 1e-6 * y.abs().max(1.0), "{x} vs {y}");
     }
@@ -46,7 +62,12 @@ fn uff_ascii_binary_and_csv_read_the_same_trace_as_json() {
     let reference = identify::identify(&j, &m, &Options::default()).unwrap();
     for t in [ascii, binary, csv] {
         let r = identify::identify(&t, &m, &Options::default()).unwrap();
-        assert!((r.mass_kg / reference.mass_kg - 1.0).abs() < 1e-6, "{} vs {}", r.mass_kg, reference.mass_kg);
+        assert!(
+            (r.mass_kg / reference.mass_kg - 1.0).abs() < 1e-6,
+            "{} vs {}",
+            r.mass_kg,
+            reference.mass_kg
+        );
         assert!((r.velocity_m_s / reference.velocity_m_s - 1.0).abs() < 1e-7);
     }
 }
@@ -56,9 +77,15 @@ fn malformed_uff_files_say_which_record_and_what_is_wrong() {
     let good = String::from_utf8(fixture("trace-30kg-0.2m-150kPa.uff")).unwrap();
     let err = |b: &[u8]| ingest::uff(b, None).unwrap_err();
     let e = err(&good.as_bytes()[..good.len() * 3 / 4]);
-    assert!(e.field == "record 2" && e.message.contains("truncated"), "{e}");
+    assert!(
+        e.field == "record 2" && e.message.contains("truncated"),
+        "{e}"
+    );
     let e = err(good.replacen("    58 ", "    55 ", 1).as_bytes());
-    assert!(e.field == "record 1" && e.message.contains("dataset type 55"), "{e}");
+    assert!(
+        e.field == "record 1" && e.message.contains("dataset type 55"),
+        "{e}"
+    );
     // Record 2 one value short (and its count adjusted): lengths no longer match.
     let second = good.match_indices("    -1\n    58").nth(1).unwrap().0;
     let (head, tail) = good.split_at(second);
@@ -67,14 +94,28 @@ fn malformed_uff_files_say_which_record_and_what_is_wrong() {
     let line_start = tail[..last_values].rfind('\n').unwrap() + 1;
     let mut line: Vec<&str> = tail[line_start..last_values].split_whitespace().collect();
     line.pop();
-    let tail = format!("{}{}{}", &tail[..line_start], line.join("   "), &tail[last_values..]);
+    let tail = format!(
+        "{}{}{}",
+        &tail[..line_start],
+        line.join("   "),
+        &tail[last_values..]
+    );
     let e = err(format!("{head}{tail}").as_bytes());
-    assert!(e.field == "record 2" && e.message.contains("2650 samples"), "{e}");
+    assert!(
+        e.field == "record 2" && e.message.contains("2650 samples"),
+        "{e}"
+    );
     let e = err(b"hello\n");
     assert!(e.message.contains("delimiter"), "{e}");
     // A force record in the wrong units.
-    let e = err(good.replacen(" N                   ", " lbf                 ", 1).replacen("contact_force_n", "force_channel", 1).as_bytes());
-    assert!(e.message.contains("no force record") || e.message.contains("units"), "{e}");
+    let e = err(good
+        .replacen(" N                   ", " lbf                 ", 1)
+        .replacen("contact_force_n", "force_channel", 1)
+        .as_bytes());
+    assert!(
+        e.message.contains("no force record") || e.message.contains("units"),
+        "{e}"
+    );
 }
 
 #[test]

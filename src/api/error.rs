@@ -82,7 +82,7 @@ impl ApiError {
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
             "unsupported-media-type",
             "Unsupported media type",
-            format!("Content-Type {got:?} is not accepted: send application/json"),
+            format!("Content-Type {got:?} is not accepted: send application/json (and, for POST /v1/identify, text/csv or application/x-uff)"),
         )
     }
 

@@ -214,22 +214,131 @@ fn info(m: &MapFile) -> MapInfo {
     }
 }
 
-/// Identify the impact in a trace.
+/// Query parameters of `POST /v1/identify` for CSV and UFF bodies (JSON bodies carry them inside).
+#[derive(Debug, Clone, Default, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct IdentifyQuery {
+    /// Sampling rate (Hz), for a CSV without a `time_s` column.
+    pub sample_rate_hz: Option<f64>,
+    /// Initial gauge pressure (Pa).
+    pub initial_gauge_pressure_pa: Option<f64>,
+    /// `auto`, `response_map` or `peak_to_peak`.
+    pub method: Option<IdMethod>,
+    /// `waveform`, `peaks` or `max_integral`.
+    pub feature_set: Option<FeatureSet>,
+    /// Map id.
+    pub map_id: Option<String>,
+}
+
+/// The identify body in any accepted format, as an [`IdentifyRequest`].
+pub struct TraceBody(pub IdentifyRequest);
+
+impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
+    type Rejection = ApiError;
+
+    async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, ApiError> {
+        let ct = req
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("")
+            .to_ascii_lowercase();
+        let mime = ct.split(';').next().unwrap_or("").trim().to_string();
+        if mime == "application/json"
+            || mime.is_empty()
+            || !matches!(
+                mime.as_str(),
+                "text/csv" | "application/x-uff" | "application/octet-stream"
+            )
+        {
+            let ApiJson(r) = ApiJson::<IdentifyRequest>::from_request(req, state).await?;
+            return Ok(TraceBody(r));
+        }
+        let q: IdentifyQuery = match req.uri().query() {
+            Some(qs) => serde_urlencoded_like(qs)?,
+            None => IdentifyQuery::default(),
+        };
+        let limit = req
+            .extensions()
+            .get::<super::error::BodyLimit>()
+            .map(|b| b.0)
+            .unwrap_or(0);
+        let bytes = axum::body::Bytes::from_request(req, state)
+            .await
+            .map_err(|e| {
+                if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                    ApiError::too_large(limit)
+                } else {
+                    ApiError::malformed(format!("could not read the body: {e}"))
+                }
+            })?;
+        let trace = if mime == "text/csv" {
+            crate::ingest::csv(&bytes, q.sample_rate_hz, q.initial_gauge_pressure_pa)?
+        } else {
+            crate::ingest::uff(&bytes, q.initial_gauge_pressure_pa)?
+        };
+        Ok(TraceBody(IdentifyRequest {
+            sample_rate_hz: trace.sample_rate_hz,
+            force_n: trace.force_n,
+            piston_acceleration_m_s2: trace.piston_acceleration_m_s2,
+            initial_gauge_pressure_pa: trace.initial_gauge_pressure_pa,
+            method: q.method,
+            feature_set: q.feature_set,
+            map_id: q.map_id,
+        }))
+    }
+}
+
+fn word<T: serde::de::DeserializeOwned>(k: &str, v: &str) -> Result<T, ApiError> {
+    serde_json::from_value(serde_json::Value::String(v.to_string()))
+        .map_err(|_| ApiError::invalid(k.to_string(), format!("{v:?} is not accepted")))
+}
+
+fn serde_urlencoded_like(qs: &str) -> Result<IdentifyQuery, ApiError> {
+    let mut q = IdentifyQuery::default();
+    for pair in qs.split('&').filter(|p| !p.is_empty()) {
+        let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
+        let num = |v: &str| {
+            v.parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| {
+                    ApiError::invalid(k.to_string(), format!("{v:?} is not a finite number"))
+                })
+        };
+        match k {
+            "sample_rate_hz" => q.sample_rate_hz = Some(num(v)?),
+            "initial_gauge_pressure_pa" => q.initial_gauge_pressure_pa = Some(num(v)?),
+            "method" => q.method = Some(word(k, v)?),
+            "feature_set" => q.feature_set = Some(word(k, v)?),
+            "map_id" => q.map_id = Some(v.to_string()),
+            other => return Err(ApiError::invalid(other.to_string(), "unknown query parameter; accepted: sample_rate_hz, initial_gauge_pressure_pa, method, feature_set, map_id")),
+        }
+    }
+    Ok(q)
+}
+
+/// Identify the impact in a trace: JSON, CSV (a header row with the rig doc's channel names,
+/// and a `time_s` column or `sample_rate_hz`), or UFF dataset 58/58b as exported by the DAQ.
 #[utoipa::path(
     post, path = "/v1/identify", tag = "identification",
-    request_body(content = IdentifyRequest, description = "A trace of contact force (and optionally piston acceleration) with its pre-trigger baseline"),
+    params(IdentifyQuery),
+    request_body(
+        description = "A trace of contact force (and optionally piston acceleration) with its pre-trigger baseline",
+        content((IdentifyRequest = "application/json"), (String = "text/csv"), (String = "application/x-uff"))
+    ),
     responses(
         (status = 200, description = "The identified impact", body = IdentifyResponse),
         (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Not application/json", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not an accepted content type", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid field, no impact, trace too short, unknown map, method not applicable", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "Overloaded or timed out", body = Problem, content_type = "application/problem+json"),
     )
 )]
 pub async fn identify(
     State(state): State<Arc<AppState>>,
-    ApiJson(req): ApiJson<IdentifyRequest>,
+    TraceBody(req): TraceBody,
 ) -> Result<Json<IdentifyResponse>, ApiError> {
     let map = state.map(req.map_id.as_deref())?;
     let input = TraceInput {

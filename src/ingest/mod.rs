@@ -26,8 +26,13 @@ fn bad(field: impl Into<String>, msg: impl Into<String>) -> InvalidField {
 
 /// Reads a CSV trace: a header row naming the columns, then one row per sample. The rate comes
 /// from a `time_s` column (evenly spaced) or, without one, from `sample_rate_hz`.
-pub fn csv(bytes: &[u8], sample_rate_hz: Option<f64>, pressure_pa: Option<f64>) -> Result<TraceInput, InvalidField> {
-    let text = std::str::from_utf8(bytes).map_err(|e| bad("body", format!("CSV is not UTF-8 text ({e})")))?;
+pub fn csv(
+    bytes: &[u8],
+    sample_rate_hz: Option<f64>,
+    pressure_pa: Option<f64>,
+) -> Result<TraceInput, InvalidField> {
+    let text = std::str::from_utf8(bytes)
+        .map_err(|e| bad("body", format!("CSV is not UTF-8 text ({e})")))?;
     let mut lines = text.lines().filter(|l| !l.trim().is_empty());
     let header: Vec<String> = lines
         .next()
@@ -36,8 +41,12 @@ pub fn csv(bytes: &[u8], sample_rate_hz: Option<f64>, pressure_pa: Option<f64>) 
         .map(|h| h.trim().trim_matches('"').to_string())
         .collect();
     let col = |names: &[&str]| header.iter().position(|h| names.contains(&h.as_str()));
-    let fcol = col(&["contact_force_n", "force_n"])
-        .ok_or_else(|| bad("header", format!("no contact_force_n (or force_n) column among {header:?}")))?;
+    let fcol = col(&["contact_force_n", "force_n"]).ok_or_else(|| {
+        bad(
+            "header",
+            format!("no contact_force_n (or force_n) column among {header:?}"),
+        )
+    })?;
     let acol = col(&["piston_acceleration_m_s2"]);
     let tcol = col(&["time_s"]);
     let (mut t, mut f, mut a) = (Vec::new(), Vec::new(), Vec::new());
@@ -45,14 +54,25 @@ pub fn csv(bytes: &[u8], sample_rate_hz: Option<f64>, pressure_pa: Option<f64>) 
         let row = i + 2;
         let cells: Vec<&str> = line.split(',').map(|c| c.trim()).collect();
         if cells.len() != header.len() {
-            return Err(bad(format!("row {row}"), format!("{} columns, the header has {}", cells.len(), header.len())));
+            return Err(bad(
+                format!("row {row}"),
+                format!("{} columns, the header has {}", cells.len(), header.len()),
+            ));
         }
         let num = |c: usize| -> Result<f64, InvalidField> {
-            let v: f64 = cells[c].parse().map_err(|_| bad(format!("row {row}, column {}", header[c]), format!("{:?} is not a number", cells[c])))?;
+            let v: f64 = cells[c].parse().map_err(|_| {
+                bad(
+                    format!("row {row}, column {}", header[c]),
+                    format!("{:?} is not a number", cells[c]),
+                )
+            })?;
             if v.is_finite() {
                 Ok(v)
             } else {
-                Err(bad(format!("row {row}, column {}", header[c]), "not a finite number"))
+                Err(bad(
+                    format!("row {row}, column {}", header[c]),
+                    "not a finite number",
+                ))
             }
         };
         f.push(num(fcol)?);
@@ -63,7 +83,10 @@ pub fn csv(bytes: &[u8], sample_rate_hz: Option<f64>, pressure_pa: Option<f64>) 
             t.push(num(c)?);
         }
         if f.len() > crate::identify::MAX_TRACE_SAMPLES {
-            return Err(bad("body", format!("more than {} rows", crate::identify::MAX_TRACE_SAMPLES)));
+            return Err(bad(
+                "body",
+                format!("more than {} rows", crate::identify::MAX_TRACE_SAMPLES),
+            ));
         }
     }
     let rate = match (tcol, sample_rate_hz) {
@@ -75,21 +98,40 @@ pub fn csv(bytes: &[u8], sample_rate_hz: Option<f64>, pressure_pa: Option<f64>) 
             if dt.is_nan() || dt <= 0.0 {
                 return Err(bad("time_s", "times must increase"));
             }
-            if let Some(k) = t.windows(2).position(|w| ((w[1] - w[0]) / dt - 1.0).abs() > 1e-3) {
-                return Err(bad(format!("row {}, column time_s", k + 3), "samples are not evenly spaced"));
+            if let Some(k) = t
+                .windows(2)
+                .position(|w| ((w[1] - w[0]) / dt - 1.0).abs() > 1e-3)
+            {
+                return Err(bad(
+                    format!("row {}, column time_s", k + 3),
+                    "samples are not evenly spaced",
+                ));
             }
             let r = rate_from_increment(dt);
             if let Some(given) = sample_rate_hz {
                 if (given / r - 1.0).abs() > 1e-3 {
-                    return Err(bad("sample_rate_hz", format!("{given} Hz disagrees with the time column ({r:.3} Hz)")));
+                    return Err(bad(
+                        "sample_rate_hz",
+                        format!("{given} Hz disagrees with the time column ({r:.3} Hz)"),
+                    ));
                 }
             }
             r
         }
         (None, Some(r)) => r,
-        (None, None) => return Err(bad("sample_rate_hz", "the CSV has no time_s column: give sample_rate_hz")),
+        (None, None) => {
+            return Err(bad(
+                "sample_rate_hz",
+                "the CSV has no time_s column: give sample_rate_hz",
+            ))
+        }
     };
-    Ok(TraceInput { sample_rate_hz: rate, force_n: f, piston_acceleration_m_s2: acol.map(|_| a), initial_gauge_pressure_pa: pressure_pa })
+    Ok(TraceInput {
+        sample_rate_hz: rate,
+        force_n: f,
+        piston_acceleration_m_s2: acol.map(|_| a),
+        initial_gauge_pressure_pa: pressure_pa,
+    })
 }
 
 /// One function record of a UFF file.
@@ -116,7 +158,11 @@ impl<'a> Cursor<'a> {
             return None;
         }
         let start = self.pos;
-        let end = self.b[start..].iter().position(|&c| c == b'\n').map(|e| start + e).unwrap_or(self.b.len());
+        let end = self.b[start..]
+            .iter()
+            .position(|&c| c == b'\n')
+            .map(|e| start + e)
+            .unwrap_or(self.b.len());
         self.pos = (end + 1).min(self.b.len() + 1);
         let raw = &self.b[start..end];
         let raw = raw.strip_suffix(b"\r").unwrap_or(raw);
@@ -144,7 +190,10 @@ pub fn uff_records(bytes: &[u8]) -> Result<Vec<Record>, InvalidField> {
                 break;
             }
             if !l.trim().is_empty() {
-                return Err(bad(format!("record {}", out.len() + 1), format!("expected the delimiter '    -1', found {:?}", truncate(l))));
+                return Err(bad(
+                    format!("record {}", out.len() + 1),
+                    format!("expected the delimiter '    -1', found {:?}", truncate(l)),
+                ));
             }
         }
         if !found {
@@ -167,30 +216,55 @@ pub fn uff_records(bytes: &[u8]) -> Result<Vec<Record>, InvalidField> {
             other => return Err(at(format!("dataset type {other} is not supported: only 58 and 58b (function at nodal DOF) records hold time histories"))),
         };
         let header: Vec<&str> = kind_line.split_whitespace().collect();
-        let n_ascii = if binary { header.get(3).and_then(|v| v.parse::<usize>().ok()).unwrap_or(11) } else { 11 };
+        let n_ascii = if binary {
+            header
+                .get(3)
+                .and_then(|v| v.parse::<usize>().ok())
+                .unwrap_or(11)
+        } else {
+            11
+        };
         let mut lines = Vec::with_capacity(n_ascii);
         for k in 0..n_ascii {
-            lines.push(c.line().ok_or_else(|| at(format!("truncated: the header ends at line {} of {n_ascii}", k + 1)))?);
+            lines.push(c.line().ok_or_else(|| {
+                at(format!(
+                    "truncated: the header ends at line {} of {n_ascii}",
+                    k + 1
+                ))
+            })?);
         }
         if lines.len() < 11 {
-            return Err(at("the 58b header announces fewer than 11 ASCII lines".into()));
+            return Err(at(
+                "the 58b header announces fewer than 11 ASCII lines".into()
+            ));
         }
         let name = lines[0].trim().to_string();
         let r7: Vec<&str> = lines[6].split_whitespace().collect();
         if r7.len() < 5 {
-            return Err(at(format!("record 7 (data form) has {} fields, expected 6", r7.len())));
+            return Err(at(format!(
+                "record 7 (data form) has {} fields, expected 6",
+                r7.len()
+            )));
         }
-        let num = |s: &str, what: &str| s.parse::<f64>().map_err(|_| at(format!("record 7: {what} {s:?} is not a number")));
+        let num = |s: &str, what: &str| {
+            s.parse::<f64>()
+                .map_err(|_| at(format!("record 7: {what} {s:?} is not a number")))
+        };
         let dtype = num(r7[0], "ordinate data type")? as i64;
         let count = num(r7[1], "number of points")?;
         let spacing = num(r7[2], "abscissa spacing")? as i64;
         let inc = num(r7[4], "abscissa increment")?;
         if count.is_nan() || count < 1.0 || count > crate::identify::MAX_TRACE_SAMPLES as f64 {
-            return Err(at(format!("record 7: {count} points, accepted 1 to {}", crate::identify::MAX_TRACE_SAMPLES)));
+            return Err(at(format!(
+                "record 7: {count} points, accepted 1 to {}",
+                crate::identify::MAX_TRACE_SAMPLES
+            )));
         }
         let count = count as usize;
         if spacing != 1 || !inc.is_finite() || inc <= 0.0 {
-            return Err(at("record 7: the abscissa must be evenly spaced (spacing 1, increment > 0)".into()));
+            return Err(at(
+                "record 7: the abscissa must be evenly spaced (spacing 1, increment > 0)".into(),
+            ));
         }
         if dtype != 2 && dtype != 4 {
             return Err(at(format!("record 7: ordinate data type {dtype} is not supported: only real single (2) or double (4)")));
@@ -203,7 +277,10 @@ pub fn uff_records(bytes: &[u8]) -> Result<Vec<Record>, InvalidField> {
             let need = count * width;
             let start = c.pos;
             if bytes.len() < start + need {
-                return Err(at(format!("truncated: {} of {need} data bytes", bytes.len().saturating_sub(start))));
+                return Err(at(format!(
+                    "truncated: {} of {need} data bytes",
+                    bytes.len().saturating_sub(start)
+                )));
             }
             let data = &bytes[start..start + need];
             c.pos = start + need;
@@ -225,22 +302,34 @@ pub fn uff_records(bytes: &[u8]) -> Result<Vec<Record>, InvalidField> {
                     break;
                 }
                 for tok in l.split_whitespace() {
-                    let x: f64 = tok.parse().map_err(|_| at(format!("record 12: {:?} is not a number", truncate(tok))))?;
+                    let x: f64 = tok.parse().map_err(|_| {
+                        at(format!("record 12: {:?} is not a number", truncate(tok)))
+                    })?;
                     v.push(x);
                 }
                 if v.len() > count {
-                    return Err(at(format!("record 12 holds more than the {count} values record 7 announces")));
+                    return Err(at(format!(
+                        "record 12 holds more than the {count} values record 7 announces"
+                    )));
                 }
             }
             v
         };
         if values.len() != count {
-            return Err(at(format!("truncated: {} of the {count} values record 7 announces", values.len())));
+            return Err(at(format!(
+                "truncated: {} of the {count} values record 7 announces",
+                values.len()
+            )));
         }
         if let Some(k) = values.iter().position(|x| !x.is_finite()) {
             return Err(at(format!("value {k} is not finite")));
         }
-        out.push(Record { name, units, increment_s: inc, values });
+        out.push(Record {
+            name,
+            units,
+            increment_s: inc,
+            values,
+        });
         // The binary data (and ASCII values) are followed by the closing delimiter.
         let mut closed = false;
         while let Some(l) = c.line() {
@@ -250,15 +339,24 @@ pub fn uff_records(bytes: &[u8]) -> Result<Vec<Record>, InvalidField> {
                 break;
             }
             if !t.is_empty() {
-                return Err(bad(format!("record {n}"), format!("expected the closing delimiter, found {:?}", truncate(t))));
+                return Err(bad(
+                    format!("record {n}"),
+                    format!("expected the closing delimiter, found {:?}", truncate(t)),
+                ));
             }
         }
         if !closed {
-            return Err(bad(format!("record {n}"), "truncated: no closing delimiter '    -1'"));
+            return Err(bad(
+                format!("record {n}"),
+                "truncated: no closing delimiter '    -1'",
+            ));
         }
     }
     if out.is_empty() {
-        return Err(bad("body", "no UFF dataset found (expected records delimited by '    -1')"));
+        return Err(bad(
+            "body",
+            "no UFF dataset found (expected records delimited by '    -1')",
+        ));
     }
     Ok(out)
 }
@@ -270,14 +368,31 @@ fn truncate(s: &str) -> String {
 /// Reads a UFF 58/58b file into a trace: one record per channel, same length and spacing.
 pub fn uff(bytes: &[u8], pressure_pa: Option<f64>) -> Result<TraceInput, InvalidField> {
     let records = uff_records(bytes)?;
-    let is_force = |r: &Record| r.name == "contact_force_n" || r.name == "force_n" || (r.name != "piston_acceleration_m_s2" && matches!(r.units.as_str(), "N" | "kN"));
-    let is_accel = |r: &Record| r.name == "piston_acceleration_m_s2" || (!is_force(r) && matches!(r.units.as_str(), "m/s^2" | "m/s2" | "m/s**2" | "g" | "G"));
-    let fi = records.iter().position(is_force).ok_or_else(|| bad("body", "no force record (ID line 1 contact_force_n, or units N)"))?;
+    let is_force = |r: &Record| {
+        r.name == "contact_force_n"
+            || r.name == "force_n"
+            || (r.name != "piston_acceleration_m_s2" && matches!(r.units.as_str(), "N" | "kN"))
+    };
+    let is_accel = |r: &Record| {
+        r.name == "piston_acceleration_m_s2"
+            || (!is_force(r) && matches!(r.units.as_str(), "m/s^2" | "m/s2" | "m/s**2" | "g" | "G"))
+    };
+    let fi = records.iter().position(is_force).ok_or_else(|| {
+        bad(
+            "body",
+            "no force record (ID line 1 contact_force_n, or units N)",
+        )
+    })?;
     let f = &records[fi];
     let fscale = match f.units.as_str() {
         "N" => 1.0,
         "kN" => 1000.0,
-        other => return Err(bad(format!("record {}", fi + 1), format!("force units {other:?}: accepted N or kN"))),
+        other => {
+            return Err(bad(
+                format!("record {}", fi + 1),
+                format!("force units {other:?}: accepted N or kN"),
+            ))
+        }
     };
     let mut accel = None;
     if let Some(ai) = records.iter().position(is_accel) {
@@ -285,13 +400,32 @@ pub fn uff(bytes: &[u8], pressure_pa: Option<f64>) -> Result<TraceInput, Invalid
         let ascale = match a.units.as_str() {
             "m/s^2" | "m/s2" | "m/s**2" => 1.0,
             "g" | "G" => STANDARD_GRAVITY,
-            other => return Err(bad(format!("record {}", ai + 1), format!("acceleration units {other:?}: accepted m/s^2 or g"))),
+            other => {
+                return Err(bad(
+                    format!("record {}", ai + 1),
+                    format!("acceleration units {other:?}: accepted m/s^2 or g"),
+                ))
+            }
         };
         if a.values.len() != f.values.len() {
-            return Err(bad(format!("record {}", ai + 1), format!("{} samples, the force record {} has {}", a.values.len(), fi + 1, f.values.len())));
+            return Err(bad(
+                format!("record {}", ai + 1),
+                format!(
+                    "{} samples, the force record {} has {}",
+                    a.values.len(),
+                    fi + 1,
+                    f.values.len()
+                ),
+            ));
         }
         if ((a.increment_s / f.increment_s) - 1.0).abs() > 1e-6 {
-            return Err(bad(format!("record {}", ai + 1), format!("abscissa increment {} s, the force record has {} s", a.increment_s, f.increment_s)));
+            return Err(bad(
+                format!("record {}", ai + 1),
+                format!(
+                    "abscissa increment {} s, the force record has {} s",
+                    a.increment_s, f.increment_s
+                ),
+            ));
         }
         accel = Some(a.values.iter().map(|v| v * ascale).collect());
     }
