@@ -288,8 +288,34 @@ pub async fn shutdown_signal() {
 }
 
 /// The OpenAPI document as pretty JSON (what `impactometer openapi` writes).
+///
+/// A property whose type is another schema (a `$ref`) carries no `default` here: the
+/// referenced schema documents its own fields' defaults, and client generators (for example
+/// openapi-python-client) cannot represent an object-valued default.
 pub fn openapi_json() -> String {
-    let mut s = handlers::openapi().to_pretty_json().unwrap_or_default();
+    let mut v = serde_json::to_value(handlers::openapi()).unwrap_or_default();
+    fn strip(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Object(o) => {
+                let is_ref = o.contains_key("$ref")
+                    || ["oneOf", "allOf", "anyOf"].iter().any(|k| {
+                        o.get(*k)
+                            .and_then(|x| x.as_array())
+                            .is_some_and(|a| a.iter().any(|s| s.get("$ref").is_some()))
+                    });
+                if is_ref && o.get("default").is_some_and(|d| d.is_object()) {
+                    o.remove("default");
+                }
+                for x in o.values_mut() {
+                    strip(x);
+                }
+            }
+            serde_json::Value::Array(a) => a.iter_mut().for_each(strip),
+            _ => {}
+        }
+    }
+    strip(&mut v);
+    let mut s = serde_json::to_string_pretty(&v).unwrap_or_default();
     s.push('\n');
     s
 }
