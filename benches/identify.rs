@@ -76,6 +76,38 @@ fn bench(c: &mut Criterion) {
     }
     g.finish();
 
+    // The incremental identifier's cost per sample (issue target: <= 0.2 us median): a 50 ms,
+    // 50 kHz trace pushed sample by sample, up to the decision (identification excluded).
+    let mut g = c.benchmark_group("stream");
+    let accel = trace.piston_acceleration_m_s2.clone().expect("accel");
+    let n_push = trace.force_n.len() as u64;
+    g.throughput(criterion::Throughput::Elements(n_push));
+    g.bench_function("push_2600_samples", |b| {
+        b.iter_batched(
+            || {
+                impactometer::identify::stream::StreamIdentifier::new(
+                    50_000.0,
+                    map.features,
+                    true,
+                    1.0,
+                )
+            },
+            |mut s| {
+                let mut ready = 0u64;
+                for (f, a) in trace.force_n.iter().zip(&accel) {
+                    if let impactometer::identify::stream::Event::Ready { sample_index } =
+                        s.push(*f, *a)
+                    {
+                        ready = sample_index;
+                    }
+                }
+                ready
+            },
+            criterion::BatchSize::SmallInput,
+        )
+    });
+    g.finish();
+
     // A valve recommendation from the strategy map (issue target: <= 5 us median).
     let sbytes = std::fs::read(concat!(
         env!("CARGO_MANIFEST_DIR"),

@@ -397,6 +397,34 @@ fn next_min(s: &[f64], from: usize, hyst: f64) -> Option<(usize, usize)> {
     None
 }
 
+/// Samples of baseline the causal trigger learns the level and noise from.
+pub const TRIGGER_BASELINE: usize = 16;
+
+/// The causal impact trigger: the first sample above the mean of the first
+/// [`TRIGGER_BASELINE`] samples by more than 10 of their standard deviations (or at all, when
+/// they are exactly flat). It depends on no later sample, so a stream can evaluate it as the
+/// samples arrive. `None` when the force never leaves its starting level.
+pub fn trigger_index(force: &[f64]) -> Option<usize> {
+    if force.len() <= TRIGGER_BASELINE {
+        return None;
+    }
+    let head = &force[..TRIGGER_BASELINE];
+    let mean = head.iter().sum::<f64>() / TRIGGER_BASELINE as f64;
+    let var =
+        head.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (TRIGGER_BASELINE - 1) as f64;
+    let level = mean + 10.0 * var.sqrt() + 1e-9 * (1.0 + mean.abs());
+    force[TRIGGER_BASELINE..]
+        .iter()
+        .position(|&v| v > level)
+        .map(|i| i + TRIGGER_BASELINE)
+}
+
+/// How many samples from the trace start the extractor reads once the trigger fired at
+/// `trigger`: the feature window plus 20 ms, and at least 45 ms (for the second peak).
+pub fn samples_needed(trigger: usize, fs: f64, cfg: &FeatureConfig) -> usize {
+    trigger + ((cfg.lead_s + cfg.window_s + 0.02).max(0.045) * fs).ceil() as usize
+}
+
 /// Extracts the features from a force trace sampled at `fs` Hz.
 pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, IdentifyError> {
     let n = force.len();
@@ -407,17 +435,13 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
         )));
     }
     let half_smooth = ((1e-4 * fs).round() as usize).max(1);
-    // Only the part of the trace up to 20 ms past the feature window (45 ms at least, for the
-    // second peak) is ever looked at:
-    // find the rise on the raw samples, and smooth up to there.
-    let raw_head = force[..8].iter().sum::<f64>() / 8.0;
-    let raw_top = fast_max(force);
-    let raw_rise = force
-        .iter()
-        .position(|&v| v > raw_head + 0.05 * (raw_top - raw_head))
-        .unwrap_or(0);
-    let limit = (raw_rise + ((cfg.lead_s + cfg.window_s + 0.02).max(0.045) * fs).ceil() as usize)
-        .clamp(32, n);
+    // Only the samples up to `samples_needed` after the causal trigger are ever looked at, so
+    // the features of a trace are those of its prefix: a stream that has delivered that many
+    // samples gets exactly the batch answer.
+    let limit = match trigger_index(force) {
+        Some(t) => samples_needed(t, fs, cfg).clamp(32, n),
+        None => n,
+    };
     let force = &force[..limit];
     let n = limit;
     let s_raw = moving_average(force, half_smooth);

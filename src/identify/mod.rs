@@ -10,6 +10,7 @@
 pub mod features;
 pub mod peak_to_peak;
 pub mod response_map;
+pub mod stream;
 
 use nalgebra::Matrix2;
 use serde::{Deserialize, Serialize};

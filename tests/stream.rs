@@ -1,0 +1,140 @@
+//! The incremental identifier gives the batch answer on the same samples, for any block size.
+
+use impactometer::identify::stream::{Event, StreamIdentifier};
+use impactometer::identify::{self, Options, TraceInput};
+use impactometer::maps::MapFile;
+use impactometer::study::identification::{default_impacts, measure, Measurement};
+
+fn map() -> MapFile {
+    MapFile::from_bytes(
+        &std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/maps/reference.json")).unwrap(),
+        "reference",
+    )
+    .unwrap()
+}
+
+/// Feeds `t` in blocks of `block` samples; returns the identifications made and the events.
+fn feed(
+    map: &MapFile,
+    t: &TraceInput,
+    block: usize,
+    opts: &Options,
+) -> (Vec<(u64, identify::Identification)>, Vec<Event>) {
+    let accel = t.piston_acceleration_m_s2.as_ref().unwrap();
+    let mut s = StreamIdentifier::new(t.sample_rate_hz, map.features, true, 1.0);
+    let mut ids = Vec::new();
+    let mut events = Vec::new();
+    for (fc, ac) in t.force_n.chunks(block).zip(accel.chunks(block)) {
+        for (&f, &a) in fc.iter().zip(ac) {
+            match s.push(f, a) {
+                Event::None => {}
+                Event::Ready { sample_index } => {
+                    let r = identify::identify(&s.trace(t.initial_gauge_pressure_pa), map, opts)
+                        .unwrap();
+                    ids.push((sample_index, r));
+                }
+                e => events.push(e),
+            }
+        }
+    }
+    (ids, events)
+}
+
+#[test]
+fn streaming_gives_the_batch_answer_for_any_block_size() {
+    let m = map();
+    for (k, imp) in default_impacts(4, 77).iter().enumerate() {
+        let t = measure(
+            &m.rig,
+            imp,
+            &Measurement {
+                duration_s: 0.15,
+                ..Measurement::default()
+            },
+            k,
+        )
+        .unwrap();
+        for opts in [
+            Options::default(),
+            Options {
+                method: identify::Method::PeakToPeak,
+                ..Options::default()
+            },
+        ] {
+            let batch = identify::identify(&t, &m, &opts).unwrap();
+            let mut decided_at = None;
+            for block in [1usize, 3, 64, 500, 4096, t.force_n.len()] {
+                let (ids, _) = feed(&m, &t, block, &opts);
+                assert_eq!(
+                    ids.len(),
+                    1,
+                    "one impact, one identification (block {block})"
+                );
+                let (at, r) = &ids[0];
+                assert_eq!(
+                    r.mass_kg.to_bits(),
+                    batch.mass_kg.to_bits(),
+                    "block {block}: {} vs {}",
+                    r.mass_kg,
+                    batch.mass_kg
+                );
+                assert_eq!(r.velocity_m_s.to_bits(), batch.velocity_m_s.to_bits());
+                assert_eq!(
+                    *decided_at.get_or_insert(*at),
+                    *at,
+                    "the decision sample does not depend on the block size"
+                );
+            }
+            // Decided 45 ms after the trigger, well inside a 150 ms trace.
+            let at = decided_at.unwrap() as f64 / t.sample_rate_hz;
+            assert!(at < 0.06, "decided at {at} s");
+        }
+    }
+}
+
+#[test]
+fn the_stream_reports_the_rest_of_the_impact_and_re_arms() {
+    let m = map();
+    let imp = default_impacts(1, 5)[0];
+    let one = measure(
+        &m.rig,
+        &imp,
+        &Measurement {
+            duration_s: 0.15,
+            force_noise: 0.0,
+            acceleration_noise: 0.0,
+            ..Measurement::default()
+        },
+        0,
+    )
+    .unwrap();
+    // The impact cut 60 ms after contact (well past the decision), then 100 ms of baseline, twice.
+    let cut =
+        (0.06 * one.sample_rate_hz) as usize + one.force_n.iter().position(|&f| f > 1.0).unwrap();
+    let mut force = one.force_n[..cut].to_vec();
+    force.extend(std::iter::repeat_n(one.force_n[0], 5000)); // the DAQ's baseline level
+    let mut twice = force.clone();
+    twice.extend_from_slice(&force);
+    let accel = vec![0.0; twice.len()];
+    let t = TraceInput {
+        sample_rate_hz: one.sample_rate_hz,
+        force_n: twice,
+        piston_acceleration_m_s2: Some(accel),
+        initial_gauge_pressure_pa: one.initial_gauge_pressure_pa,
+    };
+    let (ids, events) = feed(&m, &t, 256, &Options::default());
+    let ended = events
+        .iter()
+        .filter(|e| matches!(e, Event::ImpactEnded { .. }))
+        .count();
+    assert_eq!(ended, 2, "{events:?}");
+    assert_eq!(ids.len(), 2, "re-armed for the second impact: {events:?}");
+    // The same impact again, recorded after another length of baseline: the same answer up to
+    // the solver's convergence tolerance.
+    assert!(
+        (ids[0].1.mass_kg - ids[1].1.mass_kg).abs() < 1e-5 * ids[0].1.mass_kg,
+        "{} vs {}",
+        ids[0].1.mass_kg,
+        ids[1].1.mass_kg
+    );
+}
