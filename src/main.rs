@@ -192,6 +192,30 @@ enum Command {
         #[command(subcommand)]
         command: StrategyMapCommand,
     },
+    /// Stream a recorded trace to a server's /v1/stream as a DAQ would (JSON, CSV or UFF file),
+    /// and print what came back and when.
+    Replay {
+        /// The trace file.
+        trace: PathBuf,
+        /// The stream endpoint.
+        #[arg(long, default_value = "ws://127.0.0.1:8080/v1/stream")]
+        url: String,
+        /// Samples per block.
+        #[arg(long, default_value_t = 250)]
+        block_samples: usize,
+        /// Send at the trace's real sampling rate (default: as fast as possible).
+        #[arg(long)]
+        realtime: bool,
+        /// Send binary frames of little-endian f32 (default: JSON arrays).
+        #[arg(long)]
+        binary: bool,
+        /// Initial gauge pressure (Pa); overrides the file's.
+        #[arg(long)]
+        pressure_pa: Option<f64>,
+        /// Sampling rate (Hz), for a CSV without a time_s column.
+        #[arg(long)]
+        sample_rate_hz: Option<f64>,
+    },
     /// Write the OpenAPI document (what openapi/openapi.json holds).
     Openapi {
         /// Write here instead of standard output.
@@ -346,6 +370,133 @@ fn load_map(path: &Option<PathBuf>) -> Result<MapFile, String> {
         },
     };
     MapFile::from_bytes(&bytes, &name).map_err(|e| e.to_string())
+}
+
+/// Reads a trace file by its extension: .csv, .uff/.unv, else JSON.
+fn read_trace_file(
+    trace: &std::path::Path,
+    sample_rate_hz: Option<f64>,
+    pressure_pa: Option<f64>,
+) -> Result<TraceInput, String> {
+    let bytes = std::fs::read(trace).map_err(|e| format!("{}: {e}", trace.display()))?;
+    let ext = trace
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    let mut input: TraceInput = match ext.as_str() {
+        "csv" => impactometer::ingest::csv(&bytes, sample_rate_hz, pressure_pa),
+        "uff" | "unv" => impactometer::ingest::uff(&bytes, pressure_pa),
+        _ => serde_json::from_slice(&bytes)
+            .map_err(|e| impactometer::InvalidField::new("file", e.to_string())),
+    }
+    .map_err(|e| format!("{}: {e}", trace.display()))?;
+    if pressure_pa.is_some() {
+        input.initial_gauge_pressure_pa = pressure_pa;
+    }
+    input
+        .validate()
+        .map_err(|e| format!("{}: {e}", trace.display()))?;
+    Ok(input)
+}
+
+/// Streams `input` to `url` in blocks, printing each server message with the time since the
+/// first sample was sent and, for an identification, how long after the completing sample.
+async fn replay(
+    input: TraceInput,
+    url: String,
+    block: usize,
+    realtime: bool,
+    binary: bool,
+) -> Result<(), String> {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+    let (ws, _) = tokio_tungstenite::connect_async(url.as_str())
+        .await
+        .map_err(|e| format!("{url}: {e}"))?;
+    let (mut tx, mut rx) = ws.split();
+    let fs = input.sample_rate_hz;
+    let accel = input.piston_acceleration_m_s2.clone();
+    let mut channels = vec!["contact_force_n"];
+    if accel.is_some() {
+        channels.push("piston_acceleration_m_s2");
+    }
+    let start = serde_json::json!({"sample_rate_hz": fs, "channels": channels, "initial_gauge_pressure_pa": input.initial_gauge_pressure_pa});
+    tx.send(Message::Text(start.to_string().into()))
+        .await
+        .map_err(|e| e.to_string())?;
+    match rx.next().await {
+        Some(Ok(Message::Text(t))) => println!("{t}"),
+        other => return Err(format!("no ready message: {other:?}")),
+    }
+    let t0 = std::time::Instant::now();
+    let reader = tokio::spawn(async move {
+        let mut n = 0usize;
+        while let Some(Ok(m)) = rx.next().await {
+            match m {
+                Message::Text(t) => {
+                    let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap_or_default();
+                    let at = t0.elapsed().as_secs_f64();
+                    let lag = v["sample_index"].as_f64().map(|i| at - (i + 1.0) / fs);
+                    println!(
+                        "{:9.3} ms  {}{}",
+                        at * 1e3,
+                        t,
+                        lag.filter(|_| realtime)
+                            .map(|l| format!("  (+{:.3} ms after its sample)", l * 1e3))
+                            .unwrap_or_default()
+                    );
+                    n += 1;
+                }
+                Message::Close(c) => {
+                    println!("closed: {c:?}");
+                    break;
+                }
+                _ => {}
+            }
+        }
+        n
+    });
+    let n = input.force_n.len();
+    let mut k = 0usize;
+    while k < n {
+        let end = (k + block).min(n);
+        if realtime {
+            let due = std::time::Duration::from_secs_f64(end as f64 / fs);
+            if let Some(wait) = due.checked_sub(t0.elapsed()) {
+                tokio::time::sleep(wait).await;
+            }
+        }
+        let msg = if binary {
+            let mut b = Vec::with_capacity((end - k) * 8);
+            for i in k..end {
+                b.extend_from_slice(&(input.force_n[i] as f32).to_le_bytes());
+                if let Some(a) = &accel {
+                    b.extend_from_slice(&(a[i] as f32).to_le_bytes());
+                }
+            }
+            Message::Binary(b.into())
+        } else {
+            let mut v = Vec::with_capacity((end - k) * 2);
+            for i in k..end {
+                v.push(input.force_n[i]);
+                if let Some(a) = &accel {
+                    v.push(a[i]);
+                }
+            }
+            Message::Text(serde_json::to_string(&v).map_err(|e| e.to_string())?.into())
+        };
+        tx.send(msg).await.map_err(|e| e.to_string())?;
+        k = end;
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    let _ = tx.send(Message::Close(None)).await;
+    let got = reader.await.map_err(|e| e.to_string())?;
+    eprintln!(
+        "sent {n} samples in {:.1} ms, received {got} messages",
+        t0.elapsed().as_secs_f64() * 1e3
+    );
+    Ok(())
 }
 
 /// PREFIX.ext, keeping any dots in the prefix (`0.5m` is not an extension).
@@ -703,6 +854,25 @@ fn run(cli: Cli) -> Result<(), String> {
             std::fs::write(&svgp, svg).map_err(|e| format!("{}: {e}", svgp.display()))?;
             eprintln!("wrote {} and {}", csvp.display(), svgp.display());
             Ok(())
+        }
+        Command::Replay {
+            trace,
+            url,
+            block_samples,
+            realtime,
+            binary,
+            pressure_pa,
+            sample_rate_hz,
+        } => {
+            let input = read_trace_file(&trace, sample_rate_hz, pressure_pa)?;
+            if block_samples == 0 {
+                return Err("--block-samples: at least 1".into());
+            }
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()
+                .map_err(|e| e.to_string())?;
+            rt.block_on(replay(input, url, block_samples, realtime, binary))
         }
         Command::Openapi { output } => write_out(&output, &impactometer::api::openapi_json()),
         Command::Simulate {

@@ -765,3 +765,130 @@ async fn identify_accepts_csv_and_uff_like_json() {
     assert_eq!(p["field"], "sample_rate_hz");
     drop(srv.stop);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_stream_identifies_while_samples_arrive_and_rejects_bad_frames() {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+    let srv = start(Config::default()).await;
+    let url = format!("ws://{}/v1/stream", srv.addr);
+    let t = measure(
+        &reference().rig,
+        &Impact {
+            pressure_pa: 150_000.0,
+            mass_kg: 30.0,
+            velocity_m_s: 2.0,
+        },
+        &Measurement {
+            duration_s: 0.1,
+            ..Measurement::default()
+        },
+        2,
+    )
+    .unwrap();
+    let batch = impactometer::identify::identify(
+        &t,
+        &reference(),
+        &impactometer::identify::Options::default(),
+    )
+    .unwrap();
+    let acc = t.piston_acceleration_m_s2.clone().unwrap();
+    for binary in [false, true] {
+        let (mut ws, _) = tokio_tungstenite::connect_async(url.as_str())
+            .await
+            .unwrap();
+        let start_msg = json!({"sample_rate_hz": 50000.0, "channels": ["contact_force_n", "piston_acceleration_m_s2"], "initial_gauge_pressure_pa": 150000.0});
+        ws.send(Message::Text(start_msg.to_string().into()))
+            .await
+            .unwrap();
+        let ready: Value =
+            serde_json::from_str(ws.next().await.unwrap().unwrap().to_text().unwrap()).unwrap();
+        assert_eq!(ready["type"], "ready");
+        let mut ident = None;
+        let block = 137;
+        for k in (0..t.force_n.len()).step_by(block) {
+            let end = (k + block).min(t.force_n.len());
+            let msg = if binary {
+                let mut b = Vec::new();
+                for (f, a) in t.force_n[k..end].iter().zip(&acc[k..end]) {
+                    b.extend_from_slice(&(*f as f32).to_le_bytes());
+                    b.extend_from_slice(&(*a as f32).to_le_bytes());
+                }
+                Message::Binary(b.into())
+            } else {
+                let v: Vec<f64> = (k..end).flat_map(|i| [t.force_n[i], acc[i]]).collect();
+                Message::Text(serde_json::to_string(&v).unwrap().into())
+            };
+            ws.send(msg).await.unwrap();
+            // The identification leaves within the block that completes the features.
+            if ident.is_none() {
+                if let Ok(Some(Ok(m))) =
+                    tokio::time::timeout(Duration::from_millis(50), ws.next()).await
+                {
+                    let v: Value = serde_json::from_str(m.to_text().unwrap()).unwrap();
+                    if v["type"] == "identification" {
+                        let idx = v["sample_index"].as_u64().unwrap() as usize;
+                        assert!(
+                            idx >= k && idx < end,
+                            "sent with block [{k}, {end}), decided at {idx}"
+                        );
+                        ident = Some(v);
+                    }
+                }
+            }
+        }
+        let v = ident.expect("an identification message");
+        let m = v["identification"]["mass_kg"].as_f64().unwrap();
+        if binary {
+            // f32 samples: close to, not bit-equal with, the batch answer on f64 samples.
+            assert!(
+                (m / batch.mass_kg - 1.0).abs() < 0.01,
+                "{m} vs {}",
+                batch.mass_kg
+            );
+        } else {
+            assert_eq!(
+                m, batch.mass_kg,
+                "text frames carry f64: the batch answer exactly"
+            );
+        }
+        assert!(v["valve_strategy"]["strategy"].is_string());
+        let _ = ws.close(None).await;
+    }
+    // A bad block closes the stream with 1007 and a reason.
+    let (mut ws, _) = tokio_tungstenite::connect_async(url.as_str())
+        .await
+        .unwrap();
+    ws.send(Message::Text(
+        json!({"sample_rate_hz": 50000.0, "channels": ["contact_force_n"]})
+            .to_string()
+            .into(),
+    ))
+    .await
+    .unwrap();
+    let _ready = ws.next().await;
+    ws.send(Message::Text("[1.0, \"x\"]".into())).await.unwrap();
+    match ws.next().await {
+        Some(Ok(Message::Close(Some(frame)))) => {
+            assert_eq!(u16::from(frame.code), 1007);
+            assert!(frame.reason.contains("JSON array"), "{}", frame.reason);
+        }
+        other => panic!("{other:?}"),
+    }
+    // A bad start message too.
+    let (mut ws, _) = tokio_tungstenite::connect_async(url.as_str())
+        .await
+        .unwrap();
+    ws.send(Message::Text(
+        json!({"sample_rate_hz": 50000.0, "channels": ["x"]})
+            .to_string()
+            .into(),
+    ))
+    .await
+    .unwrap();
+    match ws.next().await {
+        Some(Ok(Message::Close(Some(frame)))) => assert!(frame.reason.contains("channels")),
+        other => panic!("{other:?}"),
+    }
+    drop(srv.stop);
+}

@@ -776,8 +776,8 @@ pub async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {
         description = "On-line impact load identification for an instrumented pneumatic absorber: the striking mass and velocity from the first milliseconds of contact force, simulations of the rig, response maps. Errors are RFC 9457 problem+json.",
         license(name = "MIT OR Apache-2.0")
     ),
-    paths(identify, simulate, strategy, list_maps, get_map, post_map, get_rig, healthz, readyz, metrics, openapi_json),
-    components(schemas(Problem)),
+    paths(identify, super::stream::stream, simulate, strategy, list_maps, get_map, post_map, get_rig, healthz, readyz, metrics, openapi_json),
+    components(schemas(Problem, super::stream::StreamStart)),
     tags(
         (name = "identification", description = "Mass and velocity from a measured trace"),
         (name = "simulation", description = "The rig's simulator"),

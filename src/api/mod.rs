@@ -10,6 +10,7 @@
 pub mod error;
 pub mod handlers;
 pub mod metrics;
+pub mod stream;
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -222,6 +223,7 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/v1/identify", post(handlers::identify))
         .route("/v1/simulate", post(handlers::simulate))
         .route("/v1/strategy", post(handlers::strategy))
+        .route("/v1/stream", get(stream::stream))
         .route(
             "/v1/maps",
             get(handlers::list_maps).post(handlers::post_map),

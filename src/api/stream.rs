@@ -1,0 +1,277 @@
+//! `GET /v1/stream`: on-line identification over a WebSocket.
+//!
+//! # Protocol
+//!
+//! 1. The client's first message (text) starts the stream:
+//!    `{"sample_rate_hz": 50000, "channels": ["contact_force_n", "piston_acceleration_m_s2"],
+//!      "initial_gauge_pressure_pa": 100000, "map_id": "reference", "method": "auto"}`
+//!    (`channels` is `["contact_force_n"]` or both, in this order; the rest is optional).
+//!    The server answers `{"type": "ready", ...}`.
+//! 2. Then blocks of samples, as the acquisition produces them, interleaved by channel
+//!    (f0, a0, f1, a1, ...): a text frame holding a JSON array of numbers, or a binary frame of
+//!    little-endian f32 values (4 bytes each, the frame length a multiple of 4 x channels).
+//! 3. The server sends `{"type": "identification", "sample_index", "time_into_impact_s",
+//!    "identification", "valve_strategy"}` the moment the features are complete (while
+//!    processing the block that completes them), then `contact_lost` / `contact_regained` events
+//!    and `impact_ended` (with the peak force), and re-arms for the next impact.
+//!
+//! # Limits
+//!
+//! Frames over 1 MiB close the stream (1009); a malformed start or frame closes it with 1007
+//! and the reason; a stream idle for 30 s closes with 1001. Frames are processed one at a time
+//! before the next is read, so a client that sends faster than the server identifies is slowed
+//! by TCP itself: no queue grows. The sample buffer is fixed (2 s of samples).
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use axum::extract::State;
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+
+use super::error::ApiError;
+use super::AppState;
+use crate::identify::features::FeatureSet;
+use crate::identify::stream::{Event, StreamIdentifier};
+use crate::identify::{self, Method, Options};
+
+/// Largest accepted frame (bytes).
+pub const MAX_FRAME_BYTES: usize = 1 << 20;
+/// A stream with no message for this long is closed.
+pub const IDLE_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// The first message of a stream.
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct StreamStart {
+    /// Sampling rate (Hz).
+    pub sample_rate_hz: f64,
+    /// `["contact_force_n"]` or `["contact_force_n", "piston_acceleration_m_s2"]`.
+    pub channels: Vec<String>,
+    /// Initial gauge pressure (Pa).
+    #[serde(default)]
+    pub initial_gauge_pressure_pa: Option<f64>,
+    /// Map id.
+    #[serde(default)]
+    pub map_id: Option<String>,
+    /// Method.
+    #[serde(default)]
+    pub method: Option<Method>,
+    /// Feature set.
+    #[serde(default)]
+    pub feature_set: Option<FeatureSet>,
+}
+
+async fn close(mut socket: WebSocket, code: u16, reason: String) {
+    let reason: String = reason.chars().take(120).collect();
+    let _ = socket
+        .send(Message::Close(Some(CloseFrame {
+            code,
+            reason: reason.into(),
+        })))
+        .await;
+}
+
+/// Upgrade to the streaming protocol (see the module docs).
+#[utoipa::path(
+    get, path = "/v1/stream", tag = "identification",
+    responses(
+        (status = 101, description = "Switching to the WebSocket streaming protocol (see the README)"),
+        (status = 400, description = "Not a WebSocket upgrade request", body = super::error::Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn stream(
+    State(state): State<Arc<AppState>>,
+    ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
+) -> Response {
+    match ws {
+        Ok(ws) => ws
+            .max_message_size(MAX_FRAME_BYTES)
+            .max_frame_size(MAX_FRAME_BYTES)
+            .on_upgrade(move |socket| run(socket, state)),
+        Err(e) => ApiError::malformed(format!("GET /v1/stream is a WebSocket endpoint: {e}"))
+            .into_response(),
+    }
+}
+
+async fn next(socket: &mut WebSocket) -> Result<Option<Message>, (u16, String)> {
+    match tokio::time::timeout(IDLE_TIMEOUT, socket.recv()).await {
+        Err(_) => Err((1001, format!("idle for {} s", IDLE_TIMEOUT.as_secs()))),
+        Ok(None) => Ok(None),
+        Ok(Some(Err(e))) => Err((1009, format!("bad frame: {e}"))),
+        Ok(Some(Ok(m))) => Ok(Some(m)),
+    }
+}
+
+async fn run(mut socket: WebSocket, state: Arc<AppState>) {
+    // 1. The start message.
+    let start: StreamStart = loop {
+        match next(&mut socket).await {
+            Err((code, why)) => return close(socket, code, why).await,
+            Ok(None) => return,
+            Ok(Some(Message::Text(t))) => match serde_json::from_str(t.as_str()) {
+                Ok(s) => break s,
+                Err(e) => return close(socket, 1007, format!("start message: {e}")).await,
+            },
+            Ok(Some(Message::Ping(_) | Message::Pong(_))) => continue,
+            Ok(Some(Message::Close(_))) => return,
+            Ok(Some(Message::Binary(_))) => {
+                return close(
+                    socket,
+                    1007,
+                    "the first message must be the JSON start message".into(),
+                )
+                .await
+            }
+        }
+    };
+    let (lo, hi) = identify::TRACE_RATE_RANGE_HZ;
+    if !(start.sample_rate_hz.is_finite() && (lo..=hi).contains(&start.sample_rate_hz)) {
+        return close(
+            socket,
+            1007,
+            format!("sample_rate_hz: accepted [{lo}, {hi}] Hz"),
+        )
+        .await;
+    }
+    let with_accel = match start.channels.iter().map(|s| s.as_str()).collect::<Vec<_>>().as_slice() {
+        ["contact_force_n"] => false,
+        ["contact_force_n", "piston_acceleration_m_s2"] => true,
+        _ => return close(socket, 1007, "channels: accepted [\"contact_force_n\"] or [\"contact_force_n\", \"piston_acceleration_m_s2\"]".into()).await,
+    };
+    let map = match state.map(start.map_id.as_deref()) {
+        Ok(m) => m,
+        Err(e) => return close(socket, 1007, e.problem().detail).await,
+    };
+    let opts = Options {
+        method: start.method.unwrap_or_default(),
+        feature_set: start.feature_set.unwrap_or_default(),
+    };
+    let fs = start.sample_rate_hz;
+    let mut ident = StreamIdentifier::new(fs, map.features, with_accel, 2.0);
+    let ch = if with_accel { 2 } else { 1 };
+    let ready = serde_json::json!({
+        "type": "ready", "map_id": map.id, "sample_rate_hz": fs, "channels": start.channels,
+        "samples_to_decide_after_trigger": crate::identify::features::samples_needed(0, fs, &map.features),
+    });
+    if socket
+        .send(Message::Text(ready.to_string().into()))
+        .await
+        .is_err()
+    {
+        return;
+    }
+    let mut values: Vec<f64> = Vec::with_capacity(MAX_FRAME_BYTES / 4);
+    loop {
+        values.clear();
+        match next(&mut socket).await {
+            Err((code, why)) => return close(socket, code, why).await,
+            Ok(None) | Ok(Some(Message::Close(_))) => return,
+            Ok(Some(Message::Ping(_) | Message::Pong(_))) => continue,
+            Ok(Some(Message::Text(t))) => match serde_json::from_str::<Vec<f64>>(t.as_str()) {
+                Ok(v) => values.extend(v),
+                Err(e) => {
+                    return close(
+                        socket,
+                        1007,
+                        format!("a text block must be a JSON array of numbers: {e}"),
+                    )
+                    .await
+                }
+            },
+            Ok(Some(Message::Binary(b))) => {
+                if b.len() % 4 != 0 {
+                    return close(
+                        socket,
+                        1007,
+                        format!(
+                            "a binary block must hold little-endian f32 values: {} bytes",
+                            b.len()
+                        ),
+                    )
+                    .await;
+                }
+                values.extend(
+                    b.chunks_exact(4)
+                        .map(|w| f32::from_le_bytes([w[0], w[1], w[2], w[3]]) as f64),
+                );
+            }
+        }
+        if values.len() % ch != 0 {
+            return close(
+                socket,
+                1007,
+                format!(
+                    "a block must hold whole samples: {} values for {ch} channels",
+                    values.len()
+                ),
+            )
+            .await;
+        }
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return close(
+                socket,
+                1007,
+                format!("value {i} of the block is not finite"),
+            )
+            .await;
+        }
+        for s in values.chunks_exact(ch) {
+            let event = ident.push(s[0], if ch == 2 { s[1] } else { 0.0 });
+            let msg = match event {
+                Event::None => continue,
+                Event::Ready { sample_index } => {
+                    let onset_index = ident.buffer_start();
+                    let result = identify::identify(
+                        &ident.trace(start.initial_gauge_pressure_pa),
+                        &map,
+                        &opts,
+                    );
+                    match result {
+                        Ok(id) => {
+                            state.metrics.identified(id.method);
+                            let onset = onset_index as f64 / fs + id.onset_s;
+                            let strategy = state.strategy.as_ref().map(|sm| {
+                                sm.recommend(
+                                    id.initial_gauge_pressure_pa,
+                                    id.mass_kg,
+                                    id.velocity_m_s,
+                                )
+                            });
+                            serde_json::json!({
+                                "type": "identification", "sample_index": sample_index,
+                                "time_into_impact_s": sample_index as f64 / fs - onset,
+                                "identification": id, "valve_strategy": strategy,
+                            })
+                        }
+                        Err(e) => {
+                            let p = ApiError::from(e).problem();
+                            serde_json::json!({"type": "not_identified", "sample_index": sample_index, "problem": p})
+                        }
+                    }
+                }
+                Event::ContactLost { sample_index } => {
+                    serde_json::json!({"type": "contact_lost", "sample_index": sample_index, "time_s": sample_index as f64 / fs})
+                }
+                Event::ContactRegained { sample_index } => {
+                    serde_json::json!({"type": "contact_regained", "sample_index": sample_index, "time_s": sample_index as f64 / fs})
+                }
+                Event::ImpactEnded {
+                    sample_index,
+                    peak_force_n,
+                    peak_index,
+                } => serde_json::json!({
+                    "type": "impact_ended", "sample_index": sample_index, "peak_force_n": peak_force_n, "peak_time_s": peak_index as f64 / fs,
+                }),
+            };
+            if socket
+                .send(Message::Text(msg.to_string().into()))
+                .await
+                .is_err()
+            {
+                return;
+            }
+        }
+    }
+}
