@@ -224,7 +224,7 @@ fn peak_to_peak_says_why_it_does_not_apply() {
         .unwrap()
         .truncate(keep);
     match identify::identify(&short, map, &opts) {
-        Err(IdentifyError::NotApplicable(why)) => assert!(why.contains("second"), "{why}"),
+        Err(IdentifyError::TooShort(why)) => assert!(why.contains("features need"), "{why}"),
         other => panic!("{other:?}"),
     }
 }

@@ -21,7 +21,12 @@ fn feed(
     opts: &Options,
 ) -> (Vec<(u64, identify::Identification)>, Vec<Event>) {
     let accel = t.piston_acceleration_m_s2.as_ref().unwrap();
-    let mut s = StreamIdentifier::new(t.sample_rate_hz, map.features, true, 1.0);
+    let mut s = StreamIdentifier::new(
+        t.sample_rate_hz,
+        identify::extraction_config(&map.features, opts.method),
+        true,
+        1.0,
+    );
     let mut ids = Vec::new();
     let mut events = Vec::new();
     for (fc, ac) in t.force_n.chunks(block).zip(accel.chunks(block)) {
@@ -85,9 +90,12 @@ fn streaming_gives_the_batch_answer_for_any_block_size() {
                     "the decision sample does not depend on the block size"
                 );
             }
-            // Decided 45 ms after the trigger, well inside a 150 ms trace.
+            // The response map decides the moment its features are complete (the window ends
+            // 19.3 ms after contact): within 25 ms of the first sample's pre-trigger (1-5 ms).
             let at = decided_at.unwrap() as f64 / t.sample_rate_hz;
-            assert!(at < 0.06, "decided at {at} s");
+            if opts.method != identify::Method::PeakToPeak {
+                assert!(at < 0.0275, "decided at {at} s");
+            }
         }
     }
 }

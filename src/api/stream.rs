@@ -149,11 +149,12 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
         feature_set: start.feature_set.unwrap_or_default(),
     };
     let fs = start.sample_rate_hz;
-    let mut ident = StreamIdentifier::new(fs, map.features, with_accel, 2.0);
+    let cfg = identify::extraction_config(&map.features, opts.method);
+    let mut ident = StreamIdentifier::new(fs, cfg, with_accel, 2.0);
     let ch = if with_accel { 2 } else { 1 };
     let ready = serde_json::json!({
         "type": "ready", "map_id": map.id, "sample_rate_hz": fs, "channels": start.channels,
-        "samples_to_decide_after_trigger": crate::identify::features::samples_needed(0, fs, &map.features),
+        "samples_to_decide_after_trigger": crate::identify::features::samples_needed(0, fs, &cfg),
     });
     if socket
         .send(Message::Text(ready.to_string().into()))

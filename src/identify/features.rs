@@ -420,9 +420,11 @@ pub fn trigger_index(force: &[f64]) -> Option<usize> {
 }
 
 /// How many samples from the trace start the extractor reads once the trigger fired at
-/// `trigger`: the feature window plus 20 ms, and at least 45 ms (for the second peak).
+/// `trigger`: up to the end of the feature window (which starts `lead` before t_ref, itself
+/// within a few ms of the trigger), plus 1.5 ms for the peak fits and smoothing at its edge.
+/// This is the moment the features are complete, so a stream decides then.
 pub fn samples_needed(trigger: usize, fs: f64, cfg: &FeatureConfig) -> usize {
-    trigger + ((cfg.lead_s + cfg.window_s + 0.02).max(0.045) * fs).ceil() as usize
+    trigger + ((cfg.lead_s + cfg.window_s + 0.0015) * fs).ceil() as usize
 }
 
 /// Extracts the features from a force trace sampled at `fs` Hz.

@@ -222,6 +222,19 @@ fn energy_and_uncertainty(m: f64, v: f64, cov: &Matrix2<f64>) -> (f64, Uncertain
     )
 }
 
+/// The extractor options a method reads a trace with: the map's for the response map, the
+/// map's with the second-peak search window for peak-to-peak. A stream must buffer with the
+/// same options to get the batch answer.
+pub fn extraction_config(
+    map_cfg: &features::FeatureConfig,
+    method: Method,
+) -> features::FeatureConfig {
+    match method {
+        Method::PeakToPeak => peak_to_peak::extraction_config(map_cfg),
+        _ => *map_cfg,
+    }
+}
+
 /// Identifies the impact in `input` with `map`.
 pub fn identify(
     input: &TraceInput,
@@ -258,18 +271,7 @@ pub fn identify(
             map.rig.initial_gauge_pressure_pa
         ));
     }
-    // Peak-to-peak needs only the peaks: a short window, so short traces qualify.
-    let feat = match method {
-        Method::PeakToPeak => features::extract(
-            &input.force_n,
-            fs,
-            &features::FeatureConfig {
-                window_s: 0.002,
-                ..*cfg
-            },
-        )?,
-        _ => features::extract(&input.force_n, fs, cfg)?,
-    };
+    let feat = features::extract(&input.force_n, fs, &extraction_config(cfg, method))?;
     if feat.baseline_samples == 0 {
         warnings.push("no pre-trigger baseline: the force offset is assumed to be 0".into());
     }

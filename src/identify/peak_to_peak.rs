@@ -157,6 +157,19 @@ fn identify_prepared(
     })
 }
 
+/// How far the second peak is searched for (s from the window start): the extractor's window
+/// for this method. A trace must reach this far past the impact.
+pub const SEARCH_WINDOW_S: f64 = 0.04;
+
+/// The extractor options of this method: the map's, with the window stretched to the
+/// second-peak search horizon.
+pub fn extraction_config(cfg: &FeatureConfig) -> FeatureConfig {
+    FeatureConfig {
+        window_s: SEARCH_WINDOW_S,
+        ..*cfg
+    }
+}
+
 /// Extracts the force features and runs the method.
 pub fn identify(
     force: &[f64],
@@ -164,12 +177,7 @@ pub fn identify(
     fs: f64,
     cal: &Calibration,
 ) -> Result<PeakToPeak, IdentifyError> {
-    // The window must not limit the method: use a short one, only the peaks matter here.
-    let cfg = FeatureConfig {
-        window_s: 0.002,
-        ..FeatureConfig::default()
-    };
-    let feat = extract(force, fs, &cfg)?;
+    let feat = extract(force, fs, &extraction_config(&FeatureConfig::default()))?;
     identify_with(force, accel, fs, &feat, cal)
 }
 
@@ -190,10 +198,7 @@ pub struct Labelled<'a> {
 /// Calibrates (dt1, dt2) on labelled impacts (see the module docs). Impacts to which the
 /// method does not apply are skipped; an error if none is left.
 pub fn calibrate(set: &[Labelled]) -> Result<Calibration, IdentifyError> {
-    let cfg = FeatureConfig {
-        window_s: 0.002,
-        ..FeatureConfig::default()
-    };
+    let cfg = extraction_config(&FeatureConfig::default());
     let prepared: Vec<(&Labelled, Features, Cumulative, Cumulative)> = set
         .iter()
         .filter(|l| l.force.len() == l.accel.len() && l.force.len() >= 32)
