@@ -64,6 +64,8 @@ enum StudyName {
     Window,
     /// Fig. 12: error vs. mass, pressure and velocity.
     ImpactParameters,
+    /// The README's accuracy table (held-out impacts, every method and feature set).
+    Accuracy,
     /// All of the above.
     All,
 }
@@ -1142,6 +1144,9 @@ fn run(cli: Cli) -> Result<(), String> {
                     ],
                     impacts.min(50),
                 )?);
+            }
+            if want(StudyName::Accuracy) {
+                tables.push(st::accuracy(&map, impacts.max(200)));
             }
             if want(StudyName::ImpactParameters) {
                 let many = impactometer::study::identification::default_impacts(impacts * 2, 12);

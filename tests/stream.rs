@@ -23,7 +23,7 @@ fn feed(
     let accel = t.piston_acceleration_m_s2.as_ref().unwrap();
     let mut s = StreamIdentifier::new(
         t.sample_rate_hz,
-        identify::extraction_config(&map.features, opts.method),
+        identify::extraction_config(&map.features, opts.method, opts.feature_set),
         true,
         1.0,
     );

@@ -149,7 +149,7 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
         feature_set: start.feature_set.unwrap_or_default(),
     };
     let fs = start.sample_rate_hz;
-    let cfg = identify::extraction_config(&map.features, opts.method);
+    let cfg = identify::extraction_config(&map.features, opts.method, opts.feature_set);
     let mut ident = StreamIdentifier::new(fs, cfg, with_accel, 2.0);
     let ch = if with_accel { 2 } else { 1 };
     let ready = serde_json::json!({

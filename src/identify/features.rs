@@ -427,6 +427,30 @@ pub fn samples_needed(trigger: usize, fs: f64, cfg: &FeatureConfig) -> usize {
     trigger + ((cfg.lead_s + cfg.window_s + 0.0015) * fs).ceil() as usize
 }
 
+/// How far the second peak is searched for by the `peaks` feature set and by peak-to-peak
+/// (s from the window start); the default window ends before some second peaks.
+pub const SECOND_PEAK_HORIZON_S: f64 = 0.04;
+
+/// `cfg` with its window stretched to [`SECOND_PEAK_HORIZON_S`].
+pub fn second_peak_config(cfg: &FeatureConfig) -> FeatureConfig {
+    FeatureConfig {
+        window_s: cfg.window_s.max(SECOND_PEAK_HORIZON_S),
+        ..*cfg
+    }
+}
+
+/// Replaces the second-peak reading of `feat` by the one over the longer horizon of
+/// [`second_peak_config`], when the trace reaches that far. Maps store this reading; the
+/// `peaks` feature set reads traces the same way.
+pub fn extend_second_peak(force: &[f64], fs: f64, cfg: &FeatureConfig, feat: &mut Features) {
+    if let Ok(long) = extract(force, fs, &second_peak_config(cfg)) {
+        feat.values[F_SECOND_PEAK] = long.values[F_SECOND_PEAK];
+        feat.sigmas[F_SECOND_PEAK] = long.sigmas[F_SECOND_PEAK];
+        feat.second_peak_s = long.second_peak_s;
+        feat.second_peak_confirmed_s = long.second_peak_confirmed_s;
+    }
+}
+
 /// Extracts the features from a force trace sampled at `fs` Hz.
 pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, IdentifyError> {
     let n = force.len();

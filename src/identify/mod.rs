@@ -222,15 +222,16 @@ fn energy_and_uncertainty(m: f64, v: f64, cov: &Matrix2<f64>) -> (f64, Uncertain
     )
 }
 
-/// The extractor options a method reads a trace with: the map's for the response map, the
-/// map's with the second-peak search window for peak-to-peak. A stream must buffer with the
-/// same options to get the batch answer.
+/// The extractor options that bound what a method reads of a trace: the map's for the response
+/// map, the map's with the second-peak search window for peak-to-peak and for the `peaks`
+/// feature set. A stream must buffer as far as these reach to get the batch answer.
 pub fn extraction_config(
     map_cfg: &features::FeatureConfig,
     method: Method,
+    set: FeatureSet,
 ) -> features::FeatureConfig {
-    match method {
-        Method::PeakToPeak => peak_to_peak::extraction_config(map_cfg),
+    match (method, set) {
+        (Method::PeakToPeak, _) | (_, FeatureSet::Peaks) => features::second_peak_config(map_cfg),
         _ => *map_cfg,
     }
 }
@@ -271,7 +272,15 @@ pub fn identify(
             map.rig.initial_gauge_pressure_pa
         ));
     }
-    let feat = features::extract(&input.force_n, fs, &extraction_config(cfg, method))?;
+    let mut feat = match method {
+        Method::PeakToPeak => {
+            features::extract(&input.force_n, fs, &peak_to_peak::extraction_config(cfg))?
+        }
+        _ => features::extract(&input.force_n, fs, cfg)?,
+    };
+    if method != Method::PeakToPeak && opts.feature_set == FeatureSet::Peaks {
+        features::extend_second_peak(&input.force_n, fs, cfg, &mut feat);
+    }
     if feat.baseline_samples == 0 {
         warnings.push("no pre-trigger baseline: the force offset is assumed to be 0".into());
     }

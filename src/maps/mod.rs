@@ -537,13 +537,14 @@ pub fn build_from_simulation<P: Fn() + Sync>(
             ))
         })?;
         let trace = crate::signal::with_pretrigger(&sim.trace, spec.pretrigger_s);
-        let f =
+        let mut f =
             features::extract(&trace.contact_force_n, spec.sample_rate_hz, cfg).map_err(|e| {
                 BuildError(format!(
                     "node p = {} Pa, m = {} kg, v = {} m/s: {e}",
                     ps[ip], ms[im], vs[iv]
                 ))
             })?;
+        features::extend_second_peak(&trace.contact_force_n, spec.sample_rate_hz, cfg, &mut f);
         Ok((
             f.values,
             simulate::Simulation {
@@ -645,8 +646,9 @@ pub fn build_from_measurements(
             drop_height_m: l.drop_height_m,
         };
         let (m, v) = imp.resolve().map_err(|e| at(e.to_string()))?;
-        let f = features::extract(&l.trace.force_n, l.trace.sample_rate_hz, cfg)
+        let mut f = features::extract(&l.trace.force_n, l.trace.sample_rate_hz, cfg)
             .map_err(|e| at(e.to_string()))?;
+        features::extend_second_peak(&l.trace.force_n, l.trace.sample_rate_hz, cfg, &mut f);
         rows.push((p, m, v, f.values));
     }
     type Row = (f64, f64, f64, Vec<f64>);

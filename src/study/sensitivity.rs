@@ -447,3 +447,88 @@ pub fn impact_parameters(map: &MapFile, impacts: &[Impact], bins: usize) -> Vec<
         })
         .collect()
 }
+
+/// The accuracy table of the README: held-out impacts inside the reference map's range
+/// (`default_impacts(n, 42)`), 50 kHz, 50 ms traces, for each method, feature set and noise
+/// level. Rows: one per configuration; columns: mean/worst mass and velocity errors, failures.
+pub fn accuracy(map: &MapFile, n: usize) -> Table {
+    let impacts = super::identification::default_impacts(n, 42);
+    let configs: [(&str, Method, FeatureSet, f64); 5] = [
+        (
+            "response map, waveform, 1% noise",
+            Method::ResponseMap,
+            FeatureSet::Waveform,
+            0.01,
+        ),
+        (
+            "response map, waveform, 3% noise",
+            Method::ResponseMap,
+            FeatureSet::Waveform,
+            0.03,
+        ),
+        (
+            "response map, max_integral, 1% noise",
+            Method::ResponseMap,
+            FeatureSet::MaxIntegral,
+            0.01,
+        ),
+        (
+            "response map, peaks, 1% noise",
+            Method::ResponseMap,
+            FeatureSet::Peaks,
+            0.01,
+        ),
+        (
+            "peak-to-peak, no noise",
+            Method::PeakToPeak,
+            FeatureSet::Waveform,
+            0.0,
+        ),
+    ];
+    let mut rows = Vec::new();
+    let mut dist = Vec::new();
+    for (k, (name, method, set, noise)) in configs.iter().enumerate() {
+        let meas = Measurement {
+            force_noise: *noise,
+            acceleration_noise: *noise,
+            ..Measurement::default()
+        };
+        let out = evaluate(
+            map,
+            &impacts,
+            &meas,
+            &Options {
+                method: *method,
+                feature_set: *set,
+            },
+        );
+        let (m, v) = (
+            mass_errors(&out),
+            stats(out.iter().map(|o| o.velocity_error)),
+        );
+        dist.push(describe(&format!("{name}: mass"), k as f64, &m));
+        dist.push(describe(&format!("{name}: velocity"), k as f64, &v));
+        rows.push((
+            k as f64,
+            vec![m.mean, m.worst, v.mean, v.worst, m.failures as f64],
+        ));
+    }
+    Table {
+        name: "accuracy".into(),
+        title: format!(
+            "Identification accuracy on {n} held-out impacts (rows: {})",
+            configs.iter().map(|c| c.0).collect::<Vec<_>>().join("; ")
+        ),
+        x_label: "configuration".into(),
+        y_label: "relative error".into(),
+        columns: vec![
+            "mass mean".into(),
+            "mass worst".into(),
+            "velocity mean".into(),
+            "velocity worst".into(),
+            "failures".into(),
+        ],
+        rows,
+        distributions: dist,
+    }
+}
