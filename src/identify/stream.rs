@@ -25,7 +25,8 @@ pub enum Event {
         /// Index (since the stream started) of the sample that completed the features.
         sample_index: u64,
     },
-    /// Contact was lost after the decision (force below 1% of the largest force so far).
+    /// Contact was lost after the decision (force below 2% of the largest force so far; regained
+    /// above 5%).
     ContactLost {
         /// Sample index.
         sample_index: u64,
@@ -190,7 +191,14 @@ impl StreamIdentifier {
         if f > self.peak.0 {
             self.peak = (f, index);
         }
-        let contact = f > 0.01 * self.peak.0.max(0.0);
+        // Hysteresis, so that sensor noise around zero force is not a train of contacts: lost
+        // below 2% of the largest force, regained above 5%.
+        let scale = self.peak.0.max(0.0);
+        let contact = if self.in_contact {
+            f > 0.02 * scale
+        } else {
+            f > 0.05 * scale
+        };
         let mut event = Event::None;
         if contact != self.in_contact {
             self.in_contact = contact;
