@@ -301,20 +301,7 @@ where
         {
             return Err(ApiError::unsupported_media(&ct));
         }
-        let limit = req
-            .extensions()
-            .get::<BodyLimit>()
-            .map(|b| b.0)
-            .unwrap_or(0);
-        let bytes = axum::body::Bytes::from_request(req, state)
-            .await
-            .map_err(|e| {
-                if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-                    ApiError::too_large(limit)
-                } else {
-                    ApiError::malformed(format!("could not read the body: {e}"))
-                }
-            })?;
+        let bytes = read_body(req, state).await?;
         match serde_json::from_slice::<T>(&bytes) {
             Ok(v) => Ok(ApiJson(v)),
             Err(e) => Err(match e.classify() {
@@ -327,6 +314,27 @@ where
             }),
         }
     }
+}
+
+/// Reads the whole body within the server's limit: 413 over it, 400 when it cannot be read.
+pub async fn read_body<S: Send + Sync>(
+    req: Request,
+    state: &S,
+) -> Result<axum::body::Bytes, ApiError> {
+    let limit = req
+        .extensions()
+        .get::<BodyLimit>()
+        .map(|b| b.0)
+        .unwrap_or(0);
+    axum::body::Bytes::from_request(req, state)
+        .await
+        .map_err(|e| {
+            if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                ApiError::too_large(limit)
+            } else {
+                ApiError::malformed(format!("could not read the body: {e}"))
+            }
+        })
 }
 
 /// The body limit in force, carried in request extensions for error messages.

@@ -258,20 +258,7 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
             Some(qs) => serde_urlencoded_like(qs)?,
             None => IdentifyQuery::default(),
         };
-        let limit = req
-            .extensions()
-            .get::<super::error::BodyLimit>()
-            .map(|b| b.0)
-            .unwrap_or(0);
-        let bytes = axum::body::Bytes::from_request(req, state)
-            .await
-            .map_err(|e| {
-                if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-                    ApiError::too_large(limit)
-                } else {
-                    ApiError::malformed(format!("could not read the body: {e}"))
-                }
-            })?;
+        let bytes = super::error::read_body(req, state).await?;
         let trace = if mime == "text/csv" {
             crate::ingest::csv(&bytes, q.sample_rate_hz, q.initial_gauge_pressure_pa)?
         } else {
