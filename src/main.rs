@@ -1061,22 +1061,7 @@ fn run(cli: Cli) -> Result<(), String> {
             feature_set,
         } => {
             let map = load_map(&map)?;
-            let bytes = std::fs::read(&trace).map_err(|e| format!("{}: {e}", trace.display()))?;
-            let ext = trace
-                .extension()
-                .and_then(|e| e.to_str())
-                .unwrap_or("")
-                .to_ascii_lowercase();
-            let mut input: TraceInput = match ext.as_str() {
-                "csv" => impactometer::ingest::csv(&bytes, sample_rate_hz, pressure_pa),
-                "uff" | "unv" => impactometer::ingest::uff(&bytes, pressure_pa),
-                _ => serde_json::from_slice(&bytes)
-                    .map_err(|e| impactometer::InvalidField::new("file", e.to_string())),
-            }
-            .map_err(|e| format!("{}: {e}", trace.display()))?;
-            if pressure_pa.is_some() {
-                input.initial_gauge_pressure_pa = pressure_pa;
-            }
+            let input = read_trace_file(&trace, sample_rate_hz, pressure_pa)?;
             let opts = identify::Options {
                 method: match method {
                     MethodArg::Auto => Method::Auto,

@@ -149,13 +149,19 @@ fn outcome(imp: &Impact, r: Result<Identification, IdentifyError>) -> Outcome {
             decision_time_s: Some(id.decision_time_s),
             failure: None,
         },
-        Err(e) => Outcome {
+        Err(e) => Outcome::failed(imp, e.to_string()),
+    }
+}
+
+impl Outcome {
+    fn failed(imp: &Impact, why: String) -> Outcome {
+        Outcome {
             impact: *imp,
             mass_error: None,
             velocity_error: None,
             decision_time_s: None,
-            failure: Some(e.to_string()),
-        },
+            failure: Some(why),
+        }
     }
 }
 
@@ -171,13 +177,7 @@ pub fn evaluate(
         .enumerate()
         .map(|(k, imp)| match measure(&map.rig, imp, meas, k) {
             Ok(input) => outcome(imp, identify::identify(&input, map, opts)),
-            Err(e) => Outcome {
-                impact: *imp,
-                mass_error: None,
-                velocity_error: None,
-                decision_time_s: None,
-                failure: Some(e.to_string()),
-            },
+            Err(e) => Outcome::failed(imp, e.to_string()),
         })
         .collect()
 }
