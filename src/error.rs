@@ -37,6 +37,12 @@ pub enum SimError {
         /// What stopped it.
         reason: String,
     },
+    /// Whoever asked for the work no longer wants it (timeout, closed connection, shutdown).
+    #[error("cancelled at t = {t_s} s: the answer is no longer wanted (time limit, closed connection or shutdown)")]
+    Cancelled {
+        /// Time reached.
+        t_s: f64,
+    },
     /// The state left the physical domain (non-positive chamber volume or pressure).
     #[error("the state left the physical domain at t = {t_s} s: {reason}")]
     Unphysical {

@@ -27,12 +27,14 @@
 //! Nothing in the library touches files, the network or the clock.
 
 pub mod api;
+pub mod cancel;
 pub mod error;
 pub mod identify;
 pub mod ingest;
 pub mod maps;
 pub mod model;
 pub mod rig;
+pub mod service;
 pub mod signal;
 pub mod simulate;
 pub mod solver;

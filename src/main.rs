@@ -145,9 +145,32 @@ enum Command {
         /// Time limit of one request (s).
         #[arg(long, env = "IMPACTOMETER_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
         request_timeout_s: f64,
-        /// Concurrent computations (default: 2 per core).
+        /// Concurrent simulations, strategy optimisations and map builds (default: cores - 1,
+        /// at least 1).
         #[arg(long, env = "IMPACTOMETER_COMPUTE_SLOTS")]
         compute_slots: Option<usize>,
+        /// Concurrent identifications, a budget of their own (default: 2 per core).
+        #[arg(long, env = "IMPACTOMETER_IDENTIFY_SLOTS")]
+        identify_slots: Option<usize>,
+        /// Open connections accepted at once.
+        #[arg(long, env = "IMPACTOMETER_MAX_CONNECTIONS", default_value_t = 1024)]
+        max_connections: usize,
+        /// Time a connection has to send a request head (also the keep-alive idle time) (s).
+        #[arg(long, env = "IMPACTOMETER_HEADER_TIMEOUT_S", default_value_t = 10.0)]
+        header_timeout_s: f64,
+        /// Concurrent WebSocket streams.
+        #[arg(long, env = "IMPACTOMETER_MAX_STREAMS", default_value_t = 128)]
+        max_streams: usize,
+        /// Highest sampling rate of a stream (Hz).
+        #[arg(
+            long,
+            env = "IMPACTOMETER_MAX_STREAM_RATE_HZ",
+            default_value_t = 200_000.0
+        )]
+        max_stream_rate_hz: f64,
+        /// Request-body bytes held in memory at once, over all requests.
+        #[arg(long, env = "IMPACTOMETER_BODY_BUDGET_BYTES", default_value_t = 256 * 1024 * 1024)]
+        body_budget_bytes: usize,
         /// Requests in flight before new ones are shed with 503.
         #[arg(long, env = "IMPACTOMETER_MAX_IN_FLIGHT", default_value_t = 1024)]
         max_in_flight: usize,
@@ -596,6 +619,12 @@ fn run(cli: Cli) -> Result<(), String> {
             body_limit_bytes,
             request_timeout_s,
             compute_slots,
+            identify_slots,
+            max_connections,
+            header_timeout_s,
+            max_streams,
+            max_stream_rate_hz,
+            body_budget_bytes,
             max_in_flight,
             api_key,
             log_format,
@@ -618,16 +647,38 @@ fn run(cli: Cli) -> Result<(), String> {
             if body_limit_bytes < 1024 {
                 return Err("--body-limit-bytes: accepted at least 1024".into());
             }
+            if !(header_timeout_s.is_finite()
+                && header_timeout_s > 0.0
+                && header_timeout_s <= 3600.0)
+            {
+                return Err("--header-timeout-s: accepted (0, 3600]".into());
+            }
+            let (lo, hi) = impactometer::identify::TRACE_RATE_RANGE_HZ;
+            if !(max_stream_rate_hz.is_finite() && (lo..=hi).contains(&max_stream_rate_hz)) {
+                return Err(format!("--max-stream-rate-hz: accepted [{lo}, {hi}]"));
+            }
+            if body_budget_bytes < body_limit_bytes {
+                return Err("--body-budget-bytes: accepted at least --body-limit-bytes".into());
+            }
             let loaded = load_maps_dir(&maps)?;
             let mut config = impactometer::api::Config {
                 body_limit_bytes,
+                body_budget_bytes,
                 request_timeout: std::time::Duration::from_secs_f64(request_timeout_s),
+                header_read_timeout: std::time::Duration::from_secs_f64(header_timeout_s),
                 max_in_flight,
+                max_connections: max_connections.max(1),
+                max_streams: max_streams.max(1),
                 api_key: api_key.filter(|k| !k.is_empty()),
                 ..Default::default()
             };
+            config.limits.max_stream_sample_rate_hz = max_stream_rate_hz;
             if let Some(n) = compute_slots {
                 config.compute_slots = n.max(1);
+                config.limits.build_threads = n.max(1);
+            }
+            if let Some(n) = identify_slots {
+                config.identify_slots = n.max(1);
             }
             let strategy = {
                 use impactometer::strategy::map::StrategyMap;
@@ -650,8 +701,15 @@ fn run(cli: Cli) -> Result<(), String> {
             rt.block_on(async move {
                 let listener = tokio::net::TcpListener::bind(&addr).await.map_err(|e| format!("--addr {addr}: {e}"))?;
                 let local = listener.local_addr().map_err(|e| e.to_string())?;
-                tracing::info!(addr = %local, maps = state.maps.read().map(|m| m.len()).unwrap_or(0), "impactometer listening");
-                impactometer::api::run(listener, impactometer::api::app(state), impactometer::api::shutdown_signal())
+                tracing::info!(addr = %local, maps = state.service.map_count(), "impactometer listening");
+                let config = state.config.clone();
+                let app = impactometer::api::app(state.clone());
+                let shutdown = async move {
+                    impactometer::api::shutdown_signal().await;
+                    // Cancel computations in flight and close open streams with 1001.
+                    state.begin_shutdown();
+                };
+                impactometer::api::run_with(listener, app, shutdown, &config)
                     .await
                     .map_err(|e| e.to_string())?;
                 tracing::info!("stopped");
@@ -1074,7 +1132,20 @@ fn run(cli: Cli) -> Result<(), String> {
                     FeatureSetArg::Waveform => FeatureSet::Waveform,
                 },
             };
-            let r = identify::identify(&input, &map, &opts).map_err(|e| e.to_string())?;
+            let service = impactometer::service::Service::new(
+                vec![map],
+                Some(load_strategy_map()?),
+                impactometer::service::Limits::local(),
+            );
+            let r = service
+                .identify(
+                    &input,
+                    &impactometer::service::IdentifyOptions {
+                        map_id: None,
+                        options: opts,
+                    },
+                )
+                .map_err(|e| e.to_string())?;
             let mut s = serde_json::to_string_pretty(&r).map_err(|e| e.to_string())?;
             s.push('\n');
             write_out(&None, &s)

@@ -201,6 +201,13 @@ impl Scenario {
         }
     }
 
+    /// Samples per channel the simulation returns, pre-trigger included (`None` when the
+    /// duration, pre-trigger or rate is not a finite, non-negative number).
+    pub fn sample_count(&self) -> Option<usize> {
+        let x = (self.duration_s + self.pretrigger_s) * self.sample_rate_hz;
+        (x.is_finite() && x >= 0.0 && x < 1e15).then(|| x.floor() as usize + 1)
+    }
+
     /// Validates every field; returns (M1, V0) on success.
     pub fn validate(&self) -> Result<(f64, f64), InvalidField> {
         self.rig
@@ -229,8 +236,7 @@ impl Scenario {
                 format!("got {}, accepted: [0, 1] s", self.pretrigger_s),
             ));
         }
-        let samples =
-            ((self.duration_s + self.pretrigger_s) * self.sample_rate_hz).floor() as usize + 1;
+        let samples = self.sample_count().unwrap_or(usize::MAX);
         if samples > MAX_SAMPLES {
             return Err(InvalidField::new(
                 "sample_rate_hz",

@@ -157,17 +157,40 @@ impl ApiError {
         Self::new(StatusCode::CONFLICT, "conflict", "Conflict", detail)
     }
 
-    /// 503: the compute pool is saturated; retry later.
-    pub fn overloaded() -> Self {
+    /// 503: a budget (slots, bodies, streams, connections) is exhausted; retry later.
+    pub fn overloaded(what: impl Into<String>) -> Self {
         ApiError {
             retry_after: Some(1),
             ..Self::new(
                 StatusCode::SERVICE_UNAVAILABLE,
                 "overloaded",
                 "Server overloaded",
-                "all compute slots are busy; retry shortly",
+                format!("{}; retry shortly", what.into()),
             )
         }
+    }
+
+    /// 503: the server is stopping; the work was cancelled.
+    pub fn shutting_down() -> Self {
+        ApiError {
+            retry_after: Some(1),
+            ..Self::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "shutting-down",
+                "Server shutting down",
+                "the server is stopping; the computation was cancelled: retry on another replica or after the restart",
+            )
+        }
+    }
+
+    /// 415: a compressed request body.
+    pub fn encoded_body(encoding: &str) -> Self {
+        Self::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported-content-encoding",
+            "Unsupported content encoding",
+            format!("Content-Encoding {encoding:?} is not accepted: send the body uncompressed (identity); the body limit applies to what is sent"),
+        )
     }
 
     /// 503: the request did not finish within the server's time limit.
@@ -210,6 +233,26 @@ impl ApiError {
     }
 }
 
+impl From<crate::service::ServiceError> for ApiError {
+    fn from(e: crate::service::ServiceError) -> Self {
+        use crate::service::ServiceError as E;
+        match e {
+            E::Invalid(f) => f.into(),
+            E::UnknownMap { id, known } => ApiError::unknown_map(&id, &known),
+            E::Identify(e) => e.into(),
+            E::Simulation(e) => e.into(),
+            E::Conflict(d) => ApiError::conflict(d),
+            E::Build(d) if d.starts_with("cancelled") => ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "cancelled",
+                "Work cancelled",
+                d,
+            ),
+            E::Build(d) => ApiError::invalid("source", d),
+        }
+    }
+}
+
 impl From<InvalidField> for ApiError {
     fn from(e: InvalidField) -> Self {
         ApiError::invalid(e.field, e.message)
@@ -220,6 +263,15 @@ impl From<SimError> for ApiError {
     fn from(e: SimError) -> Self {
         match e {
             SimError::Invalid(f) => f.into(),
+            SimError::Cancelled { .. } => ApiError {
+                retry_after: Some(1),
+                ..ApiError::new(
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    "cancelled",
+                    "Work cancelled",
+                    e.to_string(),
+                )
+            },
             other => ApiError::new(
                 StatusCode::UNPROCESSABLE_ENTITY,
                 "simulation-failed",
@@ -246,6 +298,12 @@ impl From<IdentifyError> for ApiError {
                 "No impact found",
                 d,
             ),
+            IdentifyError::OnsetMissed(d) => ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "onset-missed",
+                "Impact onset missed",
+                d,
+            ),
             IdentifyError::NotApplicable(d) => ApiError::new(
                 StatusCode::UNPROCESSABLE_ENTITY,
                 "method-not-applicable",
@@ -258,7 +316,9 @@ impl From<IdentifyError> for ApiError {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let body = serde_json::to_vec(&self.problem()).unwrap_or_default();
+        let body = serde_json::to_vec(&self.problem()).unwrap_or_else(|e| {
+            format!("{{\"type\":\"/problems/internal\",\"title\":\"Internal server error\",\"status\":500,\"detail\":\"the problem document could not be serialised: {e}\"}}").into_bytes()
+        });
         let mut resp = (self.status, body).into_response();
         resp.headers_mut().insert(
             header::CONTENT_TYPE,
@@ -301,32 +361,88 @@ where
         {
             return Err(ApiError::unsupported_media(&ct));
         }
-        let bytes = read_body(req, state).await?;
-        match serde_json::from_slice::<T>(&bytes) {
-            Ok(v) => Ok(ApiJson(v)),
-            Err(e) => Err(match e.classify() {
-                serde_json::error::Category::Data => ApiError::schema(e.to_string()),
-                // Valid JSON syntax, but a number no f64 can hold (JSON has no NaN or Inf).
-                _ if e.to_string().starts_with("number out of range") => {
-                    ApiError::schema(format!("{e}: numbers must be finite"))
+        let (bytes, _room) = read_body(req, state).await?;
+        parse_json(&bytes).map(ApiJson)
+    }
+}
+
+/// Parses a JSON body, naming the field at fault: 422 for a body of the wrong shape (with the
+/// JSON path), 400 for malformed JSON (with the path reached, and a word on NaN and Infinity,
+/// which JSON does not have).
+pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    let r = serde_path_to_error::deserialize::<_, T>(&mut de);
+    match r {
+        Ok(v) => de
+            .end()
+            .map(|_| v)
+            .map_err(|e| ApiError::malformed(format!("after the JSON value: {e}"))),
+        Err(e) => {
+            let path = e.path().to_string();
+            let field = (path != "." && !path.is_empty()).then_some(path);
+            let inner = e.into_inner();
+            let msg = inner.to_string();
+            let mut err = match inner.classify() {
+                serde_json::error::Category::Data => {
+                    let what = if msg.starts_with("invalid type: null") {
+                        format!("null is not accepted here ({msg})")
+                    } else {
+                        msg
+                    };
+                    match &field {
+                        Some(f) => ApiError::schema(format!("{f}: {what}")),
+                        None => ApiError::schema(what),
+                    }
                 }
-                _ => ApiError::malformed(e.to_string()),
-            }),
+                // Valid JSON syntax, but a number no f64 can hold (JSON has no NaN or Inf).
+                _ if msg.starts_with("number out of range") => ApiError::schema(format!(
+                    "{}{msg}: numbers must be finite",
+                    field.as_ref().map(|f| format!("{f}: ")).unwrap_or_default()
+                )),
+                _ => {
+                    let hint = if msg.starts_with("expected value") && field.is_some() {
+                        ": not a JSON value; JSON has no NaN or Infinity, send finite numbers only"
+                    } else {
+                        ""
+                    };
+                    match &field {
+                        Some(f) => ApiError::malformed(format!("{f}: {msg}{hint}")),
+                        None => ApiError::malformed(msg),
+                    }
+                }
+            };
+            err.field = field;
+            Err(err)
         }
     }
 }
 
 /// Reads the whole body within the server's limit: 413 over it, 400 when it cannot be read.
+///
+/// Before reading, it waits for room in the server's body budget for the declared length (or
+/// the limit, when none is declared); the returned permit holds that room until dropped.
 pub async fn read_body<S: Send + Sync>(
     req: Request,
     state: &S,
-) -> Result<axum::body::Bytes, ApiError> {
+) -> Result<(axum::body::Bytes, Option<tokio::sync::OwnedSemaphorePermit>), ApiError> {
     let limit = req
         .extensions()
         .get::<BodyLimit>()
         .map(|b| b.0)
         .unwrap_or(0);
-    axum::body::Bytes::from_request(req, state)
+    let room = match req.extensions().get::<std::sync::Arc<super::AppState>>() {
+        Some(app) => {
+            let declared = req
+                .headers()
+                .get(header::CONTENT_LENGTH)
+                .and_then(|v| v.to_str().ok())
+                .and_then(|v| v.trim().parse::<usize>().ok())
+                .unwrap_or(limit);
+            Some(app.body_room(declared.min(limit.max(1))).await?)
+        }
+        None => None,
+    };
+    let bytes = axum::body::Bytes::from_request(req, state)
         .await
         .map_err(|e| {
             if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
@@ -334,7 +450,8 @@ pub async fn read_body<S: Send + Sync>(
             } else {
                 ApiError::malformed(format!("could not read the body: {e}"))
             }
-        })
+        })?;
+    Ok((bytes, room))
 }
 
 /// The body limit in force, carried in request extensions for error messages.

@@ -10,16 +10,19 @@ use serde::{Deserialize, Serialize};
 use utoipa::{OpenApi, ToSchema};
 
 use super::error::{ApiError, ApiJson, Problem};
-use super::AppState;
-use crate::identify::features::{FeatureConfig, FeatureSet};
-use crate::identify::{self, Identification, Method as IdMethod, Options, TraceInput};
-use crate::maps::{self, Generation, LabelledTrace, MapFile, SimulationSpec};
+use super::{AppState, Work};
+use crate::identify::features::FeatureSet;
+use crate::identify::{Identification, Method as IdMethod, Options, TraceInput};
 use crate::rig::Rig;
+use crate::service::IdentifyOptions;
+pub use crate::service::{
+    AxisInfo, BuildMapRequest, Histories, MapInfo, MapSource, StrategyRequest, StrategyResponse,
+};
 use crate::signal::analysis::{self, Summary};
 use crate::signal::Trace;
 use crate::simulate::{self, Scenario};
 use crate::solver::Stats;
-use crate::strategy::{self, Recommendation, StrategyOptions};
+use crate::strategy::Recommendation;
 
 /// A trace to identify.
 #[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
@@ -28,9 +31,10 @@ pub struct IdentifyRequest {
     /// Sampling rate of both channels (Hz), 1e3 to 1e6.
     pub sample_rate_hz: f64,
     /// Contact force (N), pre-trigger baseline included; 32 to 1,000,000 samples.
+    #[serde(deserialize_with = "crate::identify::samples::required")]
     pub force_n: Vec<f64>,
     /// Piston acceleration (m/s^2), same length; needed by `peak_to_peak`.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "crate::identify::samples::optional")]
     pub piston_acceleration_m_s2: Option<Vec<f64>>,
     /// Initial gauge pressure (Pa); default: the map rig's.
     #[serde(default)]
@@ -44,52 +48,6 @@ pub struct IdentifyRequest {
     /// Map to use (default: the server's default map, `reference`).
     #[serde(default)]
     pub map_id: Option<String>,
-}
-
-/// A valve strategy for one impact.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct StrategyRequest {
-    /// Striking mass (kg).
-    pub mass_kg: f64,
-    /// Impact velocity (m/s); or `drop_height_m`.
-    #[serde(default)]
-    pub velocity_m_s: Option<f64>,
-    /// Drop height (m).
-    #[serde(default)]
-    pub drop_height_m: Option<f64>,
-    /// Initial gauge pressure (Pa); default: the reference rig's.
-    #[serde(default)]
-    pub initial_gauge_pressure_pa: Option<f64>,
-    /// Decision instant, valve lag, stroke margin, regulator gain.
-    #[serde(default)]
-    pub options: Option<StrategyOptions>,
-    /// Optimise by direct simulation and return the three force histories (slower), instead
-    /// of interpolating the strategy map.
-    #[serde(default)]
-    pub simulate: bool,
-}
-
-/// The contact force under each strategy, sampled at 10 kHz from first contact.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-pub struct Histories {
-    /// Sampling rate (Hz).
-    pub sample_rate_hz: f64,
-    /// Valve closed (N).
-    pub closed_contact_force_n: Vec<f64>,
-    /// Best constant opening (N).
-    pub constant_opening_contact_force_n: Vec<f64>,
-    /// Real-time control (N).
-    pub real_time_contact_force_n: Vec<f64>,
-}
-
-/// The recommendation, and the force histories when simulated.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-pub struct StrategyResponse {
-    /// The recommended strategy and the three predictions.
-    pub recommendation: Recommendation,
-    /// Force histories (with `simulate: true`).
-    pub histories: Option<Histories>,
 }
 
 /// The identification, with the server's compute time and the valve recommendation.
@@ -117,74 +75,6 @@ pub struct SimulateResponse {
     pub solver: Stats,
 }
 
-/// A loaded map: identity, ranges and provenance.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-pub struct MapInfo {
-    /// Identifier.
-    pub id: String,
-    /// Description.
-    pub description: String,
-    /// SHA-256 checksum of the map document.
-    pub checksum: String,
-    /// Initial gauge pressure range [min, max] (Pa) and node count.
-    pub pressure_pa: AxisInfo,
-    /// Mass range (kg).
-    pub mass_kg: AxisInfo,
-    /// Velocity range (m/s).
-    pub velocity_m_s: AxisInfo,
-    /// Feature names.
-    pub features: Vec<String>,
-    /// Extractor options.
-    pub feature_config: FeatureConfig,
-    /// The rig it was made for.
-    pub rig: Rig,
-    /// How it was made.
-    pub generation: Generation,
-}
-
-/// One axis of a map.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-pub struct AxisInfo {
-    /// Lowest node.
-    pub min: f64,
-    /// Highest node.
-    pub max: f64,
-    /// Number of nodes.
-    pub nodes: usize,
-}
-
-/// How to build a new map.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-#[serde(tag = "source", rename_all = "snake_case", deny_unknown_fields)]
-pub enum MapSource {
-    /// Simulate a grid on the project's simulator.
-    Simulation {
-        /// The grid and simulation settings.
-        settings: SimulationSpec,
-    },
-    /// From labelled measured traces covering a full grid.
-    Measurements {
-        /// The traces.
-        traces: Vec<LabelledTrace>,
-    },
-}
-
-/// A request to build and load a map.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct BuildMapRequest {
-    /// New map's id: 1-64 of a-z, 0-9, `-`, `_`.
-    pub id: String,
-    /// Description.
-    #[serde(default)]
-    pub description: String,
-    /// Rig (partial; defaults from the reference rig).
-    #[serde(default)]
-    pub rig: Rig,
-    /// Where the map comes from.
-    pub source: MapSource,
-}
-
 /// Liveness/readiness.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct Health {
@@ -194,29 +84,10 @@ pub struct Health {
     pub maps: usize,
 }
 
-fn info(m: &MapFile) -> MapInfo {
-    let ax = |a: &crate::identify::response_map::Axis| AxisInfo {
-        min: a.min(),
-        max: a.max(),
-        nodes: a.len(),
-    };
-    MapInfo {
-        id: m.id.clone(),
-        description: m.description.clone(),
-        checksum: m.checksum.clone(),
-        pressure_pa: ax(&m.map.pressure),
-        mass_kg: ax(&m.map.mass),
-        velocity_m_s: ax(&m.map.velocity),
-        features: m.features.names(),
-        feature_config: m.features,
-        rig: m.rig,
-        generation: m.generation.clone(),
-    }
-}
-
 /// Query parameters of `POST /v1/identify` for CSV and UFF bodies (JSON bodies carry them inside).
 #[derive(Debug, Clone, Default, Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
 pub struct IdentifyQuery {
     /// Sampling rate (Hz), for a CSV without a `time_s` column.
     pub sample_rate_hz: Option<f64>,
@@ -230,8 +101,12 @@ pub struct IdentifyQuery {
     pub map_id: Option<String>,
 }
 
-/// The identify body in any accepted format, as an [`IdentifyRequest`].
-pub struct TraceBody(pub IdentifyRequest);
+/// The identify body in any accepted format, as an [`IdentifyRequest`], with the room it
+/// holds in the server's body budget until the answer is sent.
+pub struct TraceBody(
+    pub IdentifyRequest,
+    pub Option<tokio::sync::OwnedSemaphorePermit>,
+);
 
 impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
     type Rejection = ApiError;
@@ -244,65 +119,36 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
             .unwrap_or("")
             .to_ascii_lowercase();
         let mime = ct.split(';').next().unwrap_or("").trim().to_string();
-        if mime == "application/json"
-            || mime.is_empty()
-            || !matches!(
-                mime.as_str(),
-                "text/csv" | "application/x-uff" | "application/octet-stream"
-            )
-        {
+        if !matches!(
+            mime.as_str(),
+            "text/csv" | "application/x-uff" | "application/octet-stream"
+        ) {
             let ApiJson(r) = ApiJson::<IdentifyRequest>::from_request(req, state).await?;
-            return Ok(TraceBody(r));
+            return Ok(TraceBody(r, None));
         }
-        let q: IdentifyQuery = match req.uri().query() {
-            Some(qs) => serde_urlencoded_like(qs)?,
-            None => IdentifyQuery::default(),
-        };
-        let bytes = super::error::read_body(req, state).await?;
+        let q = axum::extract::Query::<IdentifyQuery>::try_from_uri(req.uri())
+            .map_err(|e| ApiError::invalid("query", format!("{}; accepted: sample_rate_hz, initial_gauge_pressure_pa, method, feature_set, map_id", e.body_text())))?
+            .0;
+        let (bytes, room) = super::error::read_body(req, state).await?;
         let trace = if mime == "text/csv" {
             crate::ingest::csv(&bytes, q.sample_rate_hz, q.initial_gauge_pressure_pa)?
         } else {
             crate::ingest::uff(&bytes, q.initial_gauge_pressure_pa)?
         };
-        Ok(TraceBody(IdentifyRequest {
-            sample_rate_hz: trace.sample_rate_hz,
-            force_n: trace.force_n,
-            piston_acceleration_m_s2: trace.piston_acceleration_m_s2,
-            initial_gauge_pressure_pa: trace.initial_gauge_pressure_pa,
-            method: q.method,
-            feature_set: q.feature_set,
-            map_id: q.map_id,
-        }))
+        drop(bytes);
+        Ok(TraceBody(
+            IdentifyRequest {
+                sample_rate_hz: trace.sample_rate_hz,
+                force_n: trace.force_n,
+                piston_acceleration_m_s2: trace.piston_acceleration_m_s2,
+                initial_gauge_pressure_pa: trace.initial_gauge_pressure_pa,
+                method: q.method,
+                feature_set: q.feature_set,
+                map_id: q.map_id,
+            },
+            room,
+        ))
     }
-}
-
-fn word<T: serde::de::DeserializeOwned>(k: &str, v: &str) -> Result<T, ApiError> {
-    serde_json::from_value(serde_json::Value::String(v.to_string()))
-        .map_err(|_| ApiError::invalid(k.to_string(), format!("{v:?} is not accepted")))
-}
-
-fn serde_urlencoded_like(qs: &str) -> Result<IdentifyQuery, ApiError> {
-    let mut q = IdentifyQuery::default();
-    for pair in qs.split('&').filter(|p| !p.is_empty()) {
-        let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
-        let num = |v: &str| {
-            v.parse::<f64>()
-                .ok()
-                .filter(|x| x.is_finite())
-                .ok_or_else(|| {
-                    ApiError::invalid(k.to_string(), format!("{v:?} is not a finite number"))
-                })
-        };
-        match k {
-            "sample_rate_hz" => q.sample_rate_hz = Some(num(v)?),
-            "initial_gauge_pressure_pa" => q.initial_gauge_pressure_pa = Some(num(v)?),
-            "method" => q.method = Some(word(k, v)?),
-            "feature_set" => q.feature_set = Some(word(k, v)?),
-            "map_id" => q.map_id = Some(v.to_string()),
-            other => return Err(ApiError::invalid(other.to_string(), "unknown query parameter; accepted: sample_rate_hz, initial_gauge_pressure_pa, method, feature_set, map_id")),
-        }
-    }
-    Ok(q)
 }
 
 /// Identify the impact in a trace: JSON, CSV (a header row with the rig doc's channel names,
@@ -325,66 +171,36 @@ fn serde_urlencoded_like(qs: &str) -> Result<IdentifyQuery, ApiError> {
 )]
 pub async fn identify(
     State(state): State<Arc<AppState>>,
-    TraceBody(req): TraceBody,
+    TraceBody(req, _room): TraceBody,
 ) -> Result<Json<IdentifyResponse>, ApiError> {
-    let map = state.map(req.map_id.as_deref())?;
     let input = TraceInput {
         sample_rate_hz: req.sample_rate_hz,
         force_n: req.force_n,
         piston_acceleration_m_s2: req.piston_acceleration_m_s2,
         initial_gauge_pressure_pa: req.initial_gauge_pressure_pa,
     };
-    input.validate()?;
-    let opts = Options {
-        method: req.method.unwrap_or_default(),
-        feature_set: req.feature_set.unwrap_or_default(),
+    let opts = IdentifyOptions {
+        map_id: req.map_id,
+        options: Options {
+            method: req.method.unwrap_or_default(),
+            feature_set: req.feature_set.unwrap_or_default(),
+        },
     };
-    let map_rig = map.rig;
+    let st = state.clone();
     let (result, micros) = state
-        .compute(move || {
+        .compute(Work::Identify, move || {
             let t0 = std::time::Instant::now();
-            let r = identify::identify(&input, &map, &opts);
+            let r = st.service.identify(&input, &opts);
             (r, t0.elapsed().as_secs_f64() * 1e6)
         })
         .await?;
-    let mut identification = result?;
-    state.metrics.identified(identification.method);
-    let valve_strategy = match &state.strategy {
-        Some(sm) if same_rig(&sm.rig, &map_rig) => {
-            let mut rec = sm.recommend(
-                identification.initial_gauge_pressure_pa,
-                identification.mass_kg,
-                identification.velocity_m_s,
-            );
-            if identification.decision_time_s > sm.options.decision_time_s + 1e-3 {
-                rec.note = format!(
-                    "the features were complete at {:.1} ms, later than the {:.1} ms the strategy map assumes: {}",
-                    identification.decision_time_s * 1e3,
-                    sm.options.decision_time_s * 1e3,
-                    rec.note
-                );
-            }
-            Some(rec)
-        }
-        _ => {
-            identification
-                .warnings
-                .push("no strategy map for this map's rig: no valve recommendation".into());
-            None
-        }
-    };
+    let outcome = result?;
+    state.metrics.identified(outcome.identification.method);
     Ok(Json(IdentifyResponse {
-        identification,
+        identification: outcome.identification,
         compute_time_us: micros,
-        valve_strategy,
+        valve_strategy: outcome.valve_strategy,
     }))
-}
-
-/// Rigs equal in everything but the charge (the strategy map spans pressures).
-fn same_rig(a: &Rig, b: &Rig) -> bool {
-    let mut a = *a;
-    a.initial_gauge_pressure_pa = b.initial_gauge_pressure_pa;
-    a == *b
 }
 
 /// Recommend a valve strategy for an impact: interpolated from the strategy map, or optimised
@@ -405,51 +221,16 @@ pub async fn strategy(
     State(state): State<Arc<AppState>>,
     ApiJson(req): ApiJson<StrategyRequest>,
 ) -> Result<Json<StrategyResponse>, ApiError> {
-    let (m, v) = crate::rig::Impact {
-        mass_kg: req.mass_kg,
-        velocity_m_s: req.velocity_m_s,
-        drop_height_m: req.drop_height_m,
-    }
-    .resolve()?;
-    let mut rig = Rig::default();
-    if let Some(p) = req.initial_gauge_pressure_pa {
-        rig.initial_gauge_pressure_pa = p;
-    }
-    rig.validate()
-        .map_err(|e| ApiError::invalid(format!("rig.{}", e.field), e.message))?;
+    state.service.check_strategy(&req)?;
     if !req.simulate {
-        let sm = state.strategy.clone().ok_or_else(|| {
-            ApiError::invalid("simulate", "no strategy map is loaded: send simulate: true")
-        })?;
-        if req.options.is_some_and(|o| o != sm.options) {
-            return Err(ApiError::invalid("options", "the strategy map was made with other options: send simulate: true to optimise with these"));
-        }
-        return Ok(Json(StrategyResponse {
-            recommendation: sm.recommend(rig.initial_gauge_pressure_pa, m, v),
-            histories: None,
-        }));
+        // Interpolating the strategy map costs microseconds: no slot needed.
+        return Ok(Json(state.service.strategy(&req)?));
     }
-    let opts = req.options.unwrap_or_default();
-    opts.validate(&rig)?;
-    let (rec, hist) = state
-        .compute(move || -> Result<_, crate::SimError> {
-            let rec = strategy::optimize(&rig, m, v, &opts)?;
-            let [c, k, r] = strategy::histories(&rig, m, v, &rec, &opts)?;
-            Ok((
-                rec,
-                Histories {
-                    sample_rate_hz: c.sample_rate_hz,
-                    closed_contact_force_n: c.contact_force_n,
-                    constant_opening_contact_force_n: k.contact_force_n,
-                    real_time_contact_force_n: r.contact_force_n,
-                },
-            ))
-        })
+    let st = state.clone();
+    let r = state
+        .compute(Work::Heavy, move || st.service.strategy(&req))
         .await??;
-    Ok(Json(StrategyResponse {
-        recommendation: rec,
-        histories: Some(hist),
-    }))
+    Ok(Json(r))
 }
 
 /// Simulate one impact on the rig.
@@ -470,34 +251,16 @@ pub async fn simulate(
     headers: HeaderMap,
     ApiJson(scenario): ApiJson<Scenario>,
 ) -> Result<Response, ApiError> {
-    scenario.validate()?;
-    let cfg = &state.config;
-    if scenario.duration_s > cfg.max_simulation_duration_s {
-        return Err(ApiError::invalid(
-            "duration_s",
-            format!(
-                "got {}, accepted: at most {} s on this server",
-                scenario.duration_s, cfg.max_simulation_duration_s
-            ),
-        ));
-    }
-    let samples = ((scenario.duration_s + scenario.pretrigger_s) * scenario.sample_rate_hz).floor()
-        as usize
-        + 1;
-    if samples > cfg.max_simulation_samples {
-        return Err(ApiError::invalid(
-            "sample_rate_hz",
-            format!("(duration_s + pretrigger_s) * sample_rate_hz gives {samples} samples, accepted: at most {} on this server", cfg.max_simulation_samples),
-        ));
-    }
+    state.service.check_scenario(&scenario)?;
     let csv = headers
         .get(header::ACCEPT)
         .and_then(|v| v.to_str().ok())
         .map(|a| a.contains("text/csv"))
         .unwrap_or(false);
     let stroke = scenario.rig.stroke_m;
+    let st = state.clone();
     let sim = state
-        .compute(move || simulate::simulate(&scenario))
+        .compute(Work::Heavy, move || st.service.simulate(&scenario))
         .await??;
     if csv {
         let mut resp = sim.trace.to_csv().into_response();
@@ -519,8 +282,7 @@ pub async fn simulate(
 /// List the loaded maps.
 #[utoipa::path(get, path = "/v1/maps", tag = "maps", responses((status = 200, description = "Loaded maps", body = Vec<MapInfo>)))]
 pub async fn list_maps(State(state): State<Arc<AppState>>) -> Json<Vec<MapInfo>> {
-    let maps = state.maps.read().unwrap_or_else(|p| p.into_inner());
-    Json(maps.values().map(|m| info(m)).collect())
+    Json(state.service.list_maps())
 }
 
 /// One loaded map.
@@ -536,17 +298,11 @@ pub async fn get_map(
     State(state): State<Arc<AppState>>,
     Path(id): Path<String>,
 ) -> Result<Json<MapInfo>, ApiError> {
-    let maps = state.maps.read().unwrap_or_else(|p| p.into_inner());
-    maps.get(&id)
-        .map(|m| Json(info(m)))
-        .ok_or_else(|| ApiError::not_found(format!("no map {id:?} is loaded")))
-}
-
-fn valid_id(id: &str) -> bool {
-    (1..=64).contains(&id.len())
-        && id
-            .bytes()
-            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_')
+    state
+        .service
+        .map(Some(&id))
+        .map(|m| Json(crate::service::map_info(&m)))
+        .map_err(|_| ApiError::not_found(format!("no map {id:?} is loaded")))
 }
 
 /// Build a map (by simulation or from labelled traces) and load it. Needs the API key when the
@@ -568,118 +324,17 @@ fn valid_id(id: &str) -> bool {
 )]
 pub async fn post_map(
     State(state): State<Arc<AppState>>,
-    headers: HeaderMap,
     ApiJson(req): ApiJson<BuildMapRequest>,
 ) -> Result<Response, ApiError> {
-    if let Some(key) = &state.config.api_key {
-        let given = headers
-            .get("x-api-key")
-            .and_then(|v| v.to_str().ok())
-            .map(|s| s.to_string())
-            .or_else(|| {
-                headers
-                    .get(header::AUTHORIZATION)
-                    .and_then(|v| v.to_str().ok())
-                    .and_then(|s| s.strip_prefix("Bearer "))
-                    .map(|s| s.to_string())
-            });
-        if given.as_deref() != Some(key.as_str()) {
-            return Err(ApiError::unauthorized());
-        }
-    }
-    if !valid_id(&req.id) {
-        return Err(ApiError::invalid(
-            "id",
-            "accepted: 1 to 64 characters of a-z, 0-9, '-', '_'",
-        ));
-    }
-    req.rig
-        .validate()
-        .map_err(|e| ApiError::invalid(format!("rig.{}", e.field), e.message))?;
-    {
-        let maps = state.maps.read().unwrap_or_else(|p| p.into_inner());
-        if maps.contains_key(&req.id) {
-            return Err(ApiError::conflict(format!(
-                "a map {:?} is already loaded",
-                req.id
-            )));
-        }
-        if maps.len() >= state.config.max_maps {
-            return Err(ApiError::conflict(format!(
-                "the server holds its maximum of {} maps",
-                state.config.max_maps
-            )));
-        }
-    }
-    if let MapSource::Simulation { settings } = &req.source {
-        let n = settings.scenarios();
-        if n > state.config.max_map_scenarios {
-            return Err(ApiError::invalid(
-                "source.settings",
-                format!(
-                    "{n} scenarios, accepted: at most {} on this server",
-                    state.config.max_map_scenarios
-                ),
-            ));
-        }
-        if !(settings.duration_s.is_finite()
-            && settings.duration_s > 0.0
-            && settings.duration_s <= state.config.max_simulation_duration_s)
-        {
-            return Err(ApiError::invalid(
-                "source.settings.duration_s",
-                format!(
-                    "accepted: (0, {}] s",
-                    state.config.max_simulation_duration_s
-                ),
-            ));
-        }
-        if !(settings.sample_rate_hz.is_finite() && (1e3..=2e5).contains(&settings.sample_rate_hz))
-        {
-            return Err(ApiError::invalid(
-                "source.settings.sample_rate_hz",
-                "accepted: [1000, 200000] Hz",
-            ));
-        }
-        if !(settings.pretrigger_s.is_finite() && (0.0..=0.05).contains(&settings.pretrigger_s)) {
-            return Err(ApiError::invalid(
-                "source.settings.pretrigger_s",
-                "accepted: [0, 0.05] s",
-            ));
-        }
-        settings.tolerances.validate()?;
-    }
-    let cfg = FeatureConfig::default();
-    let BuildMapRequest {
-        id,
-        description,
-        rig,
-        source,
-    } = req;
+    state.service.check_build(&req)?;
+    let st = state.clone();
     let built = state
-        .compute(move || match source {
-            MapSource::Simulation { settings } => {
-                maps::build_from_simulation(&id, &description, &rig, &cfg, &settings, || {})
-            }
-            MapSource::Measurements { traces } => {
-                maps::build_from_measurements(&id, &description, &rig, &cfg, &traces)
-            }
-        })
-        .await?
-        .map_err(|e| ApiError::invalid("source", e.0))?;
-    let body = info(&built);
-    {
-        let mut maps = state.maps.write().unwrap_or_else(|p| p.into_inner());
-        if maps.contains_key(&built.id) {
-            return Err(ApiError::conflict(format!(
-                "a map {:?} is already loaded",
-                built.id
-            )));
-        }
-        tracing::info!(id = %built.id, checksum = %built.checksum, "map built and loaded");
-        maps.insert(built.id.clone(), Arc::new(built));
-        state.metrics.set_maps_loaded(maps.len());
-    }
+        .compute(Work::Heavy, move || st.run_build(req))
+        .await??;
+    let (id, checksum) = (built.id.clone(), built.checksum.clone());
+    let body = state.service.insert_map(built)?;
+    state.metrics.set_maps_loaded(state.service.map_count());
+    tracing::info!(id = %id, checksum = %checksum, "map built and loaded");
     Ok((StatusCode::CREATED, Json(body)).into_response())
 }
 
@@ -692,7 +347,7 @@ pub async fn get_rig() -> Json<Rig> {
 /// Liveness.
 #[utoipa::path(get, path = "/healthz", tag = "operations", responses((status = 200, description = "Alive", body = Health)))]
 pub async fn healthz(State(state): State<Arc<AppState>>) -> Json<Health> {
-    let n = state.maps.read().map(|m| m.len()).unwrap_or(0);
+    let n = state.service.map_count();
     Json(Health {
         status: "ok".into(),
         maps: n,
@@ -705,7 +360,7 @@ pub async fn healthz(State(state): State<Arc<AppState>>) -> Json<Health> {
     responses((status = 200, description = "Ready", body = Health), (status = 503, description = "No map loaded", body = Health))
 )]
 pub async fn readyz(State(state): State<Arc<AppState>>) -> (StatusCode, Json<Health>) {
-    let n = state.maps.read().map(|m| m.len()).unwrap_or(0);
+    let n = state.service.map_count();
     let code = super::ready(&state);
     let status = if code == StatusCode::OK {
         "ready"

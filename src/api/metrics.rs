@@ -31,7 +31,16 @@ pub struct Metrics {
     identify_response_map: AtomicU64,
     identify_peak_to_peak: AtomicU64,
     maps_loaded: AtomicU64,
+    /// Requests shed with 503, by budget (a fixed set of labels).
+    shed: [AtomicU64; SHED_KINDS.len()],
+    /// Computations cancelled, by reason.
+    cancelled: [AtomicU64; CANCEL_REASONS.len()],
 }
+
+/// Budgets whose exhaustion sheds a request.
+const SHED_KINDS: [&str; 4] = ["identify", "heavy", "body", "stream"];
+/// Why a computation was cancelled.
+const CANCEL_REASONS: [&str; 2] = ["timeout", "shutdown"];
 
 impl Metrics {
     /// Records one finished request.
@@ -57,6 +66,20 @@ impl Metrics {
             _ => &self.identify_response_map,
         }
         .fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Counts one request shed because the `kind` budget was exhausted.
+    pub fn shed(&self, kind: &str) {
+        if let Some(i) = SHED_KINDS.iter().position(|k| *k == kind) {
+            self.shed[i].fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Counts one computation cancelled for `reason`.
+    pub fn cancelled(&self, reason: &str) {
+        if let Some(i) = CANCEL_REASONS.iter().position(|k| *k == reason) {
+            self.cancelled[i].fetch_add(1, Ordering::Relaxed);
+        }
     }
 
     /// Sets the number of loaded maps.
@@ -115,6 +138,30 @@ impl Metrics {
             "impactometer_identifications_total{{method=\"peak_to_peak\"}} {}",
             self.identify_peak_to_peak.load(Ordering::Relaxed)
         );
+        let _ = writeln!(
+            s,
+            "# HELP impactometer_shed_total Requests shed with 503, by exhausted budget."
+        );
+        let _ = writeln!(s, "# TYPE impactometer_shed_total counter");
+        for (k, n) in SHED_KINDS.iter().zip(&self.shed) {
+            let _ = writeln!(
+                s,
+                "impactometer_shed_total{{budget=\"{k}\"}} {}",
+                n.load(Ordering::Relaxed)
+            );
+        }
+        let _ = writeln!(
+            s,
+            "# HELP impactometer_cancelled_total Computations cancelled, by reason."
+        );
+        let _ = writeln!(s, "# TYPE impactometer_cancelled_total counter");
+        for (k, n) in CANCEL_REASONS.iter().zip(&self.cancelled) {
+            let _ = writeln!(
+                s,
+                "impactometer_cancelled_total{{reason=\"{k}\"}} {}",
+                n.load(Ordering::Relaxed)
+            );
+        }
         let _ = writeln!(s, "# HELP impactometer_maps_loaded Response maps loaded.");
         let _ = writeln!(s, "# TYPE impactometer_maps_loaded gauge");
         let _ = writeln!(

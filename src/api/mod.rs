@@ -12,24 +12,25 @@ pub mod handlers;
 pub mod metrics;
 pub mod stream;
 
-use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, RwLock};
+use std::sync::Arc;
 use std::time::Duration;
 
 use axum::extract::{MatchedPath, Request};
-use axum::http::{HeaderValue, StatusCode};
+use axum::http::{header, HeaderValue, Method, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Router;
-use tokio::sync::Semaphore;
+use tokio::sync::{watch, Semaphore};
 use tower::ServiceBuilder;
 use tower_http::request_id::{
     MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer,
 };
 
+use crate::cancel::{self, Cancel};
 use crate::maps::MapFile;
+use crate::service::{Limits, Service};
 use error::{ApiError, BodyLimit};
 use metrics::Metrics;
 
@@ -38,24 +39,31 @@ use metrics::Metrics;
 pub struct Config {
     /// Largest request body (bytes).
     pub body_limit_bytes: usize,
+    /// Bytes of request bodies held in memory at once, over all requests; a body waits for
+    /// room (up to `queue_timeout`, then 503) before it is read.
+    pub body_budget_bytes: usize,
     /// Time limit of one request, compute included.
     pub request_timeout: Duration,
-    /// Concurrent computations (identifications, simulations, map builds).
+    /// Concurrent simulations, strategy optimisations and map builds (the heavy work).
     pub compute_slots: usize,
-    /// How long a request may wait for a compute slot before it is shed with 503.
+    /// Concurrent identifications (HTTP and streams): a budget of their own, so heavy work
+    /// never starves them.
+    pub identify_slots: usize,
+    /// How long a request may wait for a slot (or for body room) before it is shed with 503.
     pub queue_timeout: Duration,
     /// Requests in flight before new ones are shed with 503.
     pub max_in_flight: usize,
+    /// Open connections; one more is answered 503 and closed.
+    pub max_connections: usize,
+    /// A connection must send a whole request head within this time, including the wait for
+    /// the next request on a kept-alive connection; else it is closed.
+    pub header_read_timeout: Duration,
+    /// Concurrent WebSocket streams; one more is answered 503.
+    pub max_streams: usize,
     /// API key for the mutating endpoints (`POST /v1/maps`); none = open.
     pub api_key: Option<String>,
-    /// Most samples per channel a simulation may return.
-    pub max_simulation_samples: usize,
-    /// Longest simulation (s).
-    pub max_simulation_duration_s: f64,
-    /// Most scenarios of a map built over HTTP.
-    pub max_map_scenarios: usize,
-    /// Most maps held (built ones included).
-    pub max_maps: usize,
+    /// The library door's caps (simulations, map builds, streams).
+    pub limits: Limits,
 }
 
 impl Default for Config {
@@ -63,36 +71,54 @@ impl Default for Config {
         let cores = std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(2);
+        let heavy = cores.saturating_sub(1).max(1);
         Config {
             body_limit_bytes: 32 * 1024 * 1024,
+            body_budget_bytes: 256 * 1024 * 1024,
             request_timeout: Duration::from_secs(30),
-            compute_slots: 2 * cores,
+            compute_slots: heavy,
+            identify_slots: 2 * cores,
             queue_timeout: Duration::from_secs(2),
             max_in_flight: 1024,
+            max_connections: 1024,
+            header_read_timeout: Duration::from_secs(10),
+            max_streams: 128,
             api_key: None,
-            max_simulation_samples: 100_000,
-            max_simulation_duration_s: 2.0,
-            max_map_scenarios: 20_000,
-            max_maps: 32,
+            limits: Limits {
+                build_threads: heavy,
+                ..Limits::default()
+            },
         }
     }
 }
 
-/// Shared state of the service.
+/// Which compute budget a piece of work draws on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Work {
+    /// An identification (HTTP or stream).
+    Identify,
+    /// A simulation, strategy optimisation or map build.
+    Heavy,
+}
+
+/// Shared state of the service: the library door plus the HTTP side's budgets.
 pub struct AppState {
-    /// Loaded maps by id.
-    pub maps: RwLock<BTreeMap<String, Arc<MapFile>>>,
-    /// The map used when a request names none.
-    pub default_map: String,
+    /// The library door every handler calls.
+    pub service: Service,
     /// Limits.
     pub config: Config,
-    /// Compute slots.
-    pub compute: Arc<Semaphore>,
     /// Metrics registry.
     pub metrics: Metrics,
-    /// The strategy map behind the valve recommendations, when one is loaded.
-    pub strategy: Option<Arc<crate::strategy::map::StrategyMap>>,
+    identify_slots: Arc<Semaphore>,
+    heavy_slots: Arc<Semaphore>,
+    streams: Arc<Semaphore>,
+    body_budget: Arc<Semaphore>,
+    shutdown: watch::Sender<bool>,
+    build_pool: Option<rayon::ThreadPool>,
 }
+
+/// Body bytes are budgeted in KiB permits.
+const BUDGET_UNIT: usize = 1024;
 
 impl AppState {
     /// State over the given maps; the first is the default unless one is named `reference`.
@@ -106,59 +132,137 @@ impl AppState {
         strategy: Option<crate::strategy::map::StrategyMap>,
         config: Config,
     ) -> Arc<AppState> {
-        let default_map = maps
-            .iter()
-            .find(|m| m.id == "reference")
-            .or(maps.first())
-            .map(|m| m.id.clone())
-            .unwrap_or_default();
         let metrics = Metrics::default();
         metrics.set_maps_loaded(maps.len());
+        let service = Service::new(maps, strategy, config.limits);
+        let build_pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(config.limits.build_threads.max(1))
+            .thread_name(|i| format!("map-build-{i}"))
+            .build()
+            .ok();
+        let budget_units =
+            (config.body_budget_bytes / BUDGET_UNIT).clamp(1, Semaphore::MAX_PERMITS);
         Arc::new(AppState {
-            maps: RwLock::new(
-                maps.into_iter()
-                    .map(|m| (m.id.clone(), Arc::new(m)))
-                    .collect(),
-            ),
-            default_map,
-            compute: Arc::new(Semaphore::new(config.compute_slots.max(1))),
-            config,
+            service,
             metrics,
-            strategy: strategy.map(Arc::new),
+            identify_slots: Arc::new(Semaphore::new(config.identify_slots.max(1))),
+            heavy_slots: Arc::new(Semaphore::new(config.compute_slots.max(1))),
+            streams: Arc::new(Semaphore::new(config.max_streams.max(1))),
+            body_budget: Arc::new(Semaphore::new(budget_units)),
+            shutdown: watch::channel(false).0,
+            build_pool,
+            config,
         })
     }
 
     /// The map `id`, or the default one.
     pub fn map(&self, id: Option<&str>) -> Result<Arc<MapFile>, ApiError> {
-        let maps = self.maps.read().unwrap_or_else(|p| p.into_inner());
-        let id = id.unwrap_or(&self.default_map);
-        maps.get(id)
-            .cloned()
-            .ok_or_else(|| ApiError::unknown_map(id, &maps.keys().cloned().collect::<Vec<_>>()))
+        Ok(self.service.map(id)?)
     }
 
-    /// Runs `f` on the blocking pool once a compute slot is free (shedding with 503 after the
-    /// queue timeout), within the request timeout.
-    pub async fn compute<T, F>(&self, f: F) -> Result<T, ApiError>
+    /// Tells in-flight work and open streams that the server is stopping: computations are
+    /// cancelled, streams close with 1001.
+    pub fn begin_shutdown(&self) {
+        self.shutdown.send_replace(true);
+    }
+
+    /// Resolves once [`AppState::begin_shutdown`] was called.
+    pub fn stopping(&self) -> impl std::future::Future<Output = ()> + Send + 'static {
+        let rx = self.shutdown.subscribe();
+        wait_true(rx)
+    }
+
+    /// A stream slot, if one is free.
+    pub fn try_stream_slot(&self) -> Option<tokio::sync::OwnedSemaphorePermit> {
+        self.streams.clone().try_acquire_owned().ok()
+    }
+
+    /// Waits (up to the queue timeout) for room to hold a body of `bytes`.
+    pub async fn body_room(
+        &self,
+        bytes: usize,
+    ) -> Result<tokio::sync::OwnedSemaphorePermit, ApiError> {
+        let units = bytes.div_ceil(BUDGET_UNIT).clamp(1, Semaphore::MAX_PERMITS) as u32;
+        let units = units.min((self.config.body_budget_bytes / BUDGET_UNIT).max(1) as u32);
+        tokio::time::timeout(
+            self.config.queue_timeout,
+            self.body_budget.clone().acquire_many_owned(units),
+        )
+        .await
+        .map_err(|_| {
+            self.metrics.shed("body");
+            ApiError::overloaded(
+                "the server holds as many request bodies as its memory budget allows",
+            )
+        })?
+        .map_err(|_| ApiError::internal("body budget closed"))
+    }
+
+    /// Runs `f` on the blocking pool once a slot of `work`'s budget is free (shedding with 503
+    /// after the queue timeout), within the request timeout. `f` runs in a cancellation scope
+    /// that is cancelled when the time is up, when the request is dropped (its client went
+    /// away) or when the server shuts down, so the work stops and frees its core within
+    /// [`crate::cancel::CHECK_EVERY_STEPS`] integrator steps.
+    pub async fn compute<T, F>(&self, work: Work, f: F) -> Result<T, ApiError>
     where
         T: Send + 'static,
         F: FnOnce() -> T + Send + 'static,
     {
-        let permit = tokio::time::timeout(
-            self.config.queue_timeout,
-            self.compute.clone().acquire_owned(),
-        )
-        .await
-        .map_err(|_| ApiError::overloaded())?
-        .map_err(|_| ApiError::internal("compute pool closed"))?;
+        let (slots, what) = match work {
+            Work::Identify => (&self.identify_slots, "identification"),
+            Work::Heavy => (&self.heavy_slots, "simulation, strategy and map-build"),
+        };
+        let permit = tokio::time::timeout(self.config.queue_timeout, slots.clone().acquire_owned())
+            .await
+            .map_err(|_| {
+                self.metrics.shed(match work {
+                    Work::Identify => "identify",
+                    Work::Heavy => "heavy",
+                });
+                ApiError::overloaded(format!("all {what} slots are busy"))
+            })?
+            .map_err(|_| ApiError::internal("compute pool closed"))?;
+        struct CancelOnDrop(Cancel);
+        impl Drop for CancelOnDrop {
+            fn drop(&mut self) {
+                self.0.cancel();
+            }
+        }
+        let token = Cancel::new();
+        let _guard = CancelOnDrop(token.clone());
+        let scope_token = token.clone();
         let task = tokio::task::spawn_blocking(move || {
             let _permit = permit;
-            f()
+            cancel::scope(Some(&scope_token), f)
         });
-        match tokio::time::timeout(self.config.request_timeout, task).await {
-            Ok(Ok(v)) => Ok(v),
-            Ok(Err(e)) => Err(ApiError::internal(format!("computation failed: {e}"))),
-            Err(_) => Err(ApiError::timeout(self.config.request_timeout.as_secs_f64())),
+        let stopping = self.stopping();
+        tokio::select! {
+            r = task => r.map_err(|e| ApiError::internal(format!("computation failed: {e}"))),
+            _ = tokio::time::sleep(self.config.request_timeout) => {
+                token.cancel();
+                self.metrics.cancelled("timeout");
+                Err(ApiError::timeout(self.config.request_timeout.as_secs_f64()))
+            }
+            _ = stopping => {
+                token.cancel();
+                self.metrics.cancelled("shutdown");
+                Err(ApiError::shutting_down())
+            }
+        }
+    }
+
+    /// Runs a map build on the build pool (its own threads, so a build never takes the cores
+    /// of the rayon pool other work uses), in the caller's cancellation scope.
+    pub fn run_build(
+        &self,
+        req: crate::service::BuildMapRequest,
+    ) -> Result<MapFile, crate::service::ServiceError> {
+        let token = cancel::current();
+        match &self.build_pool {
+            Some(pool) => {
+                pool.install(|| cancel::scope(token.as_ref(), || self.service.build_map(req)))
+            }
+            None => self.service.build_map(req),
         }
     }
 }
@@ -175,35 +279,86 @@ impl MakeRequestId for CounterId {
     }
 }
 
+/// The method as a metrics label: the known methods by name, anything else `other`, so that
+/// no client can grow the label set.
+pub fn method_label(m: &Method) -> &'static str {
+    match *m {
+        Method::GET => "GET",
+        Method::POST => "POST",
+        Method::PUT => "PUT",
+        Method::DELETE => "DELETE",
+        Method::HEAD => "HEAD",
+        Method::OPTIONS => "OPTIONS",
+        Method::PATCH => "PATCH",
+        Method::TRACE => "TRACE",
+        Method::CONNECT => "CONNECT",
+        _ => "other",
+    }
+}
+
+/// Checks before any body is read: a declared length over the limit (413 at once), a
+/// compressed body (415), then metrics.
 async fn observe(state: axum::extract::State<Arc<AppState>>, req: Request, next: Next) -> Response {
     let route = req
         .extensions()
         .get::<MatchedPath>()
         .map(|m| m.as_str().to_string())
         .unwrap_or_else(|| "unmatched".into());
-    let method = req.method().to_string();
+    let method = method_label(req.method());
     let t0 = std::time::Instant::now();
-    let mut req = req;
-    req.extensions_mut()
-        .insert(BodyLimit(state.config.body_limit_bytes));
-    let resp = next.run(req).await;
+    let limit = state.config.body_limit_bytes;
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u128>().ok());
+    let encoding = req
+        .headers()
+        .get(header::CONTENT_ENCODING)
+        .map(|v| v.to_str().unwrap_or("?").trim().to_ascii_lowercase())
+        .filter(|e| !e.is_empty() && e != "identity");
+    let resp = if declared.is_some_and(|n| n > limit as u128) {
+        ApiError::too_large(limit).into_response()
+    } else if let Some(enc) = encoding {
+        ApiError::encoded_body(&enc).into_response()
+    } else {
+        let mut req = req;
+        req.extensions_mut().insert(BodyLimit(limit));
+        req.extensions_mut().insert(state.0.clone());
+        next.run(req).await
+    };
     state.metrics.observe(
         &route,
-        &method,
+        method,
         resp.status().as_u16(),
         t0.elapsed().as_secs_f64(),
     );
     resp
 }
 
-async fn shed(err: tower::BoxError) -> Response {
-    if err.is::<tower::load_shed::error::Overloaded>() {
-        ApiError::overloaded().into_response()
-    } else if err.is::<tower::timeout::error::Elapsed>() {
-        ApiError::timeout(0.0).into_response()
-    } else {
-        ApiError::internal(err.to_string()).into_response()
+/// The API key, checked before the body of a mutating request is read.
+async fn require_key(
+    state: axum::extract::State<Arc<AppState>>,
+    req: Request,
+    next: Next,
+) -> Response {
+    if req.method() == Method::POST {
+        if let Some(key) = &state.config.api_key {
+            let h = req.headers();
+            let given = h
+                .get("x-api-key")
+                .and_then(|v| v.to_str().ok())
+                .or_else(|| {
+                    h.get(header::AUTHORIZATION)
+                        .and_then(|v| v.to_str().ok())
+                        .and_then(|s| s.strip_prefix("Bearer "))
+                });
+            if given != Some(key.as_str()) {
+                return ApiError::unauthorized().into_response();
+            }
+        }
     }
+    next.run(req).await
 }
 
 fn panic_response(err: Box<dyn std::any::Any + Send + 'static>) -> Response {
@@ -219,6 +374,17 @@ fn panic_response(err: Box<dyn std::any::Any + Send + 'static>) -> Response {
 /// The router with every route and layer.
 pub fn app(state: Arc<AppState>) -> Router {
     let cfg = state.config.clone();
+    let timeout_s = cfg.request_timeout.as_secs_f64() + 1.0;
+    let shed = move |err: tower::BoxError| async move {
+        if err.is::<tower::load_shed::error::Overloaded>() {
+            ApiError::overloaded("the server has as many requests in flight as it accepts")
+                .into_response()
+        } else if err.is::<tower::timeout::error::Elapsed>() {
+            ApiError::timeout(timeout_s).into_response()
+        } else {
+            ApiError::internal(err.to_string()).into_response()
+        }
+    };
     let api = Router::new()
         .route("/v1/identify", post(handlers::identify))
         .route("/v1/simulate", post(handlers::simulate))
@@ -226,7 +392,9 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/v1/stream", get(stream::stream))
         .route(
             "/v1/maps",
-            get(handlers::list_maps).post(handlers::post_map),
+            get(handlers::list_maps)
+                .post(handlers::post_map)
+                .route_layer(middleware::from_fn_with_state(state.clone(), require_key)),
         )
         .route("/v1/maps/{id}", get(handlers::get_map))
         .route("/v1/rig", get(handlers::get_rig))
@@ -255,15 +423,104 @@ pub fn app(state: Arc<AppState>) -> Router {
         .with_state(state)
 }
 
-/// Serves `app` on `listener` until `shutdown` resolves; in-flight requests are finished.
+/// Serves `app` on `listener` with the default connection settings until `shutdown`
+/// resolves; in-flight requests are finished.
 pub async fn run(
     listener: tokio::net::TcpListener,
     app: Router,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    axum::serve(listener, app)
-        .with_graceful_shutdown(shutdown)
-        .await
+    run_with(listener, app, shutdown, &Config::default()).await
+}
+
+/// Serves `app` on `listener` until `shutdown` resolves: HTTP/1.1 with WebSocket upgrades,
+/// at most `config.max_connections` open connections (one more gets a 503 and is closed), a
+/// request head (or, on a kept-alive connection, the next one) within
+/// `config.header_read_timeout`. On shutdown the listener closes, idle connections close, and
+/// requests in flight are finished.
+pub async fn run_with(
+    listener: tokio::net::TcpListener,
+    app: Router,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+    config: &Config,
+) -> std::io::Result<()> {
+    let max = config.max_connections.clamp(1, Semaphore::MAX_PERMITS);
+    let open = Arc::new(Semaphore::new(max));
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let mut builder = hyper::server::conn::http1::Builder::new();
+    builder
+        .timer(hyper_util::rt::TokioTimer::new())
+        .header_read_timeout(config.header_read_timeout)
+        .keep_alive(true);
+    let builder = Arc::new(builder);
+    tokio::pin!(shutdown);
+    loop {
+        let (stream, _peer) = tokio::select! {
+            r = listener.accept() => match r {
+                Ok(x) => x,
+                Err(e) => {
+                    // Out of file descriptors and the like: back off instead of spinning.
+                    tracing::warn!(error = %e, "accept failed");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+            },
+            _ = &mut shutdown => break,
+        };
+        let Ok(permit) = open.clone().try_acquire_owned() else {
+            tokio::spawn(refuse(stream));
+            continue;
+        };
+        let _ = stream.set_nodelay(true);
+        let io = hyper_util::rt::TokioIo::new(stream);
+        let svc = hyper_util::service::TowerToHyperService::new(app.clone());
+        let builder = builder.clone();
+        let stop = stop_rx.clone();
+        tokio::spawn(async move {
+            let conn = builder.serve_connection(io, svc).with_upgrades();
+            tokio::pin!(conn);
+            tokio::select! {
+                _ = conn.as_mut() => {}
+                _ = wait_true(stop) => {
+                    conn.as_mut().graceful_shutdown();
+                    let _ = conn.as_mut().await;
+                }
+            }
+            drop(permit);
+        });
+    }
+    drop(listener);
+    stop_tx.send_replace(true);
+    // Every connection holds a permit until it has finished its last request.
+    let _all = open.acquire_many(max as u32).await;
+    Ok(())
+}
+
+/// Resolves once the flag is true (or its sender is gone).
+async fn wait_true(mut rx: watch::Receiver<bool>) {
+    loop {
+        if *rx.borrow_and_update() {
+            return;
+        }
+        if rx.changed().await.is_err() {
+            return;
+        }
+    }
+}
+
+/// Answers a connection over the cap with a 503 and closes it.
+async fn refuse(mut stream: tokio::net::TcpStream) {
+    use tokio::io::AsyncWriteExt;
+    let body = serde_json::json!({
+        "type": "/problems/overloaded", "title": "Server overloaded", "status": 503,
+        "detail": "the server has as many open connections as it accepts; retry shortly",
+    })
+    .to_string();
+    let msg = format!(
+        "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/problem+json\r\ncontent-length: {}\r\nretry-after: 1\r\nconnection: close\r\n\r\n{body}",
+        body.len()
+    );
+    let _ = tokio::time::timeout(Duration::from_secs(1), stream.write_all(msg.as_bytes())).await;
 }
 
 /// Resolves on SIGINT or SIGTERM.
@@ -295,7 +552,14 @@ pub async fn shutdown_signal() {
 /// referenced schema documents its own fields' defaults, and client generators (for example
 /// openapi-python-client) cannot represent an object-valued default.
 pub fn openapi_json() -> String {
-    let mut v = serde_json::to_value(handlers::openapi()).unwrap_or_default();
+    let mut v = match serde_json::to_value(handlers::openapi()) {
+        Ok(v) => v,
+        Err(e) => {
+            return format!(
+                "{{\"error\": \"the OpenAPI document could not be serialised: {e}\"}}\n"
+            )
+        }
+    };
     fn strip(v: &mut serde_json::Value) {
         match v {
             serde_json::Value::Object(o) => {
@@ -317,14 +581,16 @@ pub fn openapi_json() -> String {
         }
     }
     strip(&mut v);
-    let mut s = serde_json::to_string_pretty(&v).unwrap_or_default();
+    let mut s = serde_json::to_string_pretty(&v).unwrap_or_else(|e| {
+        format!("{{\"error\": \"the OpenAPI document could not be serialised: {e}\"}}")
+    });
     s.push('\n');
     s
 }
 
 /// Status of a readiness probe.
 pub fn ready(state: &AppState) -> StatusCode {
-    if state.maps.read().map(|m| m.is_empty()).unwrap_or(true) {
+    if state.service.map_count() == 0 {
         StatusCode::SERVICE_UNAVAILABLE
     } else {
         StatusCode::OK

@@ -18,9 +18,17 @@
 //! # Limits
 //!
 //! Frames over 1 MiB close the stream (1009); a malformed start or frame closes it with 1007
-//! and the reason; a stream idle for 30 s closes with 1001. Frames are processed one at a time
-//! before the next is read, so a client that sends faster than the server identifies is slowed
-//! by TCP itself: no queue grows. The sample buffer is fixed (2 s of samples).
+//! and the reason; a WebSocket protocol violation (an unmasked client frame, a reserved opcode)
+//! with 1002; a stream idle for 30 s, or open when the server shuts down, with 1001 and the
+//! reason. At most `max_streams` streams are open at once (one more is answered 503 before the
+//! upgrade) and a stream's rate is at most the server's `max_stream_sample_rate_hz`. Frames are
+//! processed one at a time before the next is read, so a client that sends faster than the
+//! server identifies is slowed by TCP itself: no queue grows. The sample buffer is sized from
+//! what the features need (plus 100 ms of idle baseline), not from the stream's length, and
+//! the identification runs on the blocking pool within the identification budget.
+//!
+//! The start message names the channels as `/v1/identify` does (`force_n`,
+//! `piston_acceleration_m_s2`); the rig document's `contact_force_n` is accepted as an alias.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -31,7 +39,7 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 
 use super::error::ApiError;
-use super::AppState;
+use super::{AppState, Work};
 use crate::identify::features::FeatureSet;
 use crate::identify::stream::{Event, StreamIdentifier};
 use crate::identify::{self, Method, Options};
@@ -47,7 +55,8 @@ pub const IDLE_TIMEOUT: Duration = Duration::from_secs(30);
 pub struct StreamStart {
     /// Sampling rate (Hz).
     pub sample_rate_hz: f64,
-    /// `["contact_force_n"]` or `["contact_force_n", "piston_acceleration_m_s2"]`.
+    /// `["force_n"]` or `["force_n", "piston_acceleration_m_s2"]` (`contact_force_n` is
+    /// accepted for `force_n`).
     pub channels: Vec<String>,
     /// Initial gauge pressure (Pa).
     #[serde(default)]
@@ -86,28 +95,62 @@ pub async fn stream(
     ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> Response {
     match ws {
-        Ok(ws) => ws
-            .max_message_size(MAX_FRAME_BYTES)
-            .max_frame_size(MAX_FRAME_BYTES)
-            .on_upgrade(move |socket| run(socket, state)),
+        Ok(ws) => {
+            let Some(slot) = state.try_stream_slot() else {
+                state.metrics.shed("stream");
+                return ApiError::overloaded(format!(
+                    "the server has {} streams open, as many as it accepts",
+                    state.config.max_streams
+                ))
+                .into_response();
+            };
+            ws.max_message_size(MAX_FRAME_BYTES)
+                .max_frame_size(MAX_FRAME_BYTES)
+                .on_upgrade(move |socket| async move {
+                    run(socket, state).await;
+                    drop(slot);
+                })
+        }
         Err(e) => ApiError::malformed(format!("GET /v1/stream is a WebSocket endpoint: {e}"))
             .into_response(),
     }
 }
 
-async fn next(socket: &mut WebSocket) -> Result<Option<Message>, (u16, String)> {
-    match tokio::time::timeout(IDLE_TIMEOUT, socket.recv()).await {
-        Err(_) => Err((1001, format!("idle for {} s", IDLE_TIMEOUT.as_secs()))),
-        Ok(None) => Ok(None),
-        Ok(Some(Err(e))) => Err((1009, format!("bad frame: {e}"))),
-        Ok(Some(Ok(m))) => Ok(Some(m)),
+/// The close code for a frame the WebSocket layer refused.
+pub fn close_code_for(error: &str) -> u16 {
+    let e = error.to_ascii_lowercase();
+    if e.contains("space limit") || e.contains("too long") || e.contains("capacity") {
+        1009
+    } else if e.contains("utf-8") || e.contains("utf8") {
+        1007
+    } else {
+        1002
+    }
+}
+
+async fn next(
+    socket: &mut WebSocket,
+    stopping: &mut (impl std::future::Future<Output = ()> + Unpin),
+) -> Result<Option<Message>, (u16, String)> {
+    tokio::select! {
+        r = tokio::time::timeout(IDLE_TIMEOUT, socket.recv()) => match r {
+            Err(_) => Err((1001, format!("idle for {} s", IDLE_TIMEOUT.as_secs()))),
+            Ok(None) => Ok(None),
+            Ok(Some(Err(e))) => {
+                let why = e.to_string();
+                Err((close_code_for(&why), format!("bad frame: {why}")))
+            }
+            Ok(Some(Ok(m))) => Ok(Some(m)),
+        },
+        _ = stopping => Err((1001, "the server is shutting down".into())),
     }
 }
 
 async fn run(mut socket: WebSocket, state: Arc<AppState>) {
+    let mut stopping = Box::pin(state.stopping());
     // 1. The start message.
     let start: StreamStart = loop {
-        match next(&mut socket).await {
+        match next(&mut socket, &mut stopping).await {
             Err((code, why)) => return close(socket, code, why).await,
             Ok(None) => return,
             Ok(Some(Message::Text(t))) => match serde_json::from_str(t.as_str()) {
@@ -126,7 +169,8 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
             }
         }
     };
-    let (lo, hi) = identify::TRACE_RATE_RANGE_HZ;
+    let (lo, _) = identify::TRACE_RATE_RANGE_HZ;
+    let hi = state.service.limits().max_stream_sample_rate_hz;
     if !(start.sample_rate_hz.is_finite() && (lo..=hi).contains(&start.sample_rate_hz)) {
         return close(
             socket,
@@ -135,10 +179,21 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
         )
         .await;
     }
-    let with_accel = match start.channels.iter().map(|s| s.as_str()).collect::<Vec<_>>().as_slice() {
-        ["contact_force_n"] => false,
-        ["contact_force_n", "piston_acceleration_m_s2"] => true,
-        _ => return close(socket, 1007, "channels: accepted [\"contact_force_n\"] or [\"contact_force_n\", \"piston_acceleration_m_s2\"]".into()).await,
+    let names: Vec<&str> = start
+        .channels
+        .iter()
+        .map(|s| {
+            if s == "contact_force_n" {
+                "force_n"
+            } else {
+                s.as_str()
+            }
+        })
+        .collect();
+    let with_accel = match names.as_slice() {
+        ["force_n"] => false,
+        ["force_n", "piston_acceleration_m_s2"] => true,
+        _ => return close(socket, 1007, "channels: accepted [\"force_n\"] or [\"force_n\", \"piston_acceleration_m_s2\"] (contact_force_n for force_n)".into()).await,
     };
     let map = match state.map(start.map_id.as_deref()) {
         Ok(m) => m,
@@ -150,7 +205,7 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
     };
     let fs = start.sample_rate_hz;
     let cfg = identify::extraction_config(&map.features, opts.method, opts.feature_set);
-    let mut ident = StreamIdentifier::new(fs, cfg, with_accel, 2.0);
+    let mut ident = StreamIdentifier::new(fs, cfg, with_accel, 0.1);
     let ch = if with_accel { 2 } else { 1 };
     let ready = serde_json::json!({
         "type": "ready", "map_id": map.id, "sample_rate_hz": fs, "channels": start.channels,
@@ -163,10 +218,10 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
     {
         return;
     }
-    let mut values: Vec<f64> = Vec::with_capacity(MAX_FRAME_BYTES / 4);
+    let mut values: Vec<f64> = Vec::new();
     loop {
         values.clear();
-        match next(&mut socket).await {
+        match next(&mut socket, &mut stopping).await {
             Err((code, why)) => return close(socket, code, why).await,
             Ok(None) | Ok(Some(Message::Close(_))) => return,
             Ok(Some(Message::Ping(_) | Message::Pong(_))) => continue,
@@ -224,30 +279,27 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
                 Event::None => continue,
                 Event::Ready { sample_index } => {
                     let onset_index = ident.buffer_start();
-                    let result = identify::identify(
-                        &ident.trace(start.initial_gauge_pressure_pa),
-                        &map,
-                        &opts,
-                    );
+                    let trace = ident.trace(start.initial_gauge_pressure_pa);
+                    let (st, m) = (state.clone(), map.clone());
+                    let result = state
+                        .compute(Work::Identify, move || {
+                            st.service.identify_with(&m, &trace, &opts)
+                        })
+                        .await
+                        .and_then(|r| r.map_err(ApiError::from));
                     match result {
-                        Ok(id) => {
+                        Ok(out) => {
+                            let id = out.identification;
                             state.metrics.identified(id.method);
                             let onset = onset_index as f64 / fs + id.onset_s;
-                            let strategy = state.strategy.as_ref().map(|sm| {
-                                sm.recommend(
-                                    id.initial_gauge_pressure_pa,
-                                    id.mass_kg,
-                                    id.velocity_m_s,
-                                )
-                            });
                             serde_json::json!({
                                 "type": "identification", "sample_index": sample_index,
                                 "time_into_impact_s": sample_index as f64 / fs - onset,
-                                "identification": id, "valve_strategy": strategy,
+                                "identification": id, "valve_strategy": out.valve_strategy,
                             })
                         }
                         Err(e) => {
-                            let p = ApiError::from(e).problem();
+                            let p = e.problem();
                             serde_json::json!({"type": "not_identified", "sample_index": sample_index, "problem": p})
                         }
                     }

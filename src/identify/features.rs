@@ -400,23 +400,58 @@ fn next_min(s: &[f64], from: usize, hyst: f64) -> Option<(usize, usize)> {
 /// Samples of baseline the causal trigger learns the level and noise from.
 pub const TRIGGER_BASELINE: usize = 16;
 
-/// The causal impact trigger: the first sample above the mean of the first
-/// [`TRIGGER_BASELINE`] samples by more than 10 of their standard deviations (or at all, when
-/// they are exactly flat). It depends on no later sample, so a stream can evaluate it as the
-/// samples arrive. `None` when the force never leaves its starting level.
+/// Mean and trigger level of a baseline: the mean plus 10 standard deviations (plus a hair,
+/// so that an exactly flat baseline triggers on any rise).
+pub fn trigger_level(head: &[f64]) -> (f64, f64) {
+    let k = head.len() as f64;
+    let mean = head.iter().sum::<f64>() / k;
+    let var = head.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (k - 1.0);
+    (mean, mean + 10.0 * var.sqrt() + 1e-9 * (1.0 + mean.abs()))
+}
+
+/// The causal impact trigger: the first sample above the mean of a [`TRIGGER_BASELINE`]-sample
+/// baseline by more than 10 of its standard deviations (or at all, when it is exactly flat).
+/// `None` when the force never leaves its starting level.
+///
+/// The baseline is the first [`TRIGGER_BASELINE`] samples, except after padding: when they are
+/// exactly flat (a zeroed pre-trigger, or a DAQ that pads with a constant) and the sample that
+/// rises above them is followed, within [`TRIGGER_BASELINE`] samples, by one below the flat
+/// value, the rise was sensor noise starting after the padding, not an impact (a contact force
+/// never dips below its resting value). The baseline then restarts where the padding ends. The
+/// answer depends on no sample later than `trigger + TRIGGER_BASELINE`, so a stream evaluates
+/// it as the samples arrive ([`super::stream::StreamIdentifier`] does the same, step by step).
 pub fn trigger_index(force: &[f64]) -> Option<usize> {
-    if force.len() <= TRIGGER_BASELINE {
-        return None;
+    let mut base = 0usize;
+    loop {
+        if force.len() <= base + TRIGGER_BASELINE {
+            return None;
+        }
+        let head = &force[base..base + TRIGGER_BASELINE];
+        let (_, level) = trigger_level(head);
+        let c = head[0];
+        let flat = head.iter().all(|&v| v == c);
+        let i = force[base + TRIGGER_BASELINE..]
+            .iter()
+            .position(|&v| v > level)?
+            + base
+            + TRIGGER_BASELINE;
+        if !flat {
+            return Some(i);
+        }
+        let check_end = (i + 1 + TRIGGER_BASELINE).min(force.len());
+        if !force[i + 1..check_end].iter().any(|&v| v < c) {
+            return Some(i);
+        }
+        base = padding_end(force, base, c);
     }
-    let head = &force[..TRIGGER_BASELINE];
-    let mean = head.iter().sum::<f64>() / TRIGGER_BASELINE as f64;
-    let var =
-        head.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (TRIGGER_BASELINE - 1) as f64;
-    let level = mean + 10.0 * var.sqrt() + 1e-9 * (1.0 + mean.abs());
-    force[TRIGGER_BASELINE..]
+}
+
+/// First index at or after `from` whose sample differs from `c`.
+pub fn padding_end(force: &[f64], from: usize, c: f64) -> usize {
+    force[from..]
         .iter()
-        .position(|&v| v > level)
-        .map(|i| i + TRIGGER_BASELINE)
+        .position(|&v| v != c)
+        .map_or(force.len(), |k| k + from)
 }
 
 /// How many samples from the trace start the extractor reads once the trigger fired at
@@ -451,6 +486,41 @@ pub fn extend_second_peak(force: &[f64], fs: f64, cfg: &FeatureConfig, feat: &mu
     }
 }
 
+/// Where a second impact starts in `force`, if one does (s from the first sample): after the
+/// samples the extractor read (`from`), the force (offset removed) must first stay below 2% of
+/// the largest force so far for 20 ms (the first impact is over: the stream's rule for the end
+/// of an impact), then rise above 20% of it. Only a batch trace can hold one; a stream reports
+/// each impact in turn.
+pub fn second_impact_s(force: &[f64], fs: f64, feat: &Features, from: usize) -> Option<f64> {
+    let off = feat.offset_n;
+    let mut peak = force[..from.min(force.len())]
+        .iter()
+        .fold(0.0f64, |m, &v| m.max(v - off));
+    let quiet_needed = (0.02 * fs).ceil() as usize;
+    let mut quiet = 0usize;
+    let mut ended = false;
+    for (i, &v) in force.iter().enumerate().skip(from) {
+        let f = v - off;
+        if !ended {
+            peak = peak.max(f);
+            quiet = if f < 0.02 * peak { quiet + 1 } else { 0 };
+            ended = quiet >= quiet_needed;
+        } else if f > 0.2 * peak {
+            return Some(i as f64 / fs);
+        }
+    }
+    None
+}
+
+/// How many samples of `force` [`extract`] reads with `cfg` (the whole trace when the trigger
+/// never fires).
+pub fn samples_read(force: &[f64], fs: f64, cfg: &FeatureConfig) -> usize {
+    match trigger_index(force) {
+        Some(t) => samples_needed(t, fs, cfg).clamp(32, force.len()),
+        None => force.len(),
+    }
+}
+
 /// Extracts the features from a force trace sampled at `fs` Hz.
 pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, IdentifyError> {
     let n = force.len();
@@ -464,16 +534,23 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
     // Only the samples up to `samples_needed` after the causal trigger are ever looked at, so
     // the features of a trace are those of its prefix: a stream that has delivered that many
     // samples gets exactly the batch answer.
-    let limit = match trigger_index(force) {
-        Some(t) => samples_needed(t, fs, cfg).clamp(32, n),
-        None => n,
-    };
+    let limit = samples_read(force, fs, cfg);
     let force = &force[..limit];
     let n = limit;
     let s_raw = moving_average(force, half_smooth);
     let head = s_raw[..8].iter().sum::<f64>() / 8.0;
     let top = fast_max(&s_raw);
     let range = top - head;
+    // A recording that starts in contact: the first sample already stands well above the
+    // lowest force the window reaches, so there is no baseline before the impact and neither
+    // its onset nor the force's offset can be known.
+    let low = force.iter().copied().fold(f64::INFINITY, f64::min);
+    if (force[0] - low) > 0.1 * (top - low) && top > low {
+        return Err(IdentifyError::OnsetMissed(format!(
+            "the trace starts {:.0}% of the way up to the first peak: the recording began after contact; record a pre-trigger baseline (1 ms or more) before the impact",
+            100.0 * (force[0] - low) / (top - low)
+        )));
+    }
     let rise = s_raw
         .iter()
         .position(|&v| v > head + 0.05 * range)

@@ -34,6 +34,9 @@ pub enum IdentifyError {
     /// No impact is visible in the force.
     #[error("no impact found: {0}")]
     NoImpact(String),
+    /// The recording starts after the impact's onset (no baseline before contact).
+    #[error("onset missed: {0}")]
+    OnsetMissed(String),
     /// The method does not apply to this trace; the reason says why.
     #[error("method not applicable: {0}")]
     NotApplicable(String),
@@ -44,6 +47,77 @@ pub const MAX_TRACE_SAMPLES: usize = 1_000_000;
 /// Sampling rates accepted (Hz).
 pub const TRACE_RATE_RANGE_HZ: (f64, f64) = (1.0e3, 1.0e6);
 
+/// Serde readers for sample arrays that stop at [`MAX_TRACE_SAMPLES`] while parsing (never
+/// after), so that a body cannot make the server hold more samples than it accepts.
+pub mod samples {
+    use serde::de::{Deserializer, Error, SeqAccess, Visitor};
+
+    struct Bounded;
+
+    impl<'de> Visitor<'de> for Bounded {
+        type Value = Vec<f64>;
+
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            write!(
+                f,
+                "an array of at most {} finite numbers",
+                super::MAX_TRACE_SAMPLES
+            )
+        }
+
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<f64>, A::Error> {
+            let mut v = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 16));
+            while let Some(x) = seq.next_element::<f64>()? {
+                if v.len() == super::MAX_TRACE_SAMPLES {
+                    return Err(A::Error::custom(format!(
+                        "more than {} samples, accepted: 32 to {}",
+                        super::MAX_TRACE_SAMPLES,
+                        super::MAX_TRACE_SAMPLES
+                    )));
+                }
+                v.push(x);
+            }
+            Ok(v)
+        }
+    }
+
+    /// A required sample array.
+    pub fn required<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+        d.deserialize_seq(Bounded)
+    }
+
+    struct MaybeBounded;
+
+    impl<'de> Visitor<'de> for MaybeBounded {
+        type Value = Option<Vec<f64>>;
+
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            write!(
+                f,
+                "null or an array of at most {} finite numbers",
+                super::MAX_TRACE_SAMPLES
+            )
+        }
+
+        fn visit_none<E: Error>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+
+        fn visit_unit<E: Error>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+
+        fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+            required(d).map(Some)
+        }
+    }
+
+    /// An optional sample array.
+    pub fn optional<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Vec<f64>>, D::Error> {
+        d.deserialize_option(MaybeBounded)
+    }
+}
+
 /// A measured trace as a lab sends it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -51,9 +125,14 @@ pub struct TraceInput {
     /// Sampling rate of both channels (Hz).
     pub sample_rate_hz: f64,
     /// Contact force from the sensor on the rod (N), pre-trigger baseline included.
+    #[serde(deserialize_with = "samples::required")]
     pub force_n: Vec<f64>,
     /// Piston acceleration (m/s^2), same length; needed by the peak-to-peak method.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "samples::optional"
+    )]
     pub piston_acceleration_m_s2: Option<Vec<f64>>,
     /// Initial gauge pressure of the lower chamber (Pa); default: the map's rig.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -283,6 +362,14 @@ pub fn identify(
     }
     if feat.baseline_samples == 0 {
         warnings.push("no pre-trigger baseline: the force offset is assumed to be 0".into());
+    }
+    let read = features::samples_read(&input.force_n, fs, &features::second_peak_config(cfg));
+    if let Some(t) = features::second_impact_s(&input.force_n, fs, &feat, read) {
+        warnings.push(format!(
+            "a second impact starts {:.1} ms into the trace: the first one (onset {:.1} ms) is identified; send each impact on its own for both",
+            t * 1e3,
+            feat.onset_s * 1e3
+        ));
     }
     match method {
         Method::ResponseMap => {

@@ -54,7 +54,17 @@ pub struct StreamIdentifier {
     force: Vec<f64>,
     accel: Option<Vec<f64>>,
     capacity: usize,
+    /// Samples after which an impact that never ends is given up (2 s).
+    max_impact: u64,
     level: Option<f64>,
+    /// Buffer index where the trigger's baseline starts (after any padding).
+    base: usize,
+    /// Next buffer index the trigger has not looked at.
+    scanned: usize,
+    /// The baseline's value when it is exactly flat.
+    flat: Option<f64>,
+    /// A rise after a flat baseline, waiting to be confirmed (see `advance_trigger`).
+    pending: Option<usize>,
     baseline_mean: f64,
     trigger: Option<usize>,
     needed: usize,
@@ -73,7 +83,7 @@ impl StreamIdentifier {
     /// `with_accel` when a piston-acceleration channel comes along. The buffers hold
     /// `capacity_s` seconds (at least the features' needs).
     pub fn new(fs: f64, cfg: FeatureConfig, with_accel: bool, capacity_s: f64) -> StreamIdentifier {
-        let need = features::samples_needed(0, fs, &cfg) + TRIGGER_BASELINE;
+        let need = features::samples_needed(0, fs, &cfg) + 2 * TRIGGER_BASELINE;
         let capacity = ((capacity_s * fs) as usize).max(2 * need);
         StreamIdentifier {
             fs,
@@ -81,7 +91,12 @@ impl StreamIdentifier {
             force: Vec::with_capacity(capacity),
             accel: with_accel.then(|| Vec::with_capacity(capacity)),
             capacity,
+            max_impact: (2.0 * fs) as u64,
             level: None,
+            base: 0,
+            scanned: 0,
+            flat: None,
+            pending: None,
             baseline_mean: 0.0,
             trigger: None,
             needed: usize::MAX,
@@ -121,6 +136,10 @@ impl StreamIdentifier {
             a.clear();
         }
         self.level = None;
+        self.base = 0;
+        self.scanned = 0;
+        self.flat = None;
+        self.pending = None;
         self.trigger = None;
         self.needed = usize::MAX;
         self.decided = false;
@@ -129,15 +148,68 @@ impl StreamIdentifier {
         self.peak = (f64::NEG_INFINITY, 0);
     }
 
+    /// Runs [`features::trigger_index`]'s rule over the samples not yet looked at, step by step:
+    /// learn the baseline, wait for a rise above its level, and, after an exactly flat
+    /// baseline, watch the next [`TRIGGER_BASELINE`] samples for a dip below it (padding
+    /// followed by noise: the baseline restarts where the padding ends).
+    fn advance_trigger(&mut self) {
+        let n = self.force.len();
+        loop {
+            let Some(level) = self.level else {
+                if n < self.base + TRIGGER_BASELINE {
+                    return;
+                }
+                let head = &self.force[self.base..self.base + TRIGGER_BASELINE];
+                let (mean, level) = features::trigger_level(head);
+                let c = head[0];
+                self.baseline_mean = mean;
+                self.level = Some(level);
+                self.flat = head.iter().all(|&v| v == c).then_some(c);
+                self.scanned = self.base + TRIGGER_BASELINE;
+                continue;
+            };
+            if self.scanned >= n {
+                return;
+            }
+            let j = self.scanned;
+            let v = self.force[j];
+            self.scanned += 1;
+            match (self.pending, self.flat) {
+                (None, _) if v > level => {
+                    if self.flat.is_none() {
+                        return self.fire(j);
+                    }
+                    self.pending = Some(j);
+                }
+                (Some(i), Some(c)) => {
+                    if v < c {
+                        self.base = features::padding_end(&self.force, self.base, c);
+                        self.level = None;
+                        self.pending = None;
+                    } else if j >= i + TRIGGER_BASELINE {
+                        return self.fire(i);
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+
+    fn fire(&mut self, i: usize) {
+        self.trigger = Some(i);
+        self.needed = features::samples_needed(i, self.fs, &self.cfg);
+    }
+
     /// Pushes one sample (force, and acceleration when the stream has that channel).
     pub fn push(&mut self, force: f64, accel: f64) -> Event {
         let index = self.seen;
         self.seen += 1;
-        if self.force.len() == self.capacity {
-            if self.decided {
-                // A never-ending impact: give up on it and start over.
-                self.rearm();
-            } else {
+        if self.decided && index - self.start > self.max_impact {
+            // A never-ending impact: give up on it and start over.
+            self.rearm();
+        }
+        if !self.decided && self.force.len() == self.capacity {
+            {
                 // Idle baseline for longer than the buffer: keep its second half.
                 let keep = self.capacity / 2;
                 let from = self.force.len() - keep;
@@ -148,34 +220,30 @@ impl StreamIdentifier {
                     a.truncate(keep);
                 }
                 self.start += from as u64;
-                self.level = None;
+                if let Some(t) = self.trigger {
+                    // Triggered but not yet decided: the kept half still holds the trigger
+                    // (capacity >= 2 x what a decision needs).
+                    self.trigger = Some(t.saturating_sub(from));
+                    self.needed = self.needed.saturating_sub(from);
+                } else {
+                    self.level = None;
+                    self.base = 0;
+                    self.scanned = 0;
+                    self.flat = None;
+                    self.pending = None;
+                }
             }
         }
-        self.force.push(force);
-        if let Some(a) = self.accel.as_mut() {
-            a.push(accel);
+        // After the decision the samples are only watched, not kept.
+        if !self.decided {
+            self.force.push(force);
+            if let Some(a) = self.accel.as_mut() {
+                a.push(accel);
+            }
         }
         let n = self.force.len();
         if self.trigger.is_none() {
-            if self.level.is_none() && n >= TRIGGER_BASELINE {
-                // Same rule as features::trigger_index, learnt once from the first samples.
-                let head = &self.force[..TRIGGER_BASELINE];
-                let mean = head.iter().sum::<f64>() / TRIGGER_BASELINE as f64;
-                let var = head.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>()
-                    / (TRIGGER_BASELINE - 1) as f64;
-                self.baseline_mean = mean;
-                self.level = Some(mean + 10.0 * var.sqrt() + 1e-9 * (1.0 + mean.abs()));
-                // Samples already past the baseline may trigger at once.
-                if let Some(i) = features::trigger_index(&self.force) {
-                    self.trigger = Some(i);
-                    self.needed = features::samples_needed(i, self.fs, &self.cfg);
-                }
-            } else if let Some(level) = self.level {
-                if force > level {
-                    self.trigger = Some(n - 1);
-                    self.needed = features::samples_needed(n - 1, self.fs, &self.cfg);
-                }
-            }
+            self.advance_trigger();
         }
         if !self.decided {
             if n >= self.needed {

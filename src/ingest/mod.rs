@@ -10,6 +10,9 @@
 use crate::error::InvalidField;
 use crate::identify::TraceInput;
 
+/// Most ASCII header lines a 58b record may announce (writers use 11).
+pub const MAX_UFF_HEADER_LINES: usize = 64;
+
 /// Standard gravity, for accelerations recorded in g.
 pub const STANDARD_GRAVITY: f64 = 9.80665;
 
@@ -216,15 +219,25 @@ pub fn uff_records(bytes: &[u8]) -> Result<Vec<Record>, InvalidField> {
             other => return Err(at(format!("dataset type {other} is not supported: only 58 and 58b (function at nodal DOF) records hold time histories"))),
         };
         let header: Vec<&str> = kind_line.split_whitespace().collect();
+        // The 58b header line announces how many ASCII header lines follow (11 in every
+        // writer we know). The count is the file's word, so it is bounded before anything is
+        // read or allocated from it.
         let n_ascii = if binary {
-            header
-                .get(3)
-                .and_then(|v| v.parse::<usize>().ok())
-                .unwrap_or(11)
+            match header.get(3) {
+                None => 11,
+                Some(v) => match v.parse::<usize>() {
+                    Ok(k) if (11..=MAX_UFF_HEADER_LINES).contains(&k) => k,
+                    _ => {
+                        return Err(at(format!(
+                            "the 58b header announces {v:?} ASCII lines, accepted 11 to {MAX_UFF_HEADER_LINES}"
+                        )))
+                    }
+                },
+            }
         } else {
             11
         };
-        let mut lines = Vec::with_capacity(n_ascii);
+        let mut lines = Vec::with_capacity(11);
         for k in 0..n_ascii {
             lines.push(c.line().ok_or_else(|| {
                 at(format!(
@@ -293,7 +306,9 @@ pub fn uff_records(bytes: &[u8]) -> Result<Vec<Record>, InvalidField> {
                 })
                 .collect::<Vec<f64>>()
         } else {
-            let mut v = Vec::with_capacity(count);
+            // Each ASCII value takes at least two bytes (a digit and a separator): never
+            // reserve more than the bytes present can hold.
+            let mut v = Vec::with_capacity(count.min(bytes.len().saturating_sub(c.pos) / 2));
             loop {
                 let save = c.pos;
                 let Some(l) = c.line() else { break };

@@ -113,6 +113,26 @@ impl SimulationSpec {
         }
     }
 
+    /// How long each node is simulated: `duration_s`, but no longer than
+    /// [`MAP_SIMULATION_HORIZON_S`], past which nothing a map stores is read.
+    pub fn simulated_s(&self) -> f64 {
+        self.duration_s.min(MAP_SIMULATION_HORIZON_S)
+    }
+
+    /// Peak memory of a build (bytes), computed before it starts: per worker thread one node's
+    /// trace (11 channels, twice for the pre-trigger copy), the peak-to-peak subset's two
+    /// channels (at most 125 nodes), and every node's features (`features` values each).
+    pub fn memory_budget_bytes(&self, threads: usize, features: usize) -> u64 {
+        let samples = ((self.simulated_s() + self.pretrigger_s.max(0.0)) * self.sample_rate_hz)
+            .max(0.0)
+            .ceil() as u64
+            + 2;
+        let per_trace = samples * 11 * 8 * 2;
+        let subset = (self.scenarios().min(125) as u64) * samples * 2 * 8;
+        let feats = self.scenarios() as u64 * features as u64 * 8 * 2;
+        threads.max(1) as u64 * per_trace + subset + feats
+    }
+
     /// Number of simulated scenarios.
     pub fn scenarios(&self) -> usize {
         self.pressure_nodes_pa.len() * self.mass_kg.count * self.velocity_m_s.count
@@ -149,6 +169,11 @@ impl SimulationSpec {
         Ok(())
     }
 }
+
+/// Longest stretch of a node's simulation a map build computes (s). The extractor reads at
+/// most `lead_s + max(window_s, 40 ms) + 1.5 ms` after the trigger and the peak-to-peak
+/// calibration the same, so simulating further changes no byte of the map.
+pub const MAP_SIMULATION_HORIZON_S: f64 = 0.1;
 
 /// Pressure nodes of the reference map, denser where the features change fastest with the
 /// charge. Below p* = M2 g / A2 the charge cannot lift the piston to the top stop: the
@@ -516,7 +541,7 @@ pub fn build_from_simulation<P: Fn() + Sync>(
         spec.velocity_m_s.nodes(),
     );
     let (nm, nv) = (ms.len(), vs.len());
-    let simulate_node = |node: usize| -> Result<(Vec<f64>, simulate::Simulation), BuildError> {
+    let simulate_node = |node: usize| -> Result<(Vec<f64>, (Vec<f64>, Vec<f64>)), BuildError> {
         let (ip, im, iv) = (node / (nm * nv), (node / nv) % nm, node % nv);
         let mut r = *rig;
         r.initial_gauge_pressure_pa = ps[ip];
@@ -525,7 +550,7 @@ pub fn build_from_simulation<P: Fn() + Sync>(
             ms[im],
             vs[iv],
             &ValveSpec::Closed,
-            spec.duration_s,
+            spec.simulated_s(),
             spec.sample_rate_hz,
             &spec.tolerances,
             StopRule::Duration,
@@ -545,18 +570,32 @@ pub fn build_from_simulation<P: Fn() + Sync>(
                 ))
             })?;
         features::extend_second_peak(&trace.contact_force_n, spec.sample_rate_hz, cfg, &mut f);
+        // Only the two channels the peak-to-peak calibration reads are kept.
         Ok((
             f.values,
-            simulate::Simulation {
-                trace,
-                stats: sim.stats,
-            },
+            (trace.contact_force_n, trace.piston_acceleration_m_s2),
         ))
+    };
+    // Each node runs in the caller's cancellation scope (rayon runs it on other threads).
+    let token = crate::cancel::current();
+    let cancelled = || {
+        BuildError(
+            "cancelled: the map is no longer wanted (time limit, closed connection or shutdown)"
+                .into(),
+        )
+    };
+    let in_scope = |node: usize| {
+        crate::cancel::scope(token.as_ref(), || {
+            if crate::cancel::requested() {
+                return Err(cancelled());
+            }
+            simulate_node(node)
+        })
     };
     let values: Vec<Vec<f64>> = (0..spec.scenarios())
         .into_par_iter()
         .map(|node| {
-            let r = simulate_node(node).map(|(v, _)| v);
+            let r = in_scope(node).map(|(v, _)| v);
             progress();
             r
         })
@@ -576,15 +615,15 @@ pub fn build_from_simulation<P: Fn() + Sync>(
             }
         }
     }
-    let sims: Vec<(usize, simulate::Simulation)> = subset
+    let sims: Vec<(usize, (Vec<f64>, Vec<f64>))> = subset
         .par_iter()
-        .map(|&node| simulate_node(node).map(|(_, s)| (node, s)))
+        .map(|&node| in_scope(node).map(|(_, s)| (node, s)))
         .collect::<Result<_, _>>()?;
     let labelled: Vec<Labelled> = sims
         .iter()
-        .map(|(node, s)| Labelled {
-            force: &s.trace.contact_force_n,
-            accel: &s.trace.piston_acceleration_m_s2,
+        .map(|(node, (force, accel))| Labelled {
+            force,
+            accel,
             sample_rate_hz: spec.sample_rate_hz,
             mass_kg: ms[(node / nv) % nm],
             velocity_m_s: vs[node % nv],

@@ -250,7 +250,11 @@ where
     sys.events(t, &y, &mut g0);
 
     while t < t_end {
-        if stats.accepted_steps + stats.rejected_steps >= tol.max_steps {
+        let steps = stats.accepted_steps + stats.rejected_steps;
+        if steps % crate::cancel::CHECK_EVERY_STEPS == 0 && crate::cancel::requested() {
+            return Err(SimError::Cancelled { t_s: t });
+        }
+        if steps >= tol.max_steps {
             return Err(SimError::Integration {
                 t_s: t,
                 reason: format!("step budget of {} exhausted", tol.max_steps),

@@ -137,9 +137,14 @@ impl StrategyMap {
         if n > 5000 {
             return Err(format!("grid: {n} nodes, at most 5000"));
         }
+        // Each node runs in the caller's cancellation scope (rayon runs it on other threads).
+        let token = crate::cancel::current();
         let values: Vec<Vec<f64>> = (0..n)
             .into_par_iter()
             .map(|node| {
+                if token.as_ref().is_some_and(|t| t.is_cancelled()) {
+                    return Err("cancelled: the strategy map is no longer wanted".to_string());
+                }
                 let (ip, im, iv) = (
                     node / (ms.len() * vs.len()),
                     (node / vs.len()) % ms.len(),
@@ -147,8 +152,11 @@ impl StrategyMap {
                 );
                 let mut r = *rig;
                 r.initial_gauge_pressure_pa = ps[ip];
-                let rec = optimize(&r, ms[im], vs[iv], options)
-                    .map_err(|e| format!("node {} Pa, {} kg, {} m/s: {e}", ps[ip], ms[im], vs[iv]));
+                let rec =
+                    crate::cancel::scope(token.as_ref(), || optimize(&r, ms[im], vs[iv], options))
+                        .map_err(|e| {
+                            format!("node {} Pa, {} kg, {} m/s: {e}", ps[ip], ms[im], vs[iv])
+                        });
                 progress();
                 let rec = rec?;
                 let p =

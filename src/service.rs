@@ -1,0 +1,633 @@
+//! The library's one door: what every entrance (HTTP, WebSocket, CLI, the page) calls.
+//!
+//! A [`Service`] holds what was loaded at startup (response maps, the strategy map) and the
+//! limits in force, and offers the operations users ask for: [`Service::identify`] (the
+//! identification, its fit and the valve recommendation, under one policy),
+//! [`Service::simulate`], [`Service::strategy`] and [`Service::build_map`]. Every policy (when
+//! to recommend a valve strategy, what to warn about, which caps apply and in which order) is
+//! written here once; the entrances only parse, call and render, so the same trace gets the
+//! same answer whichever door it came through.
+//!
+//! The door is as pure as the numerics: no HTTP, no files, no clock. Long work runs in the
+//! caller's cancellation scope ([`crate::cancel`]), so an adapter that stops wanting an answer
+//! frees the core.
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, RwLock};
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+use utoipa::ToSchema;
+
+use crate::error::{InvalidField, SimError};
+use crate::identify::features::FeatureConfig;
+use crate::identify::{self, Identification, IdentifyError, Options, TraceInput};
+use crate::maps::{self, Generation, LabelledTrace, MapFile, SimulationSpec};
+use crate::rig::{Impact, Rig};
+use crate::simulate::{self, Scenario, Simulation};
+use crate::strategy::map::StrategyMap;
+use crate::strategy::{self, Recommendation, StrategyOptions};
+
+/// Caps of one service. The defaults are the HTTP server's; the CLI uses [`Limits::local`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    /// Most samples per channel a simulation may return.
+    pub max_simulation_samples: usize,
+    /// Longest simulation (s).
+    pub max_simulation_duration_s: f64,
+    /// Most scenarios of one map build.
+    pub max_map_scenarios: usize,
+    /// Most maps held (built ones included).
+    pub max_maps: usize,
+    /// Peak memory a map build may need (bytes), computed before it starts
+    /// ([`SimulationSpec::memory_budget_bytes`]).
+    pub max_build_memory_bytes: u64,
+    /// Worker threads of a map build (for its memory budget).
+    pub build_threads: usize,
+    /// Sampling rates of a map build (Hz).
+    pub map_sample_rate_hz: (f64, f64),
+    /// Pre-trigger of a map build (s).
+    pub map_pretrigger_s: (f64, f64),
+    /// Highest sampling rate of a stream (Hz).
+    pub max_stream_sample_rate_hz: f64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_simulation_samples: 100_000,
+            max_simulation_duration_s: 2.0,
+            max_map_scenarios: 20_000,
+            max_maps: 32,
+            max_build_memory_bytes: 512 << 20,
+            build_threads: 1,
+            map_sample_rate_hz: (1.0e3, 2.0e5),
+            map_pretrigger_s: (0.0, 0.05),
+            max_stream_sample_rate_hz: 2.0e5,
+        }
+    }
+}
+
+impl Limits {
+    /// The library's own limits: what a local command may do on its own machine.
+    pub fn local() -> Limits {
+        Limits {
+            max_simulation_samples: 500_000,
+            max_simulation_duration_s: 5.0,
+            max_map_scenarios: 200_000,
+            max_maps: usize::MAX,
+            max_build_memory_bytes: u64::MAX,
+            max_stream_sample_rate_hz: identify::TRACE_RATE_RANGE_HZ.1,
+            ..Limits::default()
+        }
+    }
+}
+
+/// Why the door refused or failed a request.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ServiceError {
+    /// A request field is invalid; the message says what is accepted.
+    #[error(transparent)]
+    Invalid(#[from] InvalidField),
+    /// No map of that id is loaded.
+    #[error("map_id: no map {id:?} is loaded; loaded: {}", known.join(", "))]
+    UnknownMap {
+        /// The id asked for.
+        id: String,
+        /// The ids loaded.
+        known: Vec<String>,
+    },
+    /// The identification could not be made.
+    #[error(transparent)]
+    Identify(#[from] IdentifyError),
+    /// A simulation failed (or was cancelled).
+    #[error(transparent)]
+    Simulation(#[from] SimError),
+    /// The resource exists already, or the service holds its maximum.
+    #[error("{0}")]
+    Conflict(String),
+    /// A map build failed.
+    #[error("{0}")]
+    Build(String),
+}
+
+/// Options of one identification as an entrance receives them.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct IdentifyOptions {
+    /// Map to use (default: the service's default map).
+    pub map_id: Option<String>,
+    /// Method and feature set.
+    pub options: Options,
+}
+
+/// The identification with its valve recommendation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IdentifyOutcome {
+    /// The identified impact (flattened: the JSON is the one `/v1/identify` answers, without
+    /// the server's compute time).
+    #[serde(flatten)]
+    pub identification: Identification,
+    /// The recommended valve strategy; `None` when no strategy map fits the map's rig (a
+    /// warning of the identification says so).
+    pub valve_strategy: Option<Recommendation>,
+}
+
+/// A valve strategy for one impact.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct StrategyRequest {
+    /// Striking mass (kg).
+    pub mass_kg: f64,
+    /// Impact velocity (m/s); or `drop_height_m`.
+    #[serde(default)]
+    pub velocity_m_s: Option<f64>,
+    /// Drop height (m).
+    #[serde(default)]
+    pub drop_height_m: Option<f64>,
+    /// Initial gauge pressure (Pa); default: the reference rig's.
+    #[serde(default)]
+    pub initial_gauge_pressure_pa: Option<f64>,
+    /// Decision instant, valve lag, stroke margin, regulator gain.
+    #[serde(default)]
+    pub options: Option<StrategyOptions>,
+    /// Optimise by direct simulation and return the three force histories (slower), instead
+    /// of interpolating the strategy map.
+    #[serde(default)]
+    pub simulate: bool,
+}
+
+/// The contact force under each strategy, sampled at 10 kHz from first contact.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Histories {
+    /// Sampling rate (Hz).
+    pub sample_rate_hz: f64,
+    /// Valve closed (N).
+    pub closed_contact_force_n: Vec<f64>,
+    /// Best constant opening (N).
+    pub constant_opening_contact_force_n: Vec<f64>,
+    /// Real-time control (N).
+    pub real_time_contact_force_n: Vec<f64>,
+}
+
+/// The recommendation, and the force histories when simulated.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct StrategyResponse {
+    /// The recommended strategy and the three predictions.
+    pub recommendation: Recommendation,
+    /// Force histories (with `simulate: true`).
+    pub histories: Option<Histories>,
+}
+
+/// A loaded map: identity, ranges and provenance.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct MapInfo {
+    /// Identifier.
+    pub id: String,
+    /// Description.
+    pub description: String,
+    /// SHA-256 checksum of the map document.
+    pub checksum: String,
+    /// Initial gauge pressure range [min, max] (Pa) and node count.
+    pub pressure_pa: AxisInfo,
+    /// Mass range (kg).
+    pub mass_kg: AxisInfo,
+    /// Velocity range (m/s).
+    pub velocity_m_s: AxisInfo,
+    /// Feature names.
+    pub features: Vec<String>,
+    /// Extractor options.
+    pub feature_config: FeatureConfig,
+    /// The rig it was made for.
+    pub rig: Rig,
+    /// How it was made.
+    pub generation: Generation,
+}
+
+/// One axis of a map.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct AxisInfo {
+    /// Lowest node.
+    pub min: f64,
+    /// Highest node.
+    pub max: f64,
+    /// Number of nodes.
+    pub nodes: usize,
+}
+
+/// How to build a new map.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(tag = "source", rename_all = "snake_case", deny_unknown_fields)]
+pub enum MapSource {
+    /// Simulate a grid on the project's simulator.
+    Simulation {
+        /// The grid and simulation settings.
+        settings: SimulationSpec,
+    },
+    /// From labelled measured traces covering a full grid.
+    Measurements {
+        /// The traces.
+        traces: Vec<LabelledTrace>,
+    },
+}
+
+/// A request to build and load a map.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BuildMapRequest {
+    /// New map's id: 1-64 of a-z, 0-9, `-`, `_`.
+    pub id: String,
+    /// Description.
+    #[serde(default)]
+    pub description: String,
+    /// Rig (partial; defaults from the reference rig).
+    #[serde(default)]
+    pub rig: Rig,
+    /// Where the map comes from.
+    pub source: MapSource,
+}
+
+/// The summary of a loaded map.
+pub fn map_info(m: &MapFile) -> MapInfo {
+    let ax = |a: &crate::identify::response_map::Axis| AxisInfo {
+        min: a.min(),
+        max: a.max(),
+        nodes: a.len(),
+    };
+    MapInfo {
+        id: m.id.clone(),
+        description: m.description.clone(),
+        checksum: m.checksum.clone(),
+        pressure_pa: ax(&m.map.pressure),
+        mass_kg: ax(&m.map.mass),
+        velocity_m_s: ax(&m.map.velocity),
+        features: m.features.names(),
+        feature_config: m.features,
+        rig: m.rig,
+        generation: m.generation.clone(),
+    }
+}
+
+/// Whether `id` is a valid map id: 1 to 64 of a-z, 0-9, `-`, `_`.
+pub fn valid_map_id(id: &str) -> bool {
+    (1..=64).contains(&id.len())
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_')
+}
+
+/// Rigs equal in everything but the charge (a strategy map spans pressures).
+pub fn same_rig_but_charge(a: &Rig, b: &Rig) -> bool {
+    let mut a = *a;
+    a.initial_gauge_pressure_pa = b.initial_gauge_pressure_pa;
+    a == *b
+}
+
+/// The loaded maps, the strategy map and the limits: the library's door.
+pub struct Service {
+    maps: RwLock<BTreeMap<String, Arc<MapFile>>>,
+    default_map: String,
+    strategy: Option<Arc<StrategyMap>>,
+    limits: Limits,
+}
+
+impl Service {
+    /// A service over `maps` (the default is the one named `reference`, else the first) and an
+    /// optional strategy map.
+    pub fn new(maps: Vec<MapFile>, strategy: Option<StrategyMap>, limits: Limits) -> Service {
+        let default_map = maps
+            .iter()
+            .find(|m| m.id == "reference")
+            .or(maps.first())
+            .map(|m| m.id.clone())
+            .unwrap_or_default();
+        Service {
+            maps: RwLock::new(
+                maps.into_iter()
+                    .map(|m| (m.id.clone(), Arc::new(m)))
+                    .collect(),
+            ),
+            default_map,
+            strategy: strategy.map(Arc::new),
+            limits,
+        }
+    }
+
+    /// The limits in force.
+    pub fn limits(&self) -> &Limits {
+        &self.limits
+    }
+
+    /// The strategy map, when one is loaded.
+    pub fn strategy_map(&self) -> Option<&StrategyMap> {
+        self.strategy.as_deref()
+    }
+
+    /// Number of loaded maps.
+    pub fn map_count(&self) -> usize {
+        self.maps.read().map(|m| m.len()).unwrap_or(0)
+    }
+
+    /// The map `id`, or the default one.
+    pub fn map(&self, id: Option<&str>) -> Result<Arc<MapFile>, ServiceError> {
+        let maps = self.maps.read().unwrap_or_else(|p| p.into_inner());
+        let id = id.unwrap_or(&self.default_map);
+        maps.get(id)
+            .cloned()
+            .ok_or_else(|| ServiceError::UnknownMap {
+                id: id.to_string(),
+                known: maps.keys().cloned().collect(),
+            })
+    }
+
+    /// Summaries of every loaded map, by id.
+    pub fn list_maps(&self) -> Vec<MapInfo> {
+        let maps = self.maps.read().unwrap_or_else(|p| p.into_inner());
+        maps.values().map(|m| map_info(m)).collect()
+    }
+
+    /// Identifies the impact in `input` and recommends a valve strategy: the one policy.
+    pub fn identify(
+        &self,
+        input: &TraceInput,
+        opts: &IdentifyOptions,
+    ) -> Result<IdentifyOutcome, ServiceError> {
+        let map = self.map(opts.map_id.as_deref())?;
+        Ok(self.identify_with(&map, input, &opts.options)?)
+    }
+
+    /// [`Service::identify`] with a map already looked up (a stream looks it up once).
+    pub fn identify_with(
+        &self,
+        map: &MapFile,
+        input: &TraceInput,
+        opts: &Options,
+    ) -> Result<IdentifyOutcome, IdentifyError> {
+        let mut identification = identify::identify(input, map, opts)?;
+        let valve_strategy = self.recommend(&map.rig, &mut identification);
+        Ok(IdentifyOutcome {
+            identification,
+            valve_strategy,
+        })
+    }
+
+    /// The valve recommendation for an identification made with a map of rig `map_rig`: from
+    /// the strategy map when it was made for the same rig (any charge), with a note when the
+    /// features came later than the instant the strategy map assumes; otherwise none, and a
+    /// warning on the identification says why.
+    pub fn recommend(
+        &self,
+        map_rig: &Rig,
+        identification: &mut Identification,
+    ) -> Option<Recommendation> {
+        match &self.strategy {
+            Some(sm) if same_rig_but_charge(&sm.rig, map_rig) => {
+                let mut rec = sm.recommend(
+                    identification.initial_gauge_pressure_pa,
+                    identification.mass_kg,
+                    identification.velocity_m_s,
+                );
+                if identification.decision_time_s > sm.options.decision_time_s + 1e-3 {
+                    rec.note = format!(
+                        "the features were complete at {:.1} ms, later than the {:.1} ms the strategy map assumes: {}",
+                        identification.decision_time_s * 1e3,
+                        sm.options.decision_time_s * 1e3,
+                        rec.note
+                    );
+                }
+                Some(rec)
+            }
+            Some(_) => {
+                identification.warnings.push(
+                    "the strategy map was made for another rig than this map's: no valve recommendation"
+                        .into(),
+                );
+                None
+            }
+            None => {
+                identification
+                    .warnings
+                    .push("no strategy map is loaded: no valve recommendation".into());
+                None
+            }
+        }
+    }
+
+    /// Checks a scenario against this service's caps first (so the message quotes them), then
+    /// against the library's own rules.
+    pub fn check_scenario(&self, s: &Scenario) -> Result<(), InvalidField> {
+        let l = &self.limits;
+        if s.duration_s.is_finite() && s.duration_s > l.max_simulation_duration_s {
+            return Err(InvalidField::new(
+                "duration_s",
+                format!(
+                    "got {}, accepted: at most {} s here",
+                    s.duration_s, l.max_simulation_duration_s
+                ),
+            ));
+        }
+        if let Some(n) = s.sample_count() {
+            if n > l.max_simulation_samples {
+                return Err(InvalidField::new(
+                    "sample_rate_hz",
+                    format!(
+                        "(duration_s + pretrigger_s) * sample_rate_hz gives {n} samples, accepted: at most {} here",
+                        l.max_simulation_samples
+                    ),
+                ));
+            }
+        }
+        s.validate().map(|_| ())
+    }
+
+    /// Simulates a scenario within the caps.
+    pub fn simulate(&self, s: &Scenario) -> Result<Simulation, ServiceError> {
+        self.check_scenario(s)?;
+        Ok(simulate::simulate(s)?)
+    }
+
+    /// The impact, rig and options of a strategy request, validated.
+    pub fn check_strategy(
+        &self,
+        req: &StrategyRequest,
+    ) -> Result<(Rig, f64, f64, StrategyOptions), ServiceError> {
+        let (m, v) = Impact {
+            mass_kg: req.mass_kg,
+            velocity_m_s: req.velocity_m_s,
+            drop_height_m: req.drop_height_m,
+        }
+        .resolve()?;
+        let mut rig = Rig::default();
+        if let Some(p) = req.initial_gauge_pressure_pa {
+            rig.initial_gauge_pressure_pa = p;
+        }
+        rig.validate()
+            .map_err(|e| InvalidField::new(format!("rig.{}", e.field), e.message))?;
+        if !req.simulate {
+            let sm = self.strategy.as_ref().ok_or_else(|| {
+                InvalidField::new("simulate", "no strategy map is loaded: send simulate: true")
+            })?;
+            if req.options.is_some_and(|o| o != sm.options) {
+                return Err(InvalidField::new("options", "the strategy map was made with other options: send simulate: true to optimise with these").into());
+            }
+            return Ok((rig, m, v, sm.options));
+        }
+        let opts = req.options.unwrap_or_default();
+        opts.validate(&rig)?;
+        Ok((rig, m, v, opts))
+    }
+
+    /// A valve strategy: interpolated from the strategy map, or optimised by direct simulation
+    /// with the three force histories (`simulate: true`, Fig. 17b).
+    pub fn strategy(&self, req: &StrategyRequest) -> Result<StrategyResponse, ServiceError> {
+        let (rig, m, v, opts) = self.check_strategy(req)?;
+        if !req.simulate {
+            let sm = self.strategy.as_ref().ok_or_else(|| {
+                InvalidField::new("simulate", "no strategy map is loaded: send simulate: true")
+            })?;
+            return Ok(StrategyResponse {
+                recommendation: sm.recommend(rig.initial_gauge_pressure_pa, m, v),
+                histories: None,
+            });
+        }
+        let rec = strategy::optimize(&rig, m, v, &opts)?;
+        let [c, k, r] = strategy::histories(&rig, m, v, &rec, &opts)?;
+        Ok(StrategyResponse {
+            recommendation: rec,
+            histories: Some(Histories {
+                sample_rate_hz: c.sample_rate_hz,
+                closed_contact_force_n: c.contact_force_n,
+                constant_opening_contact_force_n: k.contact_force_n,
+                real_time_contact_force_n: r.contact_force_n,
+            }),
+        })
+    }
+
+    /// Checks a map-build request against the caps before any work: id, rig, room for the map,
+    /// scenario count, settings, and the memory the build will need.
+    pub fn check_build(&self, req: &BuildMapRequest) -> Result<(), ServiceError> {
+        let l = &self.limits;
+        if !valid_map_id(&req.id) {
+            return Err(InvalidField::new(
+                "id",
+                "accepted: 1 to 64 characters of a-z, 0-9, '-', '_'",
+            )
+            .into());
+        }
+        req.rig
+            .validate()
+            .map_err(|e| InvalidField::new(format!("rig.{}", e.field), e.message))?;
+        {
+            let maps = self.maps.read().unwrap_or_else(|p| p.into_inner());
+            if maps.contains_key(&req.id) {
+                return Err(ServiceError::Conflict(format!(
+                    "a map {:?} is already loaded",
+                    req.id
+                )));
+            }
+            if maps.len() >= l.max_maps {
+                return Err(ServiceError::Conflict(format!(
+                    "the server holds its maximum of {} maps",
+                    l.max_maps
+                )));
+            }
+        }
+        if let MapSource::Simulation { settings } = &req.source {
+            let n = settings.scenarios();
+            if n > l.max_map_scenarios {
+                return Err(InvalidField::new(
+                    "source.settings",
+                    format!(
+                        "{n} scenarios, accepted: at most {} here",
+                        l.max_map_scenarios
+                    ),
+                )
+                .into());
+            }
+            if !(settings.duration_s.is_finite()
+                && settings.duration_s > 0.0
+                && settings.duration_s <= l.max_simulation_duration_s)
+            {
+                return Err(InvalidField::new(
+                    "source.settings.duration_s",
+                    format!("accepted: (0, {}] s", l.max_simulation_duration_s),
+                )
+                .into());
+            }
+            let (lo, hi) = l.map_sample_rate_hz;
+            if !(settings.sample_rate_hz.is_finite()
+                && (lo..=hi).contains(&settings.sample_rate_hz))
+            {
+                return Err(InvalidField::new(
+                    "source.settings.sample_rate_hz",
+                    format!("accepted: [{lo}, {hi}] Hz"),
+                )
+                .into());
+            }
+            let (lo, hi) = l.map_pretrigger_s;
+            if !(settings.pretrigger_s.is_finite() && (lo..=hi).contains(&settings.pretrigger_s)) {
+                return Err(InvalidField::new(
+                    "source.settings.pretrigger_s",
+                    format!("accepted: [{lo}, {hi}] s"),
+                )
+                .into());
+            }
+            settings.tolerances.validate()?;
+            let need =
+                settings.memory_budget_bytes(l.build_threads, FeatureConfig::default().len());
+            if need > l.max_build_memory_bytes {
+                return Err(InvalidField::new(
+                    "source.settings",
+                    format!(
+                        "the build would need about {} MiB, accepted: at most {} MiB here (fewer scenarios or a lower sample_rate_hz)",
+                        need >> 20,
+                        l.max_build_memory_bytes >> 20
+                    ),
+                )
+                .into());
+            }
+        }
+        Ok(())
+    }
+
+    /// Builds a map (checked with [`Service::check_build`]); it is not loaded: see
+    /// [`Service::insert_map`].
+    pub fn build_map(&self, req: BuildMapRequest) -> Result<MapFile, ServiceError> {
+        self.check_build(&req)?;
+        let cfg = FeatureConfig::default();
+        let BuildMapRequest {
+            id,
+            description,
+            rig,
+            source,
+        } = req;
+        match source {
+            MapSource::Simulation { settings } => {
+                maps::build_from_simulation(&id, &description, &rig, &cfg, &settings, || {})
+            }
+            MapSource::Measurements { traces } => {
+                maps::build_from_measurements(&id, &description, &rig, &cfg, &traces)
+            }
+        }
+        .map_err(|e| ServiceError::Build(e.0))
+    }
+
+    /// Loads a built map; refuses an id in use or a full service.
+    pub fn insert_map(&self, map: MapFile) -> Result<MapInfo, ServiceError> {
+        let mut maps = self.maps.write().unwrap_or_else(|p| p.into_inner());
+        if maps.contains_key(&map.id) {
+            return Err(ServiceError::Conflict(format!(
+                "a map {:?} is already loaded",
+                map.id
+            )));
+        }
+        if maps.len() >= self.limits.max_maps {
+            return Err(ServiceError::Conflict(format!(
+                "the server holds its maximum of {} maps",
+                self.limits.max_maps
+            )));
+        }
+        let info = map_info(&map);
+        maps.insert(map.id.clone(), Arc::new(map));
+        Ok(info)
+    }
+}
