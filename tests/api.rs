@@ -1,149 +1,16 @@
 //! The HTTP service over a real socket: every endpoint, every error class, startup with a
 //! corrupt map, graceful shutdown with requests in flight.
 
-use std::sync::Arc;
+mod common;
+
 use std::time::Duration;
 
-use impactometer::api::{self, AppState, Config};
-use impactometer::maps::MapFile;
+use common::{post_json, reference, send, start, Reply};
+use impactometer::api::{self, Config};
 use impactometer::study::identification::{measure, Impact, Measurement};
 use serde_json::{json, Value};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
-
-struct Reply {
-    status: u16,
-    headers: Vec<(String, String)>,
-    body: Vec<u8>,
-}
-
-impl Reply {
-    fn header(&self, name: &str) -> Option<&str> {
-        self.headers
-            .iter()
-            .find(|(k, _)| k.eq_ignore_ascii_case(name))
-            .map(|(_, v)| v.as_str())
-    }
-    fn json(&self) -> Value {
-        serde_json::from_slice(&self.body)
-            .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&self.body)))
-    }
-    fn problem(&self, status: u16, type_: &str) -> Value {
-        assert_eq!(
-            self.status,
-            status,
-            "{}",
-            String::from_utf8_lossy(&self.body)
-        );
-        assert_eq!(
-            self.header("content-type"),
-            Some("application/problem+json")
-        );
-        let p = self.json();
-        assert_eq!(p["type"], type_, "{p}");
-        assert_eq!(p["status"], status);
-        assert!(p["title"].as_str().is_some_and(|t| !t.is_empty()));
-        assert!(p["detail"].as_str().is_some_and(|t| !t.is_empty()));
-        p
-    }
-}
-
-/// A minimal HTTP/1.1 client: one request per connection.
-async fn send(
-    addr: std::net::SocketAddr,
-    method: &str,
-    path: &str,
-    headers: &[(&str, &str)],
-    body: &[u8],
-) -> Reply {
-    let mut s = TcpStream::connect(addr).await.unwrap();
-    let mut req = format!(
-        "{method} {path} HTTP/1.1\r\nHost: test\r\nConnection: close\r\nContent-Length: {}\r\n",
-        body.len()
-    );
-    for (k, v) in headers {
-        req.push_str(&format!("{k}: {v}\r\n"));
-    }
-    req.push_str("\r\n");
-    s.write_all(req.as_bytes()).await.unwrap();
-    s.write_all(body).await.unwrap();
-    let mut raw = Vec::new();
-    s.read_to_end(&mut raw).await.unwrap();
-    let split = raw
-        .windows(4)
-        .position(|w| w == b"\r\n\r\n")
-        .expect("header end");
-    let head = String::from_utf8_lossy(&raw[..split]).to_string();
-    let mut lines = head.lines();
-    let status: u16 = lines
-        .next()
-        .unwrap()
-        .split_whitespace()
-        .nth(1)
-        .unwrap()
-        .parse()
-        .unwrap();
-    let headers: Vec<(String, String)> = lines
-        .filter_map(|l| {
-            l.split_once(':')
-                .map(|(k, v)| (k.trim().to_string(), v.trim().to_string()))
-        })
-        .collect();
-    Reply {
-        status,
-        headers,
-        body: raw[split + 4..].to_vec(),
-    }
-}
-
-async fn post_json(addr: std::net::SocketAddr, path: &str, body: &Value) -> Reply {
-    send(
-        addr,
-        "POST",
-        path,
-        &[("Content-Type", "application/json")],
-        &serde_json::to_vec(body).unwrap(),
-    )
-    .await
-}
-
-fn reference() -> MapFile {
-    MapFile::from_bytes(
-        &std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/maps/reference.json")).unwrap(),
-        "reference",
-    )
-    .unwrap()
-}
-
-struct Server {
-    addr: std::net::SocketAddr,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    task: tokio::task::JoinHandle<std::io::Result<()>>,
-}
-
-fn strategy_map() -> impactometer::strategy::map::StrategyMap {
-    let bytes = std::fs::read(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/maps/strategies/reference.json"
-    ))
-    .unwrap();
-    impactometer::strategy::map::StrategyMap::from_bytes(&bytes, "strategy").unwrap()
-}
-
-async fn start(config: Config) -> Server {
-    let state = AppState::with_strategy(vec![reference()], Some(strategy_map()), config);
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let task = tokio::spawn(api::run(listener, api::app(state), async move {
-        let _ = rx.await;
-    }));
-    Server {
-        addr,
-        stop: Some(tx),
-        task,
-    }
-}
 
 fn trace_body(accel: bool) -> Value {
     let map = reference();
@@ -657,7 +524,7 @@ async fn openapi_examples_are_valid_requests() {
             String::from_utf8_lossy(&r.body)
         );
     }
-    let _ = Arc::new(());
+
     drop(srv.stop);
 }
 

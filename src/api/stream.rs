@@ -43,6 +43,7 @@ use super::{AppState, Work};
 use crate::identify::features::FeatureSet;
 use crate::identify::stream::{Event, StreamIdentifier};
 use crate::identify::{self, Method, Options};
+use crate::ingest::frames;
 
 /// Largest accepted frame (bytes).
 pub const MAX_FRAME_BYTES: usize = 1 << 20;
@@ -225,53 +226,16 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
             Err((code, why)) => return close(socket, code, why).await,
             Ok(None) | Ok(Some(Message::Close(_))) => return,
             Ok(Some(Message::Ping(_) | Message::Pong(_))) => continue,
-            Ok(Some(Message::Text(t))) => match serde_json::from_str::<Vec<f64>>(t.as_str()) {
-                Ok(v) => values.extend(v),
-                Err(e) => {
-                    return close(
-                        socket,
-                        1007,
-                        format!("a text block must be a JSON array of numbers: {e}"),
-                    )
-                    .await
+            Ok(Some(Message::Text(t))) => {
+                if let Err(e) = frames::decode_text(t.as_str(), ch, &mut values) {
+                    return close(socket, 1007, e.0).await;
                 }
-            },
-            Ok(Some(Message::Binary(b))) => {
-                if b.len() % 4 != 0 {
-                    return close(
-                        socket,
-                        1007,
-                        format!(
-                            "a binary block must hold little-endian f32 values: {} bytes",
-                            b.len()
-                        ),
-                    )
-                    .await;
-                }
-                values.extend(
-                    b.chunks_exact(4)
-                        .map(|w| f32::from_le_bytes([w[0], w[1], w[2], w[3]]) as f64),
-                );
             }
-        }
-        if values.len() % ch != 0 {
-            return close(
-                socket,
-                1007,
-                format!(
-                    "a block must hold whole samples: {} values for {ch} channels",
-                    values.len()
-                ),
-            )
-            .await;
-        }
-        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            return close(
-                socket,
-                1007,
-                format!("value {i} of the block is not finite"),
-            )
-            .await;
+            Ok(Some(Message::Binary(b))) => {
+                if let Err(e) = frames::decode_binary(&b, ch, &mut values) {
+                    return close(socket, 1007, e.0).await;
+                }
+            }
         }
         for s in values.chunks_exact(ch) {
             let event = ident.push(s[0], if ch == 2 { s[1] } else { 0.0 });

@@ -178,7 +178,7 @@ pub struct Features {
     pub offset_n: f64,
     /// Estimated sensor noise RMS (N).
     pub noise_rms_n: f64,
-    /// Samples in the pre-trigger baseline.
+    /// End of the pre-trigger baseline (samples from the first; padding included).
     pub baseline_samples: usize,
 }
 
@@ -421,26 +421,34 @@ pub fn trigger_level(head: &[f64]) -> (f64, f64) {
 /// answer depends on no sample later than `trigger + TRIGGER_BASELINE`, so a stream evaluates
 /// it as the samples arrive ([`super::stream::StreamIdentifier`] does the same, step by step).
 pub fn trigger_index(force: &[f64]) -> Option<usize> {
+    trigger(force).1
+}
+
+/// Where the trigger's baseline starts (after any padding, see [`trigger_index`]) and the
+/// trigger itself.
+pub fn trigger(force: &[f64]) -> (usize, Option<usize>) {
     let mut base = 0usize;
     loop {
         if force.len() <= base + TRIGGER_BASELINE {
-            return None;
+            return (base, None);
         }
         let head = &force[base..base + TRIGGER_BASELINE];
         let (_, level) = trigger_level(head);
         let c = head[0];
         let flat = head.iter().all(|&v| v == c);
-        let i = force[base + TRIGGER_BASELINE..]
+        let Some(i) = force[base + TRIGGER_BASELINE..]
             .iter()
-            .position(|&v| v > level)?
-            + base
-            + TRIGGER_BASELINE;
+            .position(|&v| v > level)
+            .map(|i| i + base + TRIGGER_BASELINE)
+        else {
+            return (base, None);
+        };
         if !flat {
-            return Some(i);
+            return (base, Some(i));
         }
         let check_end = (i + 1 + TRIGGER_BASELINE).min(force.len());
         if !force[i + 1..check_end].iter().any(|&v| v < c) {
-            return Some(i);
+            return (base, Some(i));
         }
         base = padding_end(force, base, c);
     }
@@ -515,9 +523,15 @@ pub fn second_impact_s(force: &[f64], fs: f64, feat: &Features, from: usize) -> 
 /// How many samples of `force` [`extract`] reads with `cfg` (the whole trace when the trigger
 /// never fires).
 pub fn samples_read(force: &[f64], fs: f64, cfg: &FeatureConfig) -> usize {
-    match trigger_index(force) {
-        Some(t) => samples_needed(t, fs, cfg).clamp(32, force.len()),
-        None => force.len(),
+    read_range(force, fs, cfg).1
+}
+
+/// The samples [`extract`] reads: from the end of any padding (see [`trigger_index`]) to
+/// [`samples_needed`] after the trigger.
+fn read_range(force: &[f64], fs: f64, cfg: &FeatureConfig) -> (usize, usize) {
+    match trigger(force) {
+        (base, Some(t)) => (base, samples_needed(t, fs, cfg).clamp(32, force.len())),
+        (base, None) => (base, force.len()),
     }
 }
 
@@ -534,9 +548,14 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
     // Only the samples up to `samples_needed` after the causal trigger are ever looked at, so
     // the features of a trace are those of its prefix: a stream that has delivered that many
     // samples gets exactly the batch answer.
-    let limit = samples_read(force, fs, cfg);
-    let force = &force[..limit];
-    let n = limit;
+    let (pad, limit) = read_range(force, fs, cfg);
+    // Padding (exact constant samples before the recorded baseline) carries no information
+    // on the offset or the noise: the extractor reads from its end. Times stay counted from
+    // the trace's first sample.
+    let pad = if limit - pad >= 32 { pad } else { 0 };
+    let force = &force[pad..limit];
+    let n = limit - pad;
+    let t0 = pad as f64 * dt;
     let s_raw = moving_average(force, half_smooth);
     let head = s_raw[..8].iter().sum::<f64>() / 8.0;
     let top = fast_max(&s_raw);
@@ -677,16 +696,16 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
     Ok(Features {
         values,
         sigmas,
-        onset_s: o as f64 * dt,
-        reference_s: t_ref_idx * dt,
-        window_start_s: start_idx * dt,
-        window_end_s: end_idx * dt,
-        first_peak_s: p1_pos * dt,
-        second_peak_s: second.map(|(p, _, _)| p * dt),
-        second_peak_confirmed_s: second.map(|(_, _, c)| c * dt),
+        onset_s: t0 + o as f64 * dt,
+        reference_s: t0 + t_ref_idx * dt,
+        window_start_s: t0 + start_idx * dt,
+        window_end_s: t0 + end_idx * dt,
+        first_peak_s: t0 + p1_pos * dt,
+        second_peak_s: second.map(|(p, _, _)| t0 + p * dt),
+        second_peak_confirmed_s: second.map(|(_, _, c)| t0 + c * dt),
         offset_n: offset,
         noise_rms_n: sigma,
-        baseline_samples: if baseline >= 8 { baseline } else { 0 },
+        baseline_samples: if baseline >= 8 { pad + baseline } else { 0 },
     })
 }
 

@@ -10,6 +10,8 @@
 use crate::error::InvalidField;
 use crate::identify::TraceInput;
 
+pub mod frames;
+
 /// Most ASCII header lines a 58b record may announce (writers use 11).
 pub const MAX_UFF_HEADER_LINES: usize = 64;
 
@@ -36,6 +38,8 @@ pub fn csv(
 ) -> Result<TraceInput, InvalidField> {
     let text = std::str::from_utf8(bytes)
         .map_err(|e| bad("body", format!("CSV is not UTF-8 text ({e})")))?;
+    // Spreadsheets write a byte-order mark before the header.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let mut lines = text.lines().filter(|l| !l.trim().is_empty());
     let header: Vec<String> = lines
         .next()
@@ -55,7 +59,11 @@ pub fn csv(
     let (mut t, mut f, mut a) = (Vec::new(), Vec::new(), Vec::new());
     for (i, line) in lines.enumerate() {
         let row = i + 2;
-        let cells: Vec<&str> = line.split(',').map(|c| c.trim()).collect();
+        // Quoted cells ("1.5") are read as their contents.
+        let cells: Vec<&str> = line
+            .split(',')
+            .map(|c| c.trim().trim_matches('"').trim())
+            .collect();
         if cells.len() != header.len() {
             return Err(bad(
                 format!("row {row}"),

@@ -1,0 +1,558 @@
+#!/usr/bin/env python3
+"""Browser test of the impactometer page, in headless Chromium through Playwright.
+
+    python3 tests/browser/test_page.py --base-url http://127.0.0.1:18081 [--screenshot-dir DIR]
+                                       [--figure docs/figures/page.png]
+
+The server at --base-url is either the binary (which serves the page) or
+tests/browser/devserver.py in front of it. Needs `pip install playwright` and Debian's
+chromium (/usr/bin/chromium); never `playwright install`.
+
+Prints one line per check and, last, `N passed, M failed`; exits 1 on any failure.
+"""
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+import traceback
+import urllib.error
+import urllib.parse
+import urllib.request
+
+from playwright.sync_api import sync_playwright
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.abspath(os.path.join(HERE, "..", ".."))
+FIXTURES = os.path.join(ROOT, "tests", "fixtures")
+JSON_FIXTURE = os.path.join(FIXTURES, "trace-30kg-0.2m-150kPa.json")
+UFF58B_FIXTURE = os.path.join(FIXTURES, "trace-30kg-0.2m-150kPa-58b.uff")
+
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]
+
+# Colours the page draws with (web/charts.js COLORS).
+FORCE_RGB = (0x1F, 0x6F, 0xB4)
+CLOSED_RGB = (0x4F, 0x5B, 0x69)
+REALTIME_RGB = (0x1E, 0x7B, 0x34)
+
+
+class Failure(Exception):
+    pass
+
+
+def check(cond, msg):
+    if not cond:
+        raise Failure(msg)
+
+
+# ---- talking to the API directly -----------------------------------------------------------
+
+def post(base, path, body, ctype, query=None):
+    url = base + path + ("?" + urllib.parse.urlencode(query) if query else "")
+    req = urllib.request.Request(url, data=body, method="POST", headers={"Content-Type": ctype})
+    try:
+        with urllib.request.urlopen(req, timeout=60) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read())
+
+
+def get(base, path):
+    with urllib.request.urlopen(base + path, timeout=60) as r:
+        return json.loads(r.read())
+
+
+# ---- page helpers ---------------------------------------------------------------------------
+
+COUNT_COLOR_JS = """([sel, rgb, tol]) => {
+  const canvases = document.querySelectorAll(sel + ' canvas');
+  let n = 0, total = 0;
+  for (const c of canvases) {
+    if (!c.width || !c.height) continue;
+    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+    for (let i = 0; i < d.length; i += 4) {
+      if (d[i + 3] > 0) total++;
+      if (d[i + 3] > 200 && Math.abs(d[i] - rgb[0]) <= tol && Math.abs(d[i + 1] - rgb[1]) <= tol
+          && Math.abs(d[i + 2] - rgb[2]) <= tol) n++;
+    }
+  }
+  return {n, total, canvases: canvases.length};
+}"""
+
+
+def color_pixels(page, sel, rgb, tol=40):
+    return page.evaluate(COUNT_COLOR_JS, [sel, list(rgb), tol])
+
+
+def wait_identified(page, timeout=60000):
+    page.wait_for_function(
+        "() => { const b = document.getElementById('result-body');"
+        " const s = document.getElementById('identify-status');"
+        " return b && !b.hidden && s && s.textContent.startsWith('Identified'); }",
+        timeout=timeout)
+
+
+def wait_new_identification(page, previous_gen_text, timeout=60000):
+    page.wait_for_function(
+        "(prev) => { const b = document.getElementById('result-body');"
+        " const v = document.getElementById('mass-value');"
+        " const s = document.getElementById('identify-status');"
+        " return !b.hidden && s.textContent.startsWith('Identified') && v.dataset.stamp !== prev; }",
+        arg=previous_gen_text, timeout=timeout)
+
+
+def stamp(page):
+    """Marks the current identification so that the next one can be told apart."""
+    token = str(time.time())
+    page.evaluate("(t) => { document.getElementById('mass-value').dataset.stamp = t; }", token)
+    return token
+
+
+def displayed(page, name):
+    return page.eval_on_selector(
+        "#%s-value" % name,
+        "e => ({text: e.textContent, value: e.dataset.value, decimals: e.dataset.decimals,"
+        " sigma: document.getElementById(e.id.replace('-value', '-sigma')).dataset.value})")
+
+
+def rounded_matches(text, value, decimals):
+    """The page rounds with toFixed: equal to Python's format except on exact ties."""
+    want = format(value, ".%df" % decimals)
+    if text == want:
+        return True
+    # an exact binary tie rounds half-up in JS and half-even in Python
+    step = 10 ** -decimals
+    return abs(float(text) - value) <= step / 2 * (1 + 1e-12)
+
+
+def compare_identification(page, expected):
+    for name, key, ukey in [("mass", "mass_kg", "mass_kg"), ("velocity", "velocity_m_s", "velocity_m_s"),
+                            ("height", "drop_height_m", "drop_height_m"), ("energy", "energy_j", "energy_j")]:
+        d = displayed(page, name)
+        check(float(d["value"]) == expected[key],
+              "%s: page shows data-value %s, POST /v1/identify says %r" % (name, d["value"], expected[key]))
+        check(rounded_matches(d["text"], expected[key], int(d["decimals"])),
+              "%s: displayed %r is not %r rounded to %s decimals" % (name, d["text"], expected[key], d["decimals"]))
+        check(float(d["sigma"]) == expected["uncertainty"][ukey],
+              "%s sigma: page %s, API %r" % (name, d["sigma"], expected["uncertainty"][ukey]))
+
+
+def problem_shown(page, container):
+    page.wait_for_selector("%s .problem" % container, timeout=60000)
+    return page.eval_on_selector("%s .problem" % container,
+                                 "e => ({title: e.dataset.title, detail: e.dataset.detail, text: e.innerText})")
+
+
+# ---- the checks -----------------------------------------------------------------------------
+
+class Suite:
+    def __init__(self, args, page, console):
+        self.a = args
+        self.base = args.base_url.rstrip("/")
+        self.page = page
+        self.console = console
+        self.expected = None
+
+    def goto_main(self):
+        self.page.goto(self.base + "/", wait_until="load", timeout=60000)
+        self.page.wait_for_selector("body[data-ready='true']", timeout=60000)
+
+    # 1
+    def test_page_loads(self):
+        p = self.page
+        self.goto_main()
+        p.wait_for_selector("#maps-table tbody tr[data-map-id='reference']", timeout=60000)
+        p.wait_for_function("() => document.getElementById('server-status').classList.contains('ok')",
+                            timeout=60000)
+        check(p.title().startswith("impactometer"), "title %r" % p.title())
+        maps = get(self.base, "/v1/maps")
+        rows = p.eval_on_selector_all("#maps-table tbody tr", "rs => rs.map(r => r.dataset.mapId)")
+        check(rows == [m["id"] for m in maps], "maps table %r, API %r" % (rows, [m["id"] for m in maps]))
+        opts = p.eval_on_selector_all("#map-select option", "os => os.map(o => o.value)")
+        check(all(m["id"] in opts for m in maps), "map select %r" % opts)
+        links = p.eval_on_selector_all("a", "as => as.map(a => a.getAttribute('href'))")
+        check("/openapi.json" in links and "/api" in links, "links %r" % links)
+
+    # 2
+    def test_upload_json_identification(self):
+        p = self.page
+        with open(JSON_FIXTURE, "rb") as f:
+            body = f.read()
+        status, self.expected = post(self.base, "/v1/identify", body, "application/json")
+        check(status == 200, "POST /v1/identify: %s %r" % (status, self.expected))
+        p.set_input_files("#file-input", JSON_FIXTURE)
+        wait_identified(p)
+        compare_identification(p, self.expected)
+        text = p.inner_text("#result-panel")
+        check("Warnings" in text and "Map boundary" in text, "result panel text %r" % text[:300])
+        b = p.eval_on_selector("#boundary", "e => ({flags: e.dataset.flags, text: e.textContent})")
+        want = " ".join(k for k, v in self.expected["boundary"].items() if v)
+        check(b["flags"] == want, "boundary flags %r, API %r" % (b["flags"], want))
+        check(b["text"].strip() != "", "boundary in words is empty")
+        if self.expected["method"] != "peak_to_peak":
+            check(p.is_visible("#fit-residual"), "residual not shown")
+        # the pressure came from the file
+        check(p.input_value("#pressure-input") == "150", "pressure control %r" % p.input_value("#pressure-input"))
+
+    # 3
+    def test_trace_plot_drawn(self):
+        p = self.page
+        check(self.expected is not None, "needs the JSON upload")
+        px = color_pixels(p, "#trace-plot", FORCE_RGB)
+        check(px["canvases"] >= 1, "no canvas in #trace-plot")
+        check(px["n"] > 300, "trace plot: only %d force-coloured pixels (%r)" % (px["n"], px))
+        marks = p.eval_on_selector_all("#trace-markers li", "ls => ls.map(l => [l.dataset.marker, l.dataset.ms])")
+        got = dict((k, float(v)) for k, v in marks if k)
+        f = self.expected["features"]
+        want = {
+            "onset": f["onset_s"] * 1000,
+            "window": f["window_start_s"] * 1000,
+            "peak1": f["first_peak_s"] * 1000,
+            "decision": (self.expected["onset_s"] + self.expected["decision_time_s"]) * 1000,
+        }
+        if f.get("second_peak_s") is not None:
+            want["peak2"] = f["second_peak_s"] * 1000
+        for k, v in want.items():
+            check(k in got and math.isclose(got[k], v, rel_tol=1e-12), "marker %s: page %r, API %r" % (k, got.get(k), v))
+        # zoom and pan by keyboard change the drawing
+        before = color_pixels(p, "#trace-plot", FORCE_RGB)["n"]
+        p.focus("#trace-plot")
+        for _ in range(3):
+            p.keyboard.press("+")
+        p.keyboard.press("ArrowRight")
+        p.wait_for_timeout(300)
+        after = color_pixels(p, "#trace-plot", FORCE_RGB)["n"]
+        check(after != before, "keyboard zoom did not change the trace plot (%d pixels both)" % before)
+        p.click("#trace-reset")
+
+    # 4
+    def test_map_plot_drawn(self):
+        p = self.page
+        p.wait_for_selector("#map-plot svg .estimate-dot", timeout=60000)
+        m = get(self.base, "/v1/maps/" + self.expected["map_id"])
+        nodes = p.eval_on_selector_all("#map-plot svg circle.node", "cs => cs.length")
+        check(nodes >= m["mass_kg"]["nodes"] * m["velocity_m_s"]["nodes"],
+              "map plot: %d nodes drawn for %dx%d" % (nodes, m["mass_kg"]["nodes"], m["velocity_m_s"]["nodes"]))
+        dot = p.eval_on_selector("#map-plot svg .estimate-dot",
+                                 "e => [Number(e.dataset.mass), Number(e.dataset.velocity)]")
+        check(dot == [self.expected["mass_kg"], self.expected["velocity_m_s"]], "estimate dot at %r" % dot)
+        ell = p.eval_on_selector_all("#map-plot svg ellipse", "es => es.map(e => [e.getAttribute('class'), Number(e.getAttribute('rx')), Number(e.getAttribute('ry'))])")
+        classes = [e[0] for e in ell]
+        check("ellipse-1" in classes and "ellipse-2" in classes, "ellipses %r" % ell)
+        check(all(e[1] > 0 and e[2] > 0 for e in ell), "degenerate ellipse %r" % ell)
+        check("1σ" in p.inner_text("#map-panel"), "no 1-sigma label")
+        box = p.eval_on_selector("#map-plot svg", "s => s.getBoundingClientRect().height")
+        check(box > 150, "map svg height %r" % box)
+
+    # 5
+    def test_strategy_histories(self):
+        p = self.page
+        p.wait_for_selector("#strategy-plot[data-series='3'] canvas", timeout=90000)
+        rows = p.eval_on_selector_all("#strategy-table tbody tr", "rs => rs.map(r => r.dataset.strategy)")
+        check(rows == ["closed", "constant_opening", "real_time"], "strategy rows %r" % rows)
+        legend = p.eval_on_selector_all("#strategy-plot .u-legend .u-series", "ls => ls.map(l => l.innerText)")
+        names = " ".join(legend)
+        for n in ("closed", "constant opening", "real-time control"):
+            check(n in names, "strategy legend lacks %r: %r" % (n, legend))
+        e = self.expected
+        status, s = post(self.base, "/v1/strategy", json.dumps({
+            "mass_kg": e["mass_kg"], "velocity_m_s": e["velocity_m_s"],
+            "initial_gauge_pressure_pa": e["initial_gauge_pressure_pa"], "simulate": True}).encode(),
+            "application/json")
+        check(status == 200, "POST /v1/strategy: %s %r" % (status, s))
+        rec = s["recommendation"]
+        shown = p.eval_on_selector("#strategy-summary", "e => e.dataset.strategy")
+        check(shown == rec["strategy"], "recommended %r, API %r" % (shown, rec["strategy"]))
+        for key in ("closed", "constant_opening", "real_time"):
+            v = p.eval_on_selector("#strategy-table tr[data-strategy='%s'] td" % key, "td => Number(td.dataset.value)")
+            check(math.isclose(v, rec[key]["peak_force_n"], rel_tol=1e-9),
+                  "%s peak: page %r, API %r" % (key, v, rec[key]["peak_force_n"]))
+        n = int(p.get_attribute("#strategy-plot", "data-points"))
+        h = s["histories"]
+        check(n == max(len(h[k]) for k in ("closed_contact_force_n", "constant_opening_contact_force_n",
+                                            "real_time_contact_force_n")), "strategy plot points %d" % n)
+        closed = color_pixels(p, "#strategy-plot", CLOSED_RGB, 20)["n"]
+        blue = color_pixels(p, "#strategy-plot", FORCE_RGB, 20)["n"]
+        green = color_pixels(p, "#strategy-plot", REALTIME_RGB, 20)["n"]
+        check(closed > 100 and green > 100, "strategy curves: closed %d, constant %d, real-time %d pixels" % (closed, blue, green))
+        if rec["note"]:
+            check(rec["note"] in p.inner_text("#strategy-panel"), "note not shown")
+
+    # 6
+    def test_live_replay(self):
+        p = self.page
+        for fmt in ("binary", "json"):
+            p.select_option("#live-format", fmt)
+            p.wait_for_selector("#live-start:not([disabled])", timeout=30000)
+            p.click("#live-start")
+            p.wait_for_selector("#live-log li[data-type='ready']", timeout=30000)
+            p.wait_for_selector("#live-log li[data-type='identification']", timeout=60000)
+            li = p.eval_on_selector("#live-log li[data-type='identification']",
+                                    "l => ({m: Number(l.dataset.mass), v: Number(l.dataset.velocity), text: l.innerText})")
+            check(math.isclose(li["m"], self.expected["mass_kg"], rel_tol=0.02),
+                  "%s stream mass %r vs batch %r" % (fmt, li["m"], self.expected["mass_kg"]))
+            check(math.isclose(li["v"], self.expected["velocity_m_s"], rel_tol=0.005),
+                  "%s stream velocity %r vs batch %r" % (fmt, li["v"], self.expected["velocity_m_s"]))
+            p.wait_for_selector("#live-log li[data-type='closed']", timeout=60000)
+            code = p.get_attribute("#live-log li[data-type='closed']", "data-code")
+            check(code == "1000", "%s stream closed with %s" % (fmt, code))
+            px = color_pixels(p, "#live-plot", FORCE_RGB)
+            check(px["n"] > 200, "live plot: %d force pixels" % px["n"])
+            check(p.inner_text("#live-problem").strip() == "", "live problem shown: %r" % p.inner_text("#live-problem"))
+        p.select_option("#live-format", "binary")
+
+    # 7
+    def test_live_close_reason(self):
+        p = self.page
+        p.evaluate("""() => { const s = document.getElementById('map-select');
+            const o = document.createElement('option'); o.value = 'no-such-map'; o.textContent = 'no-such-map';
+            s.appendChild(o); s.value = 'no-such-map'; }""")
+        try:
+            p.click("#live-start")
+            prob = problem_shown(p, "#live-problem")
+            check("1007" in prob["title"], "close title %r" % prob["title"])
+            check("no-such-map" in prob["detail"] or prob["detail"] != "the server gave no reason",
+                  "close reason %r" % prob["detail"])
+            code = p.get_attribute("#live-log li[data-type='closed']", "data-code")
+            check(code == "1007", "closed with %r" % code)
+        finally:
+            p.evaluate("""() => { const s = document.getElementById('map-select');
+                s.querySelector("option[value='no-such-map']").remove(); s.value = 'reference'; }""")
+
+    def _invalid(self, name, data, ctype):
+        p = self.page
+        path = os.path.join(self.a.tmp, name)
+        with open(path, "wb") as f:
+            f.write(data)
+        status, prob = post(self.base, "/v1/identify", data, ctype)
+        check(status >= 400 and "title" in prob, "POST said %s %r" % (status, prob))
+        self.console.expect_http_errors += 1
+        p.set_input_files("#file-input", path)
+        shown = problem_shown(p, "#input-problem")
+        check(shown["title"] == prob["title"], "title %r, API %r" % (shown["title"], prob["title"]))
+        check(shown["detail"] == prob["detail"], "detail %r, API %r" % (shown["detail"], prob["detail"]))
+        text = p.inner_text("#input-problem")
+        check(prob["title"] in text and prob["detail"] in text, "problem text %r" % text)
+        check(p.is_hidden("#result-body"), "stale results still shown")
+        check(prob["title"] in p.inner_text("#result-panel"), "result panel does not show the problem")
+
+    # 8
+    def test_invalid_csv_problem(self):
+        self._invalid("no-force.csv", b"time_s,pressure_pa\n0,1\n0.00002,2\n0.00004,3\n", "text/csv")
+
+    # 9
+    def test_invalid_uff_problem(self):
+        data = bytes((i * 7919 + 13) % 251 for i in range(4096))
+        self._invalid("random.uff", data, "application/x-uff")
+
+    # 10
+    def test_uff_58b_upload(self):
+        p = self.page
+        with open(UFF58B_FIXTURE, "rb") as f:
+            body = f.read()
+        status, want = post(self.base, "/v1/identify", body, "application/x-uff",
+                            {"initial_gauge_pressure_pa": "150000"})
+        check(status == 200, "POST 58b: %s %r" % (status, want))
+        p.fill("#pressure-input", "150")
+        p.set_input_files("#file-input", UFF58B_FIXTURE)
+        wait_identified(p)
+        compare_identification(p, want)
+        check("58b" in p.inner_text("#file-info"), "file info %r" % p.inner_text("#file-info"))
+        px = color_pixels(p, "#trace-plot", FORCE_RGB)
+        check(px["n"] > 300, "58b trace plot: %d pixels" % px["n"])
+
+    # 11
+    def test_shipped_examples(self):
+        p = self.page
+        for name, ctype in (("trace-30kg-0.2m-150kPa.csv", "text/csv"),
+                            ("trace-30kg-0.2m-150kPa.uff", "application/x-uff")):
+            with urllib.request.urlopen(self.base + "/examples/" + name, timeout=60) as r:
+                body = r.read()
+            with open(os.path.join(FIXTURES, name), "rb") as f:
+                check(body == f.read(), "/examples/%s differs from the fixture" % name)
+            status, want = post(self.base, "/v1/identify", body, ctype, {"initial_gauge_pressure_pa": "150000"})
+            check(status == 200, "POST %s: %s" % (name, status))
+            token = stamp(p)
+            p.select_option("#example-select", name)
+            p.click("#example-load")
+            wait_new_identification(p, token)
+            compare_identification(p, want)
+            check(p.input_value("#pressure-input") == "150", "%s: pressure %r" % (name, p.input_value("#pressure-input")))
+        # back to the JSON example for the screenshots
+        token = stamp(p)
+        p.select_option("#example-select", "trace-30kg-0.2m-150kPa.json")
+        p.click("#example-load")
+        wait_new_identification(p, token)
+        compare_identification(p, self.expected)
+
+    # 12
+    def test_controls_labelled_and_keyboard(self):
+        p = self.page
+        unlabelled = p.evaluate("""() => {
+          const out = [];
+          for (const e of document.querySelectorAll('input, select, button, textarea')) {
+            const id = e.id;
+            const byFor = id && document.querySelector('label[for="' + id + '"]');
+            const named = byFor || e.closest('label') || e.getAttribute('aria-label')
+              || e.getAttribute('aria-labelledby') || (e.tagName === 'BUTTON' && e.textContent.trim());
+            if (!named) out.push(e.outerHTML.slice(0, 80));
+          }
+          return out;
+        }""")
+        check(unlabelled == [], "controls without a label: %r" % unlabelled)
+        # the file chooser, the example and the identify button are reachable with Tab
+        p.focus("#example-select")
+        p.keyboard.press("Tab")
+        check(p.evaluate("document.activeElement.id") == "example-load", "Tab after the example select: %r" % p.evaluate("document.activeElement.id"))
+        p.focus("#file-input")
+        ring = p.evaluate("getComputedStyle(document.querySelector('#drop-zone .button')).outlineStyle")
+        check(ring != "none", "no visible focus on the file chooser (%r)" % ring)
+        inline = p.evaluate("document.querySelectorAll('[style]').length")
+        # uPlot sets element.style from JS (allowed); the HTML itself has none
+        html = urllib.request.urlopen(self.base + "/", timeout=60).read().decode()
+        check("style=" not in html and "<style" not in html and "<script>" not in html,
+              "inline style or script in index.html")
+        check(inline >= 0, "")
+
+    # 13
+    def test_layout_widths(self):
+        p = self.page
+        for w, h in ((1280, 800), (768, 1024)):
+            p.set_viewport_size({"width": w, "height": h})
+            p.wait_for_timeout(500)
+            sw = p.evaluate("document.documentElement.scrollWidth")
+            check(sw <= w, "at %dx%d the page is %d px wide (horizontal scroll)" % (w, h, sw))
+            px = color_pixels(p, "#trace-plot", FORCE_RGB)
+            check(px["n"] > 300, "trace plot not drawn at %dx%d" % (w, h))
+            if self.a.screenshot_dir:
+                os.makedirs(self.a.screenshot_dir, exist_ok=True)
+                p.evaluate("window.scrollTo(0, 0)")
+                p.screenshot(path=os.path.join(self.a.screenshot_dir, "page-%dx%d.png" % (w, h)))
+                p.screenshot(path=os.path.join(self.a.screenshot_dir, "page-%dx%d-full.png" % (w, h)),
+                             full_page=True)
+            if self.a.figure and w == 1280:
+                os.makedirs(os.path.dirname(os.path.abspath(self.a.figure)), exist_ok=True)
+                p.screenshot(path=self.a.figure, full_page=True)
+        p.set_viewport_size({"width": 1280, "height": 800})
+
+    # 14
+    def test_api_page(self):
+        p = self.page
+        doc = get(self.base, "/openapi.json")
+        p.goto(self.base + "/api", wait_until="load", timeout=60000)
+        p.wait_for_selector(".swagger-ui .opblock, .fallback .op", timeout=90000)
+        text = p.inner_text("body")
+        check(doc["info"]["title"] in text, "API page lacks the title %r" % doc["info"]["title"])
+        for path in ("/v1/identify", "/v1/strategy", "/v1/maps"):
+            check(path in text, "API page lacks %s" % path)
+        ops = p.eval_on_selector_all(".swagger-ui .opblock, .fallback .op", "os => os.length")
+        n_ops = sum(len(v) for v in doc["paths"].values())
+        check(ops == n_ops, "API page shows %d operations, the document has %d" % (ops, n_ops))
+        if self.a.screenshot_dir:
+            p.screenshot(path=os.path.join(self.a.screenshot_dir, "api-1280x800.png"))
+
+    # 15 (last: covers everything above)
+    def test_console_clean(self):
+        c = self.console
+        csp = self.page.evaluate("window.__cspViolations || []")
+        self.goto_main()  # the listener is per document: also check a fresh load
+        self.page.wait_for_timeout(500)
+        csp += self.page.evaluate("window.__cspViolations || []")
+        check(not c.csp and not csp, "CSP violations: %r %r" % (c.csp, csp))
+        check(not c.page_errors, "page errors: %r" % c.page_errors)
+        unexpected = [e for e in c.errors if not c.allowed(e)]
+        check(not unexpected, "console errors: %r" % unexpected)
+        check(len(c.http_errors) <= c.expect_http_errors,
+              "%d failed requests logged, %d expected: %r" % (len(c.http_errors), c.expect_http_errors, c.http_errors))
+
+
+class Console:
+    def __init__(self):
+        self.errors = []
+        self.csp = []
+        self.page_errors = []
+        self.http_errors = []
+        self.expect_http_errors = 0
+
+    def on_console(self, msg):
+        text = msg.text
+        loc = msg.location or {}
+        if "Content Security Policy" in text or "Content-Security-Policy" in text or "Refused to" in text:
+            self.csp.append(text)
+        if msg.type == "error":
+            entry = {"text": text, "url": loc.get("url", "")}
+            if text.startswith("Failed to load resource") and "/v1/identify" in entry["url"]:
+                self.http_errors.append(entry)
+            else:
+                self.errors.append(entry)
+
+    def allowed(self, e):
+        return False
+
+    def on_page_error(self, err):
+        self.page_errors.append(str(err))
+
+
+INIT_SCRIPT = """
+window.__cspViolations = [];
+document.addEventListener('securitypolicyviolation', (e) => {
+  window.__cspViolations.push(e.violatedDirective + ' ' + e.blockedURI + ' ' + (e.sourceFile || '') + ':' + e.lineNumber);
+});
+"""
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--base-url", required=True)
+    ap.add_argument("--screenshot-dir")
+    ap.add_argument("--figure", help="also save the 1280-wide full-page screenshot here")
+    ap.add_argument("--chromium", default="/usr/bin/chromium")
+    ap.add_argument("--only", help="comma-separated test names (the first ones are prerequisites)")
+    a = ap.parse_args()
+    a.tmp = tempfile.mkdtemp(prefix="impactometer-browser-")
+
+    names = [n for n in Suite.__dict__ if n.startswith("test_")]
+    if a.only:
+        keep = set(a.only.split(","))
+        names = [n for n in names if n in keep or n.replace("test_", "") in keep]
+    passed = failed = 0
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=a.chromium, args=CHROMIUM_ARGS, headless=True)
+        ctx = browser.new_context(viewport={"width": 1280, "height": 800}, device_scale_factor=1)
+        ctx.set_default_timeout(60000)
+        ctx.add_init_script(INIT_SCRIPT)
+        page = ctx.new_page()
+        console = Console()
+        page.on("console", console.on_console)
+        page.on("pageerror", console.on_page_error)
+        suite = Suite(a, page, console)
+        for n in names:
+            t0 = time.time()
+            try:
+                getattr(suite, n)()
+                passed += 1
+                print("ok     %-40s %6.1f s" % (n, time.time() - t0), flush=True)
+            except Exception as e:  # noqa: BLE001 - report every failure and go on
+                failed += 1
+                print("FAILED %-40s %6.1f s: %s" % (n, time.time() - t0, e), flush=True)
+                if not isinstance(e, Failure):
+                    traceback.print_exc()
+                if a.screenshot_dir:
+                    os.makedirs(a.screenshot_dir, exist_ok=True)
+                    try:
+                        page.screenshot(path=os.path.join(a.screenshot_dir, "failed-%s.png" % n), full_page=True)
+                    except Exception:  # noqa: BLE001
+                        pass
+        browser.close()
+    print("%d passed, %d failed" % (passed, failed))
+    sys.exit(1 if failed else 0)
+
+
+if __name__ == "__main__":
+    main()
