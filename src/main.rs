@@ -168,6 +168,10 @@ enum Command {
             default_value_t = 200_000.0
         )]
         max_stream_rate_hz: f64,
+        /// On SIGTERM, computations in flight may finish within this time, then they are
+        /// cancelled (s).
+        #[arg(long, env = "IMPACTOMETER_SHUTDOWN_GRACE_S", default_value_t = 10.0)]
+        shutdown_grace_s: f64,
         /// Request-body bytes held in memory at once, over all requests.
         #[arg(long, env = "IMPACTOMETER_BODY_BUDGET_BYTES", default_value_t = 256 * 1024 * 1024)]
         body_budget_bytes: usize,
@@ -624,6 +628,7 @@ fn run(cli: Cli) -> Result<(), String> {
             header_timeout_s,
             max_streams,
             max_stream_rate_hz,
+            shutdown_grace_s,
             body_budget_bytes,
             max_in_flight,
             api_key,
@@ -657,6 +662,9 @@ fn run(cli: Cli) -> Result<(), String> {
             if !(max_stream_rate_hz.is_finite() && (lo..=hi).contains(&max_stream_rate_hz)) {
                 return Err(format!("--max-stream-rate-hz: accepted [{lo}, {hi}]"));
             }
+            if !(shutdown_grace_s.is_finite() && (0.0..=3600.0).contains(&shutdown_grace_s)) {
+                return Err("--shutdown-grace-s: accepted [0, 3600]".into());
+            }
             if body_budget_bytes < body_limit_bytes {
                 return Err("--body-budget-bytes: accepted at least --body-limit-bytes".into());
             }
@@ -666,6 +674,7 @@ fn run(cli: Cli) -> Result<(), String> {
                 body_budget_bytes,
                 request_timeout: std::time::Duration::from_secs_f64(request_timeout_s),
                 header_read_timeout: std::time::Duration::from_secs_f64(header_timeout_s),
+                shutdown_grace: std::time::Duration::from_secs_f64(shutdown_grace_s),
                 max_in_flight,
                 max_connections: max_connections.max(1),
                 max_streams: max_streams.max(1),

@@ -356,7 +356,11 @@ async fn every_error_class_is_problem_json_with_the_right_status() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn graceful_shutdown_finishes_requests_in_flight() {
-    let mut srv = start(Config::default()).await;
+    let mut srv = start(Config {
+        compute_slots: 12,
+        ..Config::default()
+    })
+    .await;
     let a = srv.addr;
     let sc = serde_json::to_vec(&json!({"impact": {"mass_kg": 40.0, "drop_height_m": 0.4}, "duration_s": 1.5, "sample_rate_hz": 50000.0})).unwrap();
     // Open the connections and send the requests before shutdown is asked for.

@@ -497,3 +497,24 @@ async fn streams_are_capped_in_number_and_rate() {
     }
     drop(srv.stop);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_cancels_runaway_work_after_the_grace() {
+    let mut srv = start(Config {
+        shutdown_grace: Duration::from_millis(300),
+        ..Config::default()
+    })
+    .await;
+    let a = srv.addr;
+    let runaway = json!({"impact": {"mass_kg": 1e-9, "velocity_m_s": 2.0}, "duration_s": 1.9,
+        "sample_rate_hz": 1000.0, "tolerances": {"max_steps": 20000000, "max_step_s": 1e-9}});
+    let job = tokio::spawn(async move { post_json(a, "/v1/simulate", &runaway).await });
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let t0 = Instant::now();
+    let _ = srv.stop.take().unwrap().send(());
+    let r = job.await.unwrap();
+    r.problem(503, "/problems/shutting-down");
+    let done = tokio::time::timeout(Duration::from_secs(5), &mut srv.task).await;
+    assert!(matches!(done, Ok(Ok(Ok(())))), "the server stopped");
+    assert!(t0.elapsed() < Duration::from_secs(3), "{:?}", t0.elapsed());
+}

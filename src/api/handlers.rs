@@ -101,6 +101,15 @@ pub struct IdentifyQuery {
     pub map_id: Option<String>,
 }
 
+/// The query parameters [`IdentifyQuery`] accepts.
+const QUERY_PARAMS: [&str; 5] = [
+    "sample_rate_hz",
+    "initial_gauge_pressure_pa",
+    "method",
+    "feature_set",
+    "map_id",
+];
+
 /// The identify body in any accepted format, as an [`IdentifyRequest`], with the room it
 /// holds in the server's body budget until the answer is sent.
 pub struct TraceBody(
@@ -127,7 +136,22 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
             return Ok(TraceBody(r, None));
         }
         let q = axum::extract::Query::<IdentifyQuery>::try_from_uri(req.uri())
-            .map_err(|e| ApiError::invalid("query", format!("{}; accepted: sample_rate_hz, initial_gauge_pressure_pa, method, feature_set, map_id", e.body_text())))?
+            .map_err(|e| {
+                // "Failed to deserialize query string: FIELD: what" -> the field by name.
+                let text = e.body_text();
+                let what = text
+                    .split_once("query string: ")
+                    .map_or(text.as_str(), |(_, w)| w);
+                let field = what
+                    .split_once(':')
+                    .map(|(f, _)| f.trim())
+                    .filter(|f| QUERY_PARAMS.contains(f))
+                    .unwrap_or("query");
+                ApiError::invalid(
+                    field,
+                    format!("{what}; accepted parameters: {}", QUERY_PARAMS.join(", ")),
+                )
+            })?
             .0;
         let (bytes, room) = super::error::read_body(req, state).await?;
         let trace = if mime == "text/csv" {

@@ -62,6 +62,9 @@ pub struct Config {
     pub max_streams: usize,
     /// API key for the mutating endpoints (`POST /v1/maps`); none = open.
     pub api_key: Option<String>,
+    /// On shutdown, computations in flight may finish within this time; then they are
+    /// cancelled (and answered 503), so a stopping server frees its cores in bounded time.
+    pub shutdown_grace: Duration,
     /// The library door's caps (simulations, map builds, streams).
     pub limits: Limits,
 }
@@ -84,6 +87,7 @@ impl Default for Config {
             header_read_timeout: Duration::from_secs(10),
             max_streams: 128,
             api_key: None,
+            shutdown_grace: Duration::from_secs(10),
             limits: Limits {
                 build_threads: heavy,
                 ..Limits::default()
@@ -160,8 +164,8 @@ impl AppState {
         Ok(self.service.map(id)?)
     }
 
-    /// Tells in-flight work and open streams that the server is stopping: computations are
-    /// cancelled, streams close with 1001.
+    /// Tells in-flight work and open streams that the server is stopping: streams close with
+    /// 1001 at once, computations are cancelled after the shutdown grace.
     pub fn begin_shutdown(&self) {
         self.shutdown.send_replace(true);
     }
@@ -236,6 +240,11 @@ impl AppState {
             cancel::scope(Some(&scope_token), f)
         });
         let stopping = self.stopping();
+        let grace = self.config.shutdown_grace;
+        let stopping = async move {
+            stopping.await;
+            tokio::time::sleep(grace).await;
+        };
         tokio::select! {
             r = task => r.map_err(|e| ApiError::internal(format!("computation failed: {e}"))),
             _ = tokio::time::sleep(self.config.request_timeout) => {

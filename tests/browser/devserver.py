@@ -176,10 +176,8 @@ class Handler(http.server.BaseHTTPRequestHandler):
             lines.append("%s: %s" % (k, v))
         up.sendall(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1"))
         client = self.connection
-        # Bytes the client already sent beyond the headers sit in rfile's buffer.
-        pending = self.rfile.peek() if hasattr(self.rfile, "peek") else b""
-        if pending:
-            up.sendall(self.rfile.read(len(pending)))
+        # A WebSocket client sends nothing more until it has the 101 answer, so nothing of its
+        # sits in rfile's buffer: from here on, copy between the two sockets.
         socks = [client, up]
         try:
             while True:

@@ -98,20 +98,22 @@ def wait_identified(page, timeout=60000):
         timeout=timeout)
 
 
-def wait_new_identification(page, previous_gen_text, timeout=60000):
+def wait_new_identification(page, previous, timeout=60000):
     page.wait_for_function(
         "(prev) => { const b = document.getElementById('result-body');"
-        " const v = document.getElementById('mass-value');"
         " const s = document.getElementById('identify-status');"
-        " return !b.hidden && s.textContent.startsWith('Identified') && v.dataset.stamp !== prev; }",
-        arg=previous_gen_text, timeout=timeout)
+        " return !b.hidden && s.textContent.startsWith('Identified')"
+        " && Number(b.dataset.generation || 0) > prev; }",
+        arg=previous, timeout=timeout)
 
 
 def stamp(page):
-    """Marks the current identification so that the next one can be told apart."""
-    token = str(time.time())
-    page.evaluate("(t) => { document.getElementById('mass-value').dataset.stamp = t; }", token)
-    return token
+    """The page's identification counter now, so that the next answer can be told apart."""
+    return page.evaluate("Number(document.getElementById('result-body').dataset.generation || 0)")
+
+
+def squash(text):
+    return " ".join(text.split())
 
 
 def displayed(page, name):
@@ -300,8 +302,10 @@ class Suite:
             check(math.isclose(li["v"], self.expected["velocity_m_s"], rel_tol=0.005),
                   "%s stream velocity %r vs batch %r" % (fmt, li["v"], self.expected["velocity_m_s"]))
             p.wait_for_selector("#live-log li[data-type='closed']", timeout=60000)
-            code = p.get_attribute("#live-log li[data-type='closed']", "data-code")
-            check(code == "1000", "%s stream closed with %s" % (fmt, code))
+            closed = p.eval_on_selector("#live-log li[data-type='closed']",
+                                        "l => ({code: l.dataset.code, clean: l.dataset.clean, by: l.dataset.initiator})")
+            check(closed["clean"] == "true" and closed["by"] == "client",
+                  "%s stream did not end cleanly: %r" % (fmt, closed))
             px = color_pixels(p, "#live-plot", FORCE_RGB)
             check(px["n"] > 200, "live plot: %d force pixels" % px["n"])
             check(p.inner_text("#live-problem").strip() == "", "live problem shown: %r" % p.inner_text("#live-problem"))
@@ -337,10 +341,10 @@ class Suite:
         shown = problem_shown(p, "#input-problem")
         check(shown["title"] == prob["title"], "title %r, API %r" % (shown["title"], prob["title"]))
         check(shown["detail"] == prob["detail"], "detail %r, API %r" % (shown["detail"], prob["detail"]))
-        text = p.inner_text("#input-problem")
-        check(prob["title"] in text and prob["detail"] in text, "problem text %r" % text)
+        text = squash(p.inner_text("#input-problem"))
+        check(squash(prob["title"]) in text and squash(prob["detail"]) in text, "problem text %r" % text)
         check(p.is_hidden("#result-body"), "stale results still shown")
-        check(prob["title"] in p.inner_text("#result-panel"), "result panel does not show the problem")
+        check(squash(prob["title"]) in squash(p.inner_text("#result-panel")), "result panel does not show the problem")
 
     # 8
     def test_invalid_csv_problem(self):
@@ -423,6 +427,10 @@ class Suite:
     # 13
     def test_layout_widths(self):
         p = self.page
+        # a finished replay in the live view, and no focus ring, for the screenshots
+        p.click("#live-start")
+        p.wait_for_selector("#live-log li[data-type='closed']", timeout=60000)
+        p.evaluate("document.activeElement && document.activeElement.blur()")
         for w, h in ((1280, 800), (768, 1024)):
             p.set_viewport_size({"width": w, "height": h})
             p.wait_for_timeout(500)
