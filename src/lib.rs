@@ -26,6 +26,7 @@
 //! -> `identify::Identification`.
 //! Nothing in the library touches files, the network or the clock.
 
+#[cfg(feature = "server")]
 pub mod api;
 pub mod cancel;
 pub mod error;

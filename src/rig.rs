@@ -14,7 +14,8 @@ use crate::error::InvalidField;
 pub const GRAVITY_M_S2: f64 = 9.81;
 
 /// Contact force model between the falling mass and the rod (seed Eqs. 3a, 3b, 16).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum ContactModel {
     /// Eq. 3a / 18: F = k x + c dx/dt.
@@ -26,7 +27,8 @@ pub enum ContactModel {
 }
 
 /// The rubber bumper between the falling mass and the rod.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct Contact {
     /// Which constitutive law the bumper follows.
@@ -51,7 +53,8 @@ impl Default for Contact {
 }
 
 /// Friction law of the piston seal (seed Eq. 5).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum FrictionModel {
     /// F_F = c_F du2/dt.
@@ -63,7 +66,8 @@ pub enum FrictionModel {
 }
 
 /// The piston seal friction.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct Friction {
     /// Which friction law applies.
@@ -88,7 +92,8 @@ impl Default for Friction {
 }
 
 /// Flow resistance between the upper chamber and the ambient (seed Eq. 8).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct UpperFlow {
     /// C_V of Eq. 8 (Pa s/kg).
@@ -107,7 +112,8 @@ impl Default for UpperFlow {
 }
 
 /// The controllable exhaust valve of the lower chamber (seed Sections 2 and 7).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct Valve {
     /// A_max: the geometric area at full opening (m^2).
@@ -126,7 +132,8 @@ impl Default for Valve {
 }
 
 /// All parameters of the instrumented pneumatic absorber. Defaults: `design/reference-rig.md`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct Rig {
     /// M2: piston + rod + force sensor (kg).
@@ -305,7 +312,8 @@ impl Rig {
 }
 
 /// What hits the absorber: `mass_kg` with either `velocity_m_s` or `drop_height_m`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Impact {
     /// M1, the striking mass (kg).

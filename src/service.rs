@@ -17,7 +17,6 @@ use std::sync::{Arc, RwLock};
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
-use utoipa::ToSchema;
 
 use crate::error::{InvalidField, SimError};
 use crate::identify::features::FeatureConfig;
@@ -133,7 +132,8 @@ pub struct IdentifyOutcome {
 }
 
 /// A valve strategy for one impact.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct StrategyRequest {
     /// Striking mass (kg).
@@ -157,7 +157,8 @@ pub struct StrategyRequest {
 }
 
 /// The contact force under each strategy, sampled at 10 kHz from first contact.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Histories {
     /// Sampling rate (Hz).
     pub sample_rate_hz: f64,
@@ -170,7 +171,8 @@ pub struct Histories {
 }
 
 /// The recommendation, and the force histories when simulated.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct StrategyResponse {
     /// The recommended strategy and the three predictions.
     pub recommendation: Recommendation,
@@ -179,7 +181,8 @@ pub struct StrategyResponse {
 }
 
 /// A loaded map: identity, ranges and provenance.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct MapInfo {
     /// Identifier.
     pub id: String,
@@ -204,7 +207,8 @@ pub struct MapInfo {
 }
 
 /// One axis of a map.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct AxisInfo {
     /// Lowest node.
     pub min: f64,
@@ -215,7 +219,8 @@ pub struct AxisInfo {
 }
 
 /// How to build a new map.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "source", rename_all = "snake_case", deny_unknown_fields)]
 pub enum MapSource {
     /// Simulate a grid on the project's simulator.
@@ -231,7 +236,8 @@ pub enum MapSource {
 }
 
 /// A request to build and load a map.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct BuildMapRequest {
     /// New map's id: 1-64 of a-z, 0-9, `-`, `_`.

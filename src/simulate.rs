@@ -19,7 +19,8 @@ pub const MAX_SAMPLES: usize = 500_000;
 pub const MAX_SCHEDULE_POINTS: usize = 1000;
 
 /// How the exhaust valve opens over time.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ValveSpec {
     /// Shut throughout: the gas spring.
@@ -134,7 +135,8 @@ impl ValveControl for ValveSpec {
 }
 
 /// When a simulation ends.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum StopRule {
     /// At `duration_s`.
@@ -146,7 +148,8 @@ pub enum StopRule {
 }
 
 /// One simulated impact test.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Scenario {
     /// What hits the absorber.
@@ -205,7 +208,7 @@ impl Scenario {
     /// duration, pre-trigger or rate is not a finite, non-negative number).
     pub fn sample_count(&self) -> Option<usize> {
         let x = (self.duration_s + self.pretrigger_s) * self.sample_rate_hz;
-        (x.is_finite() && x >= 0.0 && x < 1e15).then(|| x.floor() as usize + 1)
+        (0.0..1e15).contains(&x).then(|| x.floor() as usize + 1)
     }
 
     /// Validates every field; returns (M1, V0) on success.

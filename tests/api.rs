@@ -1,5 +1,6 @@
 //! The HTTP service over a real socket: every endpoint, every error class, startup with a
 //! corrupt map, graceful shutdown with requests in flight.
+#![cfg(feature = "server")]
 
 mod common;
 

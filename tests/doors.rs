@@ -1,5 +1,6 @@
 //! One door into the library: the same trace through the CLI, HTTP and the WebSocket stream
 //! gets the same identification and the same valve recommendation, bit for bit.
+#![cfg(feature = "server")]
 
 mod common;
 

@@ -1,5 +1,6 @@
 //! Hostile and unlucky input, over real sockets: every case of issue 14's table answered with
 //! the right 4xx (or handled), and the server alive afterwards.
+#![cfg(feature = "server")]
 
 mod common;
 

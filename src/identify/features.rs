@@ -27,7 +27,8 @@ use serde::{Deserialize, Serialize};
 use super::IdentifyError;
 
 /// Options of the extractor; stored in every map so that maps and identification agree.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct FeatureConfig {
     /// t_end: length of the feature window (s).
@@ -120,7 +121,8 @@ pub const F_INTEGRAL: usize = 3;
 pub const F_BINS: usize = 4;
 
 /// Which features the least-squares objective of Eq. 21 uses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum FeatureSet {
     /// Section 6.2, first set: amplitudes of the first two peaks.
@@ -152,7 +154,8 @@ impl FeatureSet {
 }
 
 /// What the extractor read from one trace. Times are seconds from the trace's first sample.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Features {
     /// Feature values in [`FeatureConfig::names`] order (NaN = not found).
     #[serde(skip)]

@@ -5,7 +5,9 @@
 //! - [`peak_to_peak`]: Section 5, impulse between the instants of zero relative velocity
 //!   (Eqs. 12-19).
 //!
-//! [`identify`] runs either method on a validated [`TraceInput`] against a [`crate::maps::MapFile`].
+//! [`identify`] runs either method on a validated [`TraceInput`] against a [`Reference`]: what
+//! an identification needs of a map (a map file holds one, see `crate::maps`; this room does
+//! not depend on that one).
 
 pub mod features;
 pub mod peak_to_peak;
@@ -17,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::error::InvalidField;
-use crate::maps::MapFile;
+use crate::rig::Rig;
 use crate::rig::{drop_height_from_velocity, GRAVITY_M_S2};
 use features::{FeatureSet, Features};
 use response_map::Target;
@@ -119,7 +121,8 @@ pub mod samples {
 }
 
 /// A measured trace as a lab sends it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct TraceInput {
     /// Sampling rate of both channels (Hz).
@@ -192,7 +195,8 @@ impl TraceInput {
 }
 
 /// Which method to use.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
     /// The response map when the map covers the pressure, else peak-to-peak when the
@@ -206,7 +210,8 @@ pub enum Method {
 }
 
 /// Options of one identification.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct Options {
     /// Method.
@@ -216,7 +221,8 @@ pub struct Options {
 }
 
 /// One-sigma uncertainties.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Uncertainty {
     /// Of the mass (kg).
     pub mass_kg: f64,
@@ -229,7 +235,8 @@ pub struct Uncertainty {
 }
 
 /// Where the answer sits relative to the map's ranges.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Boundary {
     /// At or below the smallest mass of the map.
     pub mass_low: bool,
@@ -249,7 +256,8 @@ impl Boundary {
 }
 
 /// The answer.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Identification {
     /// Method used.
     pub method: Method,
@@ -315,20 +323,49 @@ pub fn extraction_config(
     }
 }
 
-/// Identifies the impact in `input` with `map`.
-pub fn identify(
+/// What an identification reads of a map: its id, the rig and extractor options it was made
+/// with, the response map (Section 6) and the peak-to-peak calibration (Section 5).
+#[derive(Debug, Clone, Copy)]
+pub struct Reference<'a> {
+    /// The map's id, reported with the answer.
+    pub id: &'a str,
+    /// The rig the map was made for (its charge is the default pressure).
+    pub rig: &'a Rig,
+    /// The extractor options the map's features were read with.
+    pub features: &'a features::FeatureConfig,
+    /// The response map.
+    pub map: &'a response_map::ResponseMap,
+    /// The time shifts of the peak-to-peak method.
+    pub peak_to_peak: &'a peak_to_peak::Calibration,
+}
+
+/// Anything that holds a [`Reference`] (a map file does).
+pub trait HasReference {
+    /// The reference data.
+    fn reference(&self) -> Reference<'_>;
+}
+
+impl HasReference for Reference<'_> {
+    fn reference(&self) -> Reference<'_> {
+        *self
+    }
+}
+
+/// Identifies the impact in `input` with the reference data of `map`.
+pub fn identify<M: HasReference + ?Sized>(
     input: &TraceInput,
-    map: &MapFile,
+    map: &M,
     opts: &Options,
 ) -> Result<Identification, IdentifyError> {
+    let map = map.reference();
     input.validate()?;
     let fs = input.sample_rate_hz;
-    let cfg = &map.features;
+    let cfg = map.features;
     let (pressure, pressure_source) = match input.initial_gauge_pressure_pa {
         Some(p) => (p, "request"),
         None => (map.rig.initial_gauge_pressure_pa, "map_default"),
     };
-    let rm = &map.map;
+    let rm = map.map;
     let p_tol = 1e-6 * (1.0 + pressure.abs());
     let in_range = pressure >= rm.pressure.min() - p_tol && pressure <= rm.pressure.max() + p_tol;
     let method = match opts.method {
@@ -435,7 +472,7 @@ pub fn identify(
                 .unwrap_or(feat.window_end_s);
             Ok(Identification {
                 method,
-                map_id: map.id.clone(),
+                map_id: map.id.to_string(),
                 mass_kg: sol.mass_kg,
                 velocity_m_s: sol.velocity_m_s,
                 drop_height_m: drop_height_from_velocity(sol.velocity_m_s),
@@ -459,7 +496,7 @@ pub fn identify(
                 )
             })?;
             let r =
-                peak_to_peak::identify_with(&input.force_n, accel, fs, &feat, &map.peak_to_peak)?;
+                peak_to_peak::identify_with(&input.force_n, accel, fs, &feat, map.peak_to_peak)?;
             // Uncertainty from the calibration's mean error on labelled impacts (the method's
             // error is dominated by the instants, not by white noise).
             let rel = if map.peak_to_peak.mean_mass_error.is_finite() {
@@ -486,7 +523,7 @@ pub fn identify(
                 .max(0.0);
             Ok(Identification {
                 method,
-                map_id: map.id.clone(),
+                map_id: map.id.to_string(),
                 mass_kg: r.mass_kg,
                 velocity_m_s: r.velocity_m_s,
                 drop_height_m: drop_height_from_velocity(r.velocity_m_s),

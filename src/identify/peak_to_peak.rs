@@ -31,7 +31,8 @@ use super::IdentifyError;
 use crate::rig::GRAVITY_M_S2;
 
 /// Time shifts from the force peaks to the instants of zero relative velocity.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Calibration {
     /// dt1: t01 = first peak + dt1 (s).

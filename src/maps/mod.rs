@@ -49,7 +49,8 @@ pub struct MapError {
 }
 
 /// A grid axis given as (min, max, count), evenly spaced.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Range {
     /// Lowest node.
     pub min: f64,
@@ -71,7 +72,8 @@ impl Range {
 }
 
 /// Settings of a map built by simulation.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct SimulationSpec {
     /// Initial gauge pressure nodes (Pa), strictly increasing.
@@ -170,6 +172,9 @@ impl SimulationSpec {
     }
 }
 
+/// A node's contact force and piston acceleration, what the peak-to-peak calibration reads.
+type ForceAccel = (Vec<f64>, Vec<f64>);
+
 /// Longest stretch of a node's simulation a map build computes (s). The extractor reads at
 /// most `lead_s + max(window_s, 40 ms) + 1.5 ms` after the trigger and the peak-to-peak
 /// calibration the same, so simulating further changes no byte of the map.
@@ -195,7 +200,8 @@ pub fn reference_pressures(rig: &Rig, max_pa: f64) -> Vec<f64> {
 }
 
 /// One labelled measured trace of a map built from measurements.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct LabelledTrace {
     /// Where it came from (file name, test id).
@@ -214,7 +220,8 @@ pub struct LabelledTrace {
 }
 
 /// Provenance of a measured node.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct SourceTrace {
     /// Name given with the trace.
     pub name: String,
@@ -227,7 +234,8 @@ pub struct SourceTrace {
 }
 
 /// How a map was made.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "source", rename_all = "snake_case")]
 pub enum Generation {
     /// Simulated on the project's simulator.
@@ -516,6 +524,18 @@ impl MapFile {
     }
 }
 
+impl crate::identify::HasReference for MapFile {
+    fn reference(&self) -> crate::identify::Reference<'_> {
+        crate::identify::Reference {
+            id: &self.id,
+            rig: &self.rig,
+            features: &self.features,
+            map: &self.map,
+            peak_to_peak: &self.peak_to_peak,
+        }
+    }
+}
+
 /// Why a map could not be built.
 #[derive(Debug, Clone, PartialEq, Error)]
 #[error("map build: {0}")]
@@ -541,7 +561,7 @@ pub fn build_from_simulation<P: Fn() + Sync>(
         spec.velocity_m_s.nodes(),
     );
     let (nm, nv) = (ms.len(), vs.len());
-    let simulate_node = |node: usize| -> Result<(Vec<f64>, (Vec<f64>, Vec<f64>)), BuildError> {
+    let simulate_node = |node: usize| -> Result<(Vec<f64>, ForceAccel), BuildError> {
         let (ip, im, iv) = (node / (nm * nv), (node / nv) % nm, node % nv);
         let mut r = *rig;
         r.initial_gauge_pressure_pa = ps[ip];
@@ -615,7 +635,7 @@ pub fn build_from_simulation<P: Fn() + Sync>(
             }
         }
     }
-    let sims: Vec<(usize, (Vec<f64>, Vec<f64>))> = subset
+    let sims: Vec<(usize, ForceAccel)> = subset
         .par_iter()
         .map(|&node| in_scope(node).map(|(_, s)| (node, s)))
         .collect::<Result<_, _>>()?;

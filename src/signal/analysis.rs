@@ -24,7 +24,8 @@ use serde::{Deserialize, Serialize};
 pub const CONTACT_THRESHOLD: f64 = 1e-3;
 
 /// The scenario analysis of one trace.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Summary {
     /// Time of the first force maximum after first contact (s).
     pub first_peak_time_s: f64,

@@ -13,7 +13,8 @@ use crate::rig::GRAVITY_M_S2;
 
 /// The channels a simulation reports, sampled at one rate (names as in the rig doc).
 /// `time_s` is 0 at first contact; a pre-trigger baseline has negative times.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Trace {
     /// Sampling rate of every channel (Hz).
     pub sample_rate_hz: f64,
@@ -163,7 +164,8 @@ impl Trace {
 
 /// Gaussian measurement noise, each channel's RMS a given fraction of that channel's own
 /// RMS over t >= 0 (the seed's definition, Section 5.3). Seeded, so reproducible.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct Noise {
     /// On `contact_force_n`.

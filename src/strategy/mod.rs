@@ -32,7 +32,8 @@ use crate::simulate::{self, StopRule};
 use crate::solver::Tolerances;
 
 /// Options of the strategy computation.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct StrategyOptions {
     /// When the valve may first act (s after contact): the identification's decision instant.
@@ -120,7 +121,8 @@ impl ValveControl for Command {
 }
 
 /// What one strategy achieves on one impact.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Prediction {
     /// Largest contact force after the decision instant (N).
     pub peak_force_n: f64,
@@ -135,7 +137,8 @@ pub struct Prediction {
 }
 
 /// The recommended strategy and what each would do.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Recommendation {
     /// `closed`, `constant_opening` or `real_time`.
     pub strategy: String,

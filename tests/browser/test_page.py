@@ -371,6 +371,24 @@ class Suite:
         px = color_pixels(p, "#trace-plot", FORCE_RGB)
         check(px["n"] > 300, "58b trace plot: %d pixels" % px["n"])
 
+    # 10b
+    def test_drop_file(self):
+        p = self.page
+        with open(JSON_FIXTURE, encoding="utf-8") as f:
+            text = f.read()
+        gen = stamp(p)
+        p.evaluate("""(text) => {
+          const dt = new DataTransfer();
+          dt.items.add(new File([text], 'dropped.json', {type: 'application/json'}));
+          const zone = document.getElementById('drop-zone');
+          for (const type of ['dragenter', 'dragover', 'drop']) {
+            zone.dispatchEvent(new DragEvent(type, {dataTransfer: dt, bubbles: true, cancelable: true}));
+          }
+        }""", text)
+        wait_new_identification(p, gen)
+        compare_identification(p, self.expected)
+        check("dropped.json" in p.inner_text("#file-info"), "file info %r" % p.inner_text("#file-info"))
+
     # 11
     def test_shipped_examples(self):
         p = self.page
@@ -395,6 +413,43 @@ class Suite:
         wait_new_identification(p, token)
         compare_identification(p, self.expected)
 
+    # 11c
+    def test_live_unknown_message_listed(self):
+        """A message type the page does not know (e.g. a future `estimate`) is listed, not fatal.
+
+        Runs in a page of its own: the WebSocket route cannot be removed afterwards."""
+        future = {"type": "estimate", "sample_index": 42, "mass_kg": 30.0, "note": "from the test"}
+
+        def handler(ws):
+            server = ws.connect_to_server()
+
+            def from_server(msg):
+                ws.send(msg)
+                if isinstance(msg, str) and '"type":"ready"' in msg.replace(" ", ""):
+                    ws.send(json.dumps(future))
+            server.on_message(from_server)
+
+        p = self.page.context.new_page()
+        p.on("console", self.console.on_console)
+        p.on("pageerror", self.console.on_page_error)
+        try:
+            p.route_web_socket("**/v1/stream", handler)
+            p.goto(self.base + "/", wait_until="load", timeout=60000)
+            p.wait_for_selector("body[data-ready='true']", timeout=60000)
+            p.set_input_files("#file-input", JSON_FIXTURE)
+            wait_identified(p)
+            p.click("#live-start")
+            p.wait_for_selector("#live-log li[data-type='estimate']", timeout=60000)
+            p.wait_for_selector("#live-log li[data-type='identification']", timeout=60000)
+            p.wait_for_selector("#live-log li[data-type='closed']", timeout=60000)
+            text = p.inner_text("#live-log li[data-type='estimate']")
+            check("from the test" in text, "unknown message not shown in full: %r" % text)
+            check(p.inner_text("#live-problem").strip() == "", "problem shown: %r" % p.inner_text("#live-problem"))
+            csp = p.evaluate("window.__cspViolations || []")
+            check(not csp, "CSP violations: %r" % csp)
+        finally:
+            p.close()
+
     # 12
     def test_controls_labelled_and_keyboard(self):
         p = self.page
@@ -417,12 +472,14 @@ class Suite:
         p.focus("#file-input")
         ring = p.evaluate("getComputedStyle(document.querySelector('#drop-zone .button')).outlineStyle")
         check(ring != "none", "no visible focus on the file chooser (%r)" % ring)
-        inline = p.evaluate("document.querySelectorAll('[style]').length")
-        # uPlot sets element.style from JS (allowed); the HTML itself has none
-        html = urllib.request.urlopen(self.base + "/", timeout=60).read().decode()
-        check("style=" not in html and "<style" not in html and "<script>" not in html,
-              "inline style or script in index.html")
-        check(inline >= 0, "")
+        # uPlot sets element.style from script (the policy allows it); the pages have none inline
+        for path in ("/", "/api"):
+            with urllib.request.urlopen(self.base + path, timeout=60) as r:
+                html = r.read().decode()
+                csp = r.headers.get("Content-Security-Policy", "")
+            check("style=" not in html and "<style" not in html and "<script>" not in html,
+                  "inline style or script in %s" % path)
+            check("script-src 'self'" in csp and "unsafe" not in csp, "%s policy %r" % (path, csp))
 
     # 13
     def test_layout_widths(self):
@@ -464,6 +521,35 @@ class Suite:
         check(ops == n_ops, "API page shows %d operations, the document has %d" % (ops, n_ops))
         if self.a.screenshot_dir:
             p.screenshot(path=os.path.join(self.a.screenshot_dir, "api-1280x800.png"))
+        if p.query_selector(".swagger-ui .opblock"):
+            # expand an operation and run it from the page (connect-src 'self' only)
+            p.click("#operations-maps-list_maps .opblock-summary-control")
+            p.wait_for_selector("#operations-maps-list_maps .try-out__btn", timeout=60000)
+            p.click("#operations-maps-list_maps .try-out__btn")
+            p.click("#operations-maps-list_maps .execute")
+            p.wait_for_selector("#operations-maps-list_maps .live-responses-table tr.response .response-col_status",
+                                timeout=60000)
+            st = p.inner_text("#operations-maps-list_maps .live-responses-table tr.response .response-col_status")
+            check("200" in st, "Try it out on GET /v1/maps: %r" % st)
+            p.click("#operations-identification-identify .opblock-summary-control")
+            p.wait_for_selector("#operations-identification-identify .opblock-body", timeout=60000)
+            p.wait_for_timeout(500)
+
+    # 14b
+    def test_api_page_fallback(self):
+        """Without the Swagger UI bundle, api.js's own renderer lists the operations."""
+        doc = get(self.base, "/openapi.json")
+        page = self.page.context.new_page()
+        try:
+            page.route("**/swagger-ui-bundle.js", lambda route: route.fulfill(
+                status=200, content_type="text/javascript", body="/* missing */"))
+            page.goto(self.base + "/api", wait_until="load", timeout=60000)
+            page.wait_for_selector(".fallback .op", timeout=60000)
+            ops = page.eval_on_selector_all(".fallback .op", "os => os.length")
+            n_ops = sum(len(v) for v in doc["paths"].values())
+            check(ops == n_ops, "fallback shows %d operations of %d" % (ops, n_ops))
+        finally:
+            page.close()
 
     # 15 (last: covers everything above)
     def test_console_clean(self):

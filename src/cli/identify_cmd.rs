@@ -1,0 +1,71 @@
+//! `identify`: a trace file through the library door, as `/v1/identify` would answer.
+
+use super::*;
+
+/// Identify the impact in a trace file and print the result: JSON (sample_rate_hz, force_n,
+/// optional piston_acceleration_m_s2, optional initial_gauge_pressure_pa), CSV (.csv: a
+/// header row of channel names, a time_s column or --sample-rate-hz) or UFF dataset 58/58b
+/// (.uff, .unv).
+#[derive(Args)]
+pub struct IdentifyArgs {
+    /// The trace file.
+    pub trace: PathBuf,
+    /// Sampling rate (Hz), for a CSV without a time_s column.
+    #[arg(long)]
+    pub sample_rate_hz: Option<f64>,
+    /// Initial gauge pressure (Pa); overrides the file's.
+    #[arg(long)]
+    pub pressure_pa: Option<f64>,
+    /// Map file (default: maps/reference.json, or the embedded map when absent).
+    #[arg(long)]
+    pub map: Option<PathBuf>,
+    /// Method.
+    #[arg(long, value_enum, default_value_t = MethodArg::Auto)]
+    pub method: MethodArg,
+    /// Features of the response map's objective.
+    #[arg(long, value_enum, default_value_t = FeatureSetArg::Waveform)]
+    pub feature_set: FeatureSetArg,
+}
+
+pub fn run(args: IdentifyArgs) -> Result<(), String> {
+    let IdentifyArgs {
+        trace,
+        sample_rate_hz,
+        pressure_pa,
+        map,
+        method,
+        feature_set,
+    } = args;
+
+    let map = load_map(&map)?;
+    let input = read_trace_file(&trace, sample_rate_hz, pressure_pa)?;
+    let opts = identify::Options {
+        method: match method {
+            MethodArg::Auto => Method::Auto,
+            MethodArg::ResponseMap => Method::ResponseMap,
+            MethodArg::PeakToPeak => Method::PeakToPeak,
+        },
+        feature_set: match feature_set {
+            FeatureSetArg::Peaks => FeatureSet::Peaks,
+            FeatureSetArg::MaxIntegral => FeatureSet::MaxIntegral,
+            FeatureSetArg::Waveform => FeatureSet::Waveform,
+        },
+    };
+    let service = impactometer::service::Service::new(
+        vec![map],
+        Some(load_strategy_map()?),
+        impactometer::service::Limits::local(),
+    );
+    let r = service
+        .identify(
+            &input,
+            &impactometer::service::IdentifyOptions {
+                map_id: None,
+                options: opts,
+            },
+        )
+        .map_err(|e| e.to_string())?;
+    let mut s = serde_json::to_string_pretty(&r).map_err(|e| e.to_string())?;
+    s.push('\n');
+    write_out(&None, &s)
+}

@@ -1,0 +1,140 @@
+//! Response maps: `map build` and `map check`.
+
+use super::*;
+
+#[derive(Subcommand)]
+pub enum MapCommand {
+    /// Build a response map by simulation (default: the reference map) or from labelled traces.
+    Build {
+        /// Where to write the map.
+        #[arg(long, short, default_value = DEFAULT_MAP_PATH)]
+        output: PathBuf,
+        /// Map id.
+        #[arg(long, default_value = "reference")]
+        id: String,
+        /// Rig file (JSON, partial).
+        #[arg(long)]
+        rig: Option<PathBuf>,
+        /// Build from labelled measured traces instead: a JSON array of
+        /// {"name", "mass_kg", "velocity_m_s" | "drop_height_m", "trace": {...}}.
+        #[arg(long)]
+        from_traces: Option<PathBuf>,
+        /// Pressure axis MIN,MAX,N (Pa), evenly spaced (default: the reference nodes).
+        #[arg(long, value_parser = parse_axis)]
+        pressure_pa: Option<(f64, f64, usize)>,
+        /// Mass axis MIN,MAX,N (kg).
+        #[arg(long, value_parser = parse_axis)]
+        mass_kg: Option<(f64, f64, usize)>,
+        /// Drop-height axis MIN,MAX,N (m), converted to evenly spaced velocities.
+        #[arg(long, value_parser = parse_axis)]
+        drop_height_m: Option<(f64, f64, usize)>,
+    },
+    /// Load a map file, check it and print its header.
+    Check {
+        /// The map file.
+        file: PathBuf,
+    },
+}
+
+/// Runs one `MapCommand`.
+pub fn run(command: MapCommand) -> Result<(), String> {
+    match command {
+        MapCommand::Check { file } => {
+            let m = load_map(&Some(file))?;
+            let r = &m.map;
+            println!(
+            "{}: {} | pressure {}..{} Pa ({}), mass {}..{} kg ({}), velocity {:.4}..{:.4} m/s ({}), {} features | {}",
+            m.id, m.description, r.pressure.min(), r.pressure.max(), r.pressure.len(), r.mass.min(), r.mass.max(), r.mass.len(),
+            r.velocity.min(), r.velocity.max(), r.velocity.len(), r.features, m.checksum
+        );
+            Ok(())
+        }
+        MapCommand::Build {
+            output,
+            id,
+            rig,
+            from_traces,
+            pressure_pa,
+            mass_kg,
+            drop_height_m,
+        } => {
+            let rig = read_rig(&rig)?;
+            let cfg = identify::features::FeatureConfig::default();
+            let t0 = std::time::Instant::now();
+            let map = match from_traces {
+                Some(p) => {
+                    let text =
+                        std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+                    let set: Vec<maps::LabelledTrace> =
+                        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
+                    maps::build_from_measurements(
+                        &id,
+                        &format!(
+                            "built from {} labelled traces in {}",
+                            set.len(),
+                            p.display()
+                        ),
+                        &rig,
+                        &cfg,
+                        &set,
+                    )
+                    .map_err(|e| e.to_string())?
+                }
+                None => {
+                    let mut spec = SimulationSpec::reference(&rig);
+                    if let Some((a, b, n)) = pressure_pa {
+                        spec.pressure_nodes_pa = maps::Range {
+                            min: a,
+                            max: b,
+                            count: n,
+                        }
+                        .nodes();
+                    }
+                    if let Some((a, b, n)) = mass_kg {
+                        spec.mass_kg = maps::Range {
+                            min: a,
+                            max: b,
+                            count: n,
+                        };
+                    }
+                    if let Some((a, b, n)) = drop_height_m {
+                        if !(a > 0.0 && b >= a) {
+                            return Err("--drop-height-m: need 0 < MIN <= MAX".into());
+                        }
+                        spec.velocity_m_s = maps::Range {
+                            min: impactometer::rig::velocity_from_drop_height(a),
+                            max: impactometer::rig::velocity_from_drop_height(b),
+                            count: n,
+                        };
+                    }
+                    let bar = progress_bar(spec.scenarios(), "scenarios")?;
+                    let description = format!(
+                        "simulated response map: {}-{} kPa, {}-{} kg, {:.3}-{:.3} m/s",
+                        spec.pressure_nodes_pa[0] / 1e3,
+                        spec.pressure_nodes_pa[spec.pressure_nodes_pa.len() - 1] / 1e3,
+                        spec.mass_kg.min,
+                        spec.mass_kg.max,
+                        spec.velocity_m_s.min,
+                        spec.velocity_m_s.max
+                    );
+                    let m =
+                        maps::build_from_simulation(&id, &description, &rig, &cfg, &spec, || {
+                            bar.inc(1)
+                        })
+                        .map_err(|e| e.to_string())?;
+                    bar.finish();
+                    m
+                }
+            };
+            std::fs::write(&output, map.to_bytes())
+                .map_err(|e| format!("{}: {e}", output.display()))?;
+            eprintln!(
+                "wrote {} ({}) in {:.2} s",
+                output.display(),
+                map.checksum,
+                t0.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,255 @@
+//! The `impactometer` command line: a thin adapter that parses flags, reads and writes
+//! files, and calls the library (its door, [`impactometer::service`], for identification). One
+//! file per command group; flags shared by several commands are one flattened struct
+//! ([`ImpactArgs`]).
+
+mod identify_cmd;
+mod maps_cmd;
+mod serve_cmd;
+mod simulate_cmd;
+mod strategy_cmd;
+mod study_cmd;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use impactometer::identify::{self, features::FeatureSet, Method, TraceInput};
+use impactometer::maps::{self, MapFile, SimulationSpec};
+use impactometer::rig::{Impact, Rig};
+use impactometer::signal::{analysis, Noise};
+use impactometer::simulate::{self, Scenario, StopRule, ValveSpec};
+use impactometer::study::ratio_map;
+
+/// The default map, embedded so the binary works without the maps/ folder.
+pub const EMBEDDED_MAP: &[u8] = include_bytes!("../../maps/reference.json");
+/// Where the default map lives in the repository.
+pub const DEFAULT_MAP_PATH: &str = "maps/reference.json";
+/// The default strategy map, embedded like the response map.
+pub const EMBEDDED_STRATEGY_MAP: &[u8] = include_bytes!("../../maps/strategies/reference.json");
+/// Where the default strategy map lives in the repository.
+pub const DEFAULT_STRATEGY_MAP_PATH: &str = "maps/strategies/reference.json";
+
+#[derive(Parser)]
+#[command(
+    name = "impactometer",
+    version,
+    about = "On-line impact identification for an instrumented pneumatic absorber"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Every command; each group's flags and code live in its own file.
+#[derive(Subcommand)]
+pub enum Command {
+    /// Run the HTTP service on the maps folder (or the embedded map).
+    #[cfg(feature = "server")]
+    Serve(serve_cmd::ServeArgs),
+    /// Probe a running server's /healthz (exit 0 when healthy): the container's HEALTHCHECK.
+    Healthcheck(serve_cmd::HealthcheckArgs),
+    /// Recommend a valve strategy for one impact by direct optimisation and write the three
+    /// force histories (Fig. 17b) as CSV and SVG.
+    Strategy(strategy_cmd::StrategyArgs),
+    /// Build the strategy map or draw its reduction map.
+    StrategyMap {
+        #[command(subcommand)]
+        command: strategy_cmd::StrategyMapCommand,
+    },
+    /// Stream a recorded trace to a server's /v1/stream as a DAQ would (JSON, CSV or UFF file),
+    /// and print what came back and when.
+    #[cfg(feature = "server")]
+    Replay(serve_cmd::ReplayArgs),
+    /// Write the OpenAPI document (what openapi/openapi.json holds).
+    #[cfg(feature = "server")]
+    Openapi(serve_cmd::OpenapiArgs),
+    /// Simulate one impact on the rig and print the channels and the scenario analysis.
+    Simulate(simulate_cmd::SimulateArgs),
+    /// Build or check response maps.
+    Map {
+        #[command(subcommand)]
+        command: maps_cmd::MapCommand,
+    },
+    /// Identify the impact in a trace file and print the result (what `/v1/identify` answers,
+    /// valve recommendation included): JSON, CSV (.csv) or UFF dataset 58/58b (.uff, .unv).
+    Identify(identify_cmd::IdentifyArgs),
+    /// Sensitivity studies of the identification (the seed's Figs. 12-16): CSV + SVG each.
+    Study(study_cmd::StudyArgs),
+    /// The ratio of stage-B to stage-A peak forces over a mass x drop-height grid (Figs. 4, 7).
+    RatioMap(simulate_cmd::RatioMapArgs),
+}
+
+/// The impact, as several commands take it.
+#[derive(Args, Debug, Clone, Copy)]
+pub struct ImpactArgs {
+    /// Striking mass M1 (kg).
+    #[arg(long)]
+    pub mass_kg: f64,
+    /// Impact velocity V0 (m/s); give this or --drop-height-m.
+    #[arg(long, conflicts_with = "drop_height_m")]
+    pub velocity_m_s: Option<f64>,
+    /// Free-fall drop height (m); V0 = sqrt(2 g h).
+    #[arg(long)]
+    pub drop_height_m: Option<f64>,
+}
+
+/// Runs one command.
+pub fn run(cli: Cli) -> Result<(), String> {
+    match cli.command {
+        #[cfg(feature = "server")]
+        Command::Serve(a) => serve_cmd::serve(a),
+        Command::Healthcheck(a) => serve_cmd::healthcheck(a),
+        Command::Strategy(a) => strategy_cmd::strategy_command(a),
+        Command::StrategyMap { command } => strategy_cmd::run(command),
+        #[cfg(feature = "server")]
+        Command::Replay(a) => serve_cmd::replay_command(a),
+        #[cfg(feature = "server")]
+        Command::Openapi(a) => serve_cmd::openapi(a),
+        Command::Simulate(a) => simulate_cmd::simulate_command(a),
+        Command::Map { command } => maps_cmd::run(command),
+        Command::Identify(a) => identify_cmd::run(a),
+        Command::Study(a) => study_cmd::run(a),
+        Command::RatioMap(a) => simulate_cmd::ratio_map_command(a),
+    }
+}
+
+/// Parses the command line, runs it, prints an error and exits non-zero on failure.
+pub fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum Format {
+    Json,
+    Csv,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum MethodArg {
+    Auto,
+    ResponseMap,
+    PeakToPeak,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum FeatureSetArg {
+    Peaks,
+    MaxIntegral,
+    Waveform,
+}
+
+pub fn parse_range(s: &str) -> Result<(f64, f64, usize), String> {
+    let p: Vec<&str> = s.split(',').collect();
+    if p.len() != 3 {
+        return Err("expected MIN,MAX,N".into());
+    }
+    let lo: f64 = p[0].trim().parse().map_err(|e| format!("MIN: {e}"))?;
+    let hi: f64 = p[1].trim().parse().map_err(|e| format!("MAX: {e}"))?;
+    let n: usize = p[2].trim().parse().map_err(|e| format!("N: {e}"))?;
+    if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi >= lo && (1..=200).contains(&n)) {
+        return Err("expected 0 < MIN <= MAX and 1 <= N <= 200".into());
+    }
+    Ok((lo, hi, n))
+}
+
+pub fn parse_axis(s: &str) -> Result<(f64, f64, usize), String> {
+    let p: Vec<&str> = s.split(',').collect();
+    if p.len() != 3 {
+        return Err("expected MIN,MAX,N".into());
+    }
+    let lo: f64 = p[0].trim().parse().map_err(|e| format!("MIN: {e}"))?;
+    let hi: f64 = p[1].trim().parse().map_err(|e| format!("MAX: {e}"))?;
+    let n: usize = p[2].trim().parse().map_err(|e| format!("N: {e}"))?;
+    Ok((lo, hi, n))
+}
+
+pub fn load_map(path: &Option<PathBuf>) -> Result<MapFile, String> {
+    let (bytes, name) = match path {
+        Some(p) => (
+            std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?,
+            p.display().to_string(),
+        ),
+        None => match std::fs::read(DEFAULT_MAP_PATH) {
+            Ok(b) => (b, DEFAULT_MAP_PATH.to_string()),
+            Err(_) => (EMBEDDED_MAP.to_vec(), "embedded".to_string()),
+        },
+    };
+    MapFile::from_bytes(&bytes, &name).map_err(|e| e.to_string())
+}
+
+pub fn read_trace_file(
+    trace: &std::path::Path,
+    sample_rate_hz: Option<f64>,
+    pressure_pa: Option<f64>,
+) -> Result<TraceInput, String> {
+    let bytes = std::fs::read(trace).map_err(|e| format!("{}: {e}", trace.display()))?;
+    let ext = trace
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    let mut input: TraceInput = match ext.as_str() {
+        "csv" => impactometer::ingest::csv(&bytes, sample_rate_hz, pressure_pa),
+        "uff" | "unv" => impactometer::ingest::uff(&bytes, pressure_pa),
+        _ => serde_json::from_slice(&bytes)
+            .map_err(|e| impactometer::InvalidField::new("file", e.to_string())),
+    }
+    .map_err(|e| format!("{}: {e}", trace.display()))?;
+    if pressure_pa.is_some() {
+        input.initial_gauge_pressure_pa = pressure_pa;
+    }
+    input
+        .validate()
+        .map_err(|e| format!("{}: {e}", trace.display()))?;
+    Ok(input)
+}
+
+pub fn suffixed(prefix: &std::path::Path, ext: &str) -> PathBuf {
+    PathBuf::from(format!("{}.{ext}", prefix.display()))
+}
+
+pub fn load_strategy_map() -> Result<impactometer::strategy::map::StrategyMap, String> {
+    use impactometer::strategy::map::StrategyMap;
+    match std::fs::read(DEFAULT_STRATEGY_MAP_PATH) {
+        Ok(b) => StrategyMap::from_bytes(&b, DEFAULT_STRATEGY_MAP_PATH),
+        Err(_) => StrategyMap::from_bytes(EMBEDDED_STRATEGY_MAP, "embedded"),
+    }
+    .map_err(|e| e.to_string())
+}
+
+pub fn progress_bar(n: usize, what: &str) -> Result<indicatif::ProgressBar, String> {
+    Ok(indicatif::ProgressBar::new(n as u64).with_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{bar:40}} {{pos}}/{{len}} {what}, {{elapsed}} (eta {{eta}})"
+        ))
+        .map_err(|e| e.to_string())?,
+    ))
+}
+
+pub fn read_rig(path: &Option<PathBuf>) -> Result<Rig, String> {
+    match path {
+        None => Ok(Rig::default()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))
+        }
+    }
+}
+
+pub fn write_out(output: &Option<PathBuf>, text: &str) -> Result<(), String> {
+    match output {
+        Some(p) => std::fs::write(p, text).map_err(|e| format!("{}: {e}", p.display())),
+        None => {
+            use std::io::Write;
+            let mut out = std::io::stdout().lock();
+            out.write_all(text.as_bytes()).map_err(|e| e.to_string())
+        }
+    }
+}

@@ -1,0 +1,417 @@
+//! The service and its clients: `serve`, `healthcheck`, `replay`, `openapi`.
+
+use super::*;
+
+#[cfg(feature = "server")]
+#[derive(Clone, Copy, ValueEnum)]
+pub enum LogFormat {
+    Human,
+    Json,
+}
+
+#[cfg(feature = "server")]
+pub async fn replay(
+    input: TraceInput,
+    url: String,
+    block: usize,
+    realtime: bool,
+    binary: bool,
+) -> Result<(), String> {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+    let (ws, _) = tokio_tungstenite::connect_async(url.as_str())
+        .await
+        .map_err(|e| format!("{url}: {e}"))?;
+    let (mut tx, mut rx) = ws.split();
+    let fs = input.sample_rate_hz;
+    let accel = input.piston_acceleration_m_s2.clone();
+    let mut channels = vec!["contact_force_n"];
+    if accel.is_some() {
+        channels.push("piston_acceleration_m_s2");
+    }
+    let start = serde_json::json!({"sample_rate_hz": fs, "channels": channels, "initial_gauge_pressure_pa": input.initial_gauge_pressure_pa});
+    tx.send(Message::Text(start.to_string().into()))
+        .await
+        .map_err(|e| e.to_string())?;
+    match rx.next().await {
+        Some(Ok(Message::Text(t))) => println!("{t}"),
+        other => return Err(format!("no ready message: {other:?}")),
+    }
+    let t0 = std::time::Instant::now();
+    let reader = tokio::spawn(async move {
+        let mut n = 0usize;
+        while let Some(Ok(m)) = rx.next().await {
+            match m {
+                Message::Text(t) => {
+                    let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap_or_default();
+                    let at = t0.elapsed().as_secs_f64();
+                    let lag = v["sample_index"].as_f64().map(|i| at - (i + 1.0) / fs);
+                    println!(
+                        "{:9.3} ms  {}{}",
+                        at * 1e3,
+                        t,
+                        lag.filter(|_| realtime)
+                            .map(|l| format!("  (+{:.3} ms after its sample)", l * 1e3))
+                            .unwrap_or_default()
+                    );
+                    n += 1;
+                }
+                Message::Close(c) => {
+                    println!("closed: {c:?}");
+                    break;
+                }
+                _ => {}
+            }
+        }
+        n
+    });
+    let n = input.force_n.len();
+    let mut k = 0usize;
+    while k < n {
+        let end = (k + block).min(n);
+        if realtime {
+            let due = std::time::Duration::from_secs_f64(end as f64 / fs);
+            if let Some(wait) = due.checked_sub(t0.elapsed()) {
+                tokio::time::sleep(wait).await;
+            }
+        }
+        let msg = if binary {
+            let mut b = Vec::with_capacity((end - k) * 8);
+            for i in k..end {
+                b.extend_from_slice(&(input.force_n[i] as f32).to_le_bytes());
+                if let Some(a) = &accel {
+                    b.extend_from_slice(&(a[i] as f32).to_le_bytes());
+                }
+            }
+            Message::Binary(b.into())
+        } else {
+            let mut v = Vec::with_capacity((end - k) * 2);
+            for i in k..end {
+                v.push(input.force_n[i]);
+                if let Some(a) = &accel {
+                    v.push(a[i]);
+                }
+            }
+            Message::Text(serde_json::to_string(&v).map_err(|e| e.to_string())?.into())
+        };
+        tx.send(msg).await.map_err(|e| e.to_string())?;
+        k = end;
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    let _ = tx.send(Message::Close(None)).await;
+    let got = reader.await.map_err(|e| e.to_string())?;
+    eprintln!(
+        "sent {n} samples in {:.1} ms, received {got} messages",
+        t0.elapsed().as_secs_f64() * 1e3
+    );
+    Ok(())
+}
+
+#[cfg(feature = "server")]
+pub fn load_maps_dir(dir: &std::path::Path) -> Result<Vec<MapFile>, String> {
+    if !dir.exists() {
+        tracing::warn!(folder = %dir.display(), "maps folder absent: serving the embedded reference map");
+        return Ok(vec![
+            MapFile::from_bytes(EMBEDDED_MAP, "embedded").map_err(|e| e.to_string())?
+        ]);
+    }
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| format!("{}: {e}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .collect();
+    files.sort();
+    let mut maps: Vec<MapFile> = Vec::new();
+    for f in files {
+        let bytes = std::fs::read(&f).map_err(|e| format!("{}: {e}", f.display()))?;
+        let m = MapFile::from_bytes(&bytes, &f.display().to_string()).map_err(|e| e.to_string())?;
+        if maps.iter().any(|o| o.id == m.id) {
+            return Err(format!(
+                "map {}: id {:?} is used by another file",
+                f.display(),
+                m.id
+            ));
+        }
+        let r = &m.map;
+        tracing::info!(
+            file = %f.display(), id = %m.id, checksum = %m.checksum,
+            pressure_pa = %format!("{}..{}", r.pressure.min(), r.pressure.max()),
+            mass_kg = %format!("{}..{}", r.mass.min(), r.mass.max()),
+            velocity_m_s = %format!("{:.3}..{:.3}", r.velocity.min(), r.velocity.max()),
+            "map loaded"
+        );
+        maps.push(m);
+    }
+    if maps.is_empty() {
+        tracing::warn!(folder = %dir.display(), "no map in the folder: serving the embedded reference map");
+        maps.push(MapFile::from_bytes(EMBEDDED_MAP, "embedded").map_err(|e| e.to_string())?);
+    }
+    Ok(maps)
+}
+
+#[cfg(feature = "server")]
+/// Run the HTTP service on the maps folder (or the embedded map).
+#[derive(Args)]
+pub struct ServeArgs {
+    /// Listen address.
+    #[arg(long, env = "IMPACTOMETER_ADDR", default_value = "127.0.0.1:8080")]
+    pub addr: String,
+    /// Folder of map files (*.json); when absent, the map embedded in the binary.
+    #[arg(long, env = "IMPACTOMETER_MAPS", default_value = "maps")]
+    pub maps: PathBuf,
+    /// Largest request body (bytes).
+    #[arg(long, env = "IMPACTOMETER_BODY_LIMIT_BYTES", default_value_t = 32 * 1024 * 1024)]
+    pub body_limit_bytes: usize,
+    /// Time limit of one request (s).
+    #[arg(long, env = "IMPACTOMETER_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
+    pub request_timeout_s: f64,
+    /// Concurrent simulations, strategy optimisations and map builds (default: cores - 1,
+    /// at least 1).
+    #[arg(long, env = "IMPACTOMETER_COMPUTE_SLOTS")]
+    pub compute_slots: Option<usize>,
+    /// Concurrent identifications, a budget of their own (default: 2 per core).
+    #[arg(long, env = "IMPACTOMETER_IDENTIFY_SLOTS")]
+    pub identify_slots: Option<usize>,
+    /// Open connections accepted at once.
+    #[arg(long, env = "IMPACTOMETER_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
+    /// Time a connection has to send a request head (also the keep-alive idle time) (s).
+    #[arg(long, env = "IMPACTOMETER_HEADER_TIMEOUT_S", default_value_t = 10.0)]
+    pub header_timeout_s: f64,
+    /// Concurrent WebSocket streams.
+    #[arg(long, env = "IMPACTOMETER_MAX_STREAMS", default_value_t = 128)]
+    pub max_streams: usize,
+    /// Highest sampling rate of a stream (Hz).
+    #[arg(
+        long,
+        env = "IMPACTOMETER_MAX_STREAM_RATE_HZ",
+        default_value_t = 200_000.0
+    )]
+    pub max_stream_rate_hz: f64,
+    /// On SIGTERM, computations in flight may finish within this time, then they are
+    /// cancelled (s).
+    #[arg(long, env = "IMPACTOMETER_SHUTDOWN_GRACE_S", default_value_t = 10.0)]
+    pub shutdown_grace_s: f64,
+    /// Request-body bytes held in memory at once, over all requests.
+    #[arg(long, env = "IMPACTOMETER_BODY_BUDGET_BYTES", default_value_t = 256 * 1024 * 1024)]
+    pub body_budget_bytes: usize,
+    /// Requests in flight before new ones are shed with 503.
+    #[arg(long, env = "IMPACTOMETER_MAX_IN_FLIGHT", default_value_t = 1024)]
+    pub max_in_flight: usize,
+    /// API key required by POST /v1/maps (header X-Api-Key or Authorization: Bearer).
+    #[arg(long, env = "IMPACTOMETER_API_KEY")]
+    pub api_key: Option<String>,
+    /// Log format.
+    #[arg(long, env = "IMPACTOMETER_LOG_FORMAT", value_enum, default_value_t = LogFormat::Human)]
+    pub log_format: LogFormat,
+}
+
+#[cfg(feature = "server")]
+pub fn serve(args: ServeArgs) -> Result<(), String> {
+    let ServeArgs {
+        addr,
+        maps,
+        body_limit_bytes,
+        request_timeout_s,
+        compute_slots,
+        identify_slots,
+        max_connections,
+        header_timeout_s,
+        max_streams,
+        max_stream_rate_hz,
+        shutdown_grace_s,
+        body_budget_bytes,
+        max_in_flight,
+        api_key,
+        log_format,
+    } = args;
+
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    match log_format {
+        LogFormat::Human => tracing_subscriber::fmt().with_env_filter(filter).init(),
+        LogFormat::Json => tracing_subscriber::fmt()
+            .json()
+            .with_env_filter(filter)
+            .init(),
+    }
+    if !(request_timeout_s.is_finite() && request_timeout_s > 0.0 && request_timeout_s <= 3600.0) {
+        return Err("--request-timeout-s: accepted (0, 3600]".into());
+    }
+    if body_limit_bytes < 1024 {
+        return Err("--body-limit-bytes: accepted at least 1024".into());
+    }
+    if !(header_timeout_s.is_finite() && header_timeout_s > 0.0 && header_timeout_s <= 3600.0) {
+        return Err("--header-timeout-s: accepted (0, 3600]".into());
+    }
+    let (lo, hi) = impactometer::identify::TRACE_RATE_RANGE_HZ;
+    if !(max_stream_rate_hz.is_finite() && (lo..=hi).contains(&max_stream_rate_hz)) {
+        return Err(format!("--max-stream-rate-hz: accepted [{lo}, {hi}]"));
+    }
+    if !(shutdown_grace_s.is_finite() && (0.0..=3600.0).contains(&shutdown_grace_s)) {
+        return Err("--shutdown-grace-s: accepted [0, 3600]".into());
+    }
+    if body_budget_bytes < body_limit_bytes {
+        return Err("--body-budget-bytes: accepted at least --body-limit-bytes".into());
+    }
+    let loaded = load_maps_dir(&maps)?;
+    let mut config = impactometer::api::Config {
+        body_limit_bytes,
+        body_budget_bytes,
+        request_timeout: std::time::Duration::from_secs_f64(request_timeout_s),
+        header_read_timeout: std::time::Duration::from_secs_f64(header_timeout_s),
+        shutdown_grace: std::time::Duration::from_secs_f64(shutdown_grace_s),
+        max_in_flight,
+        max_connections: max_connections.max(1),
+        max_streams: max_streams.max(1),
+        api_key: api_key.filter(|k| !k.is_empty()),
+        ..Default::default()
+    };
+    config.limits.max_stream_sample_rate_hz = max_stream_rate_hz;
+    if let Some(n) = compute_slots {
+        config.compute_slots = n.max(1);
+        config.limits.build_threads = n.max(1);
+    }
+    if let Some(n) = identify_slots {
+        config.identify_slots = n.max(1);
+    }
+    let strategy = {
+        use impactometer::strategy::map::StrategyMap;
+        let path = maps.join("strategies").join("reference.json");
+        let m = match std::fs::read(&path) {
+            Ok(b) => StrategyMap::from_bytes(&b, &path.display().to_string()),
+            Err(_) => StrategyMap::from_bytes(EMBEDDED_STRATEGY_MAP, "embedded strategy map"),
+        }
+        .map_err(|e| e.to_string())?;
+        tracing::info!(id = %m.id, checksum = %m.checksum, "strategy map loaded");
+        m
+    };
+    let state = impactometer::api::AppState::with_strategy(loaded, Some(strategy), config);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| e.to_string())?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(&addr)
+            .await
+            .map_err(|e| format!("--addr {addr}: {e}"))?;
+        let local = listener.local_addr().map_err(|e| e.to_string())?;
+        tracing::info!(addr = %local, maps = state.service.map_count(), "impactometer listening");
+        let config = state.config.clone();
+        let app = impactometer::api::app(state.clone());
+        let shutdown = async move {
+            impactometer::api::shutdown_signal().await;
+            // Cancel computations in flight and close open streams with 1001.
+            state.begin_shutdown();
+        };
+        impactometer::api::run_with(listener, app, shutdown, &config)
+            .await
+            .map_err(|e| e.to_string())?;
+        tracing::info!("stopped");
+        Ok::<(), String>(())
+    })
+}
+
+/// Probe a running server's /healthz (exit 0 when healthy): the container's HEALTHCHECK.
+#[derive(Args)]
+pub struct HealthcheckArgs {
+    /// The server's listen address; 0.0.0.0 is probed on 127.0.0.1.
+    #[arg(long, env = "IMPACTOMETER_ADDR", default_value = "127.0.0.1:8080")]
+    pub addr: String,
+}
+
+pub fn healthcheck(args: HealthcheckArgs) -> Result<(), String> {
+    let HealthcheckArgs { addr } = args;
+
+    use std::io::{Read, Write};
+    let addr = addr
+        .replace("0.0.0.0", "127.0.0.1")
+        .replace("[::]", "[::1]");
+    let sock: std::net::SocketAddr = std::net::ToSocketAddrs::to_socket_addrs(&addr)
+        .map_err(|e| format!("--addr {addr}: {e}"))?
+        .next()
+        .ok_or_else(|| format!("--addr {addr}: no address"))?;
+    let timeout = std::time::Duration::from_secs(2);
+    let mut s =
+        std::net::TcpStream::connect_timeout(&sock, timeout).map_err(|e| format!("{sock}: {e}"))?;
+    s.set_read_timeout(Some(timeout))
+        .map_err(|e| e.to_string())?;
+    s.write_all(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n")
+        .map_err(|e| e.to_string())?;
+    let mut head = [0u8; 12];
+    s.read_exact(&mut head).map_err(|e| e.to_string())?;
+    if &head[9..12] == b"200" {
+        Ok(())
+    } else {
+        Err(format!(
+            "{sock}: /healthz answered {}",
+            String::from_utf8_lossy(&head)
+        ))
+    }
+}
+
+#[cfg(feature = "server")]
+/// Stream a recorded trace to a server's /v1/stream as a DAQ would (JSON, CSV or UFF file),
+/// and print what came back and when.
+#[derive(Args)]
+pub struct ReplayArgs {
+    /// The trace file.
+    pub trace: PathBuf,
+    /// The stream endpoint.
+    #[arg(long, default_value = "ws://127.0.0.1:8080/v1/stream")]
+    pub url: String,
+    /// Samples per block.
+    #[arg(long, default_value_t = 250)]
+    pub block_samples: usize,
+    /// Send at the trace's real sampling rate (default: as fast as possible).
+    #[arg(long)]
+    pub realtime: bool,
+    /// Send binary frames of little-endian f32 (default: JSON arrays).
+    #[arg(long)]
+    pub binary: bool,
+    /// Initial gauge pressure (Pa); overrides the file's.
+    #[arg(long)]
+    pub pressure_pa: Option<f64>,
+    /// Sampling rate (Hz), for a CSV without a time_s column.
+    #[arg(long)]
+    pub sample_rate_hz: Option<f64>,
+}
+
+#[cfg(feature = "server")]
+pub fn replay_command(args: ReplayArgs) -> Result<(), String> {
+    let ReplayArgs {
+        trace,
+        url,
+        block_samples,
+        realtime,
+        binary,
+        pressure_pa,
+        sample_rate_hz,
+    } = args;
+
+    let input = read_trace_file(&trace, sample_rate_hz, pressure_pa)?;
+    if block_samples == 0 {
+        return Err("--block-samples: at least 1".into());
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| e.to_string())?;
+    rt.block_on(replay(input, url, block_samples, realtime, binary))
+}
+
+#[cfg(feature = "server")]
+/// Write the OpenAPI document (what openapi/openapi.json holds).
+#[derive(Args)]
+pub struct OpenapiArgs {
+    /// Write here instead of standard output.
+    #[arg(long, short)]
+    pub output: Option<PathBuf>,
+}
+
+#[cfg(feature = "server")]
+pub fn openapi(args: OpenapiArgs) -> Result<(), String> {
+    let OpenapiArgs { output } = args;
+
+    write_out(&output, &impactometer::api::openapi_json())
+}

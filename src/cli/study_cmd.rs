@@ -1,0 +1,113 @@
+//! `study`: the sensitivity studies of the seed's Figs. 12-16.
+
+use super::*;
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum StudyName {
+    /// Fig. 13: error vs. noise on force, acceleration, both.
+    Noise,
+    /// Fig. 14: error vs. sampling rate.
+    SamplingRate,
+    /// Fig. 15: error and time vs. map density (brute force and continuous).
+    MapDensity,
+    /// Fig. 16: error vs. the force window t_end.
+    Window,
+    /// Fig. 12: error vs. mass, pressure and velocity.
+    ImpactParameters,
+    /// The README's accuracy table (held-out impacts, every method and feature set).
+    Accuracy,
+    /// All of the above.
+    All,
+}
+
+/// Sensitivity studies of the identification (the seed's Figs. 12-16): CSV + SVG each.
+#[derive(Args)]
+pub struct StudyArgs {
+    /// Which study.
+    #[arg(value_enum, default_value_t = StudyName::All)]
+    pub name: StudyName,
+    /// Output folder.
+    #[arg(long, default_value = "docs/figures/studies")]
+    pub output_dir: PathBuf,
+    /// Impacts per point (the paper used 125).
+    #[arg(long, default_value_t = 125)]
+    pub impacts: usize,
+    /// Map file (default: maps/reference.json, or the embedded map).
+    #[arg(long)]
+    pub map: Option<PathBuf>,
+}
+
+pub fn run(args: StudyArgs) -> Result<(), String> {
+    let StudyArgs {
+        name,
+        output_dir,
+        impacts,
+        map,
+    } = args;
+
+    use impactometer::study::sensitivity as st;
+    if !(1..=5000).contains(&impacts) {
+        return Err("--impacts: accepted 1 to 5000".into());
+    }
+    let map = load_map(&map)?;
+    std::fs::create_dir_all(&output_dir).map_err(|e| format!("{}: {e}", output_dir.display()))?;
+    let start = std::time::Instant::now();
+    let clock = move || start.elapsed().as_secs_f64();
+    let paper = st::paper_impacts(impacts, 125);
+    let want = |n: StudyName| name == StudyName::All || name == n;
+    let mut tables = Vec::new();
+    if want(StudyName::Noise) {
+        tables.push(st::noise(
+            &map,
+            &paper,
+            &[0.0, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1],
+        ));
+    }
+    if want(StudyName::SamplingRate) {
+        tables.push(st::sampling_rate(
+            &map,
+            &paper,
+            &[10e3, 20e3, 30e3, 40e3, 50e3, 75e3, 100e3],
+        ));
+    }
+    if want(StudyName::MapDensity) {
+        let (a, b) = st::map_density(
+            &map,
+            &[10, 25, 50, 100, 250, 500, 1000, 2000, 3000],
+            impacts.min(50),
+            &clock,
+        )?;
+        tables.push(a);
+        tables.push(b);
+    }
+    if want(StudyName::Window) {
+        tables.push(st::window(
+            &map,
+            &[
+                0.005, 0.0075, 0.01, 0.0125, 0.015, 0.0175, 0.0195, 0.025, 0.03, 0.04,
+            ],
+            impacts.min(50),
+        )?);
+    }
+    if want(StudyName::Accuracy) {
+        tables.push(st::accuracy(&map, impacts.max(200)));
+    }
+    if want(StudyName::ImpactParameters) {
+        let many = impactometer::study::identification::default_impacts(impacts * 2, 12);
+        tables.extend(st::impact_parameters(&map, &many, 5));
+    }
+    for t in &tables {
+        let (csv, svg) = (
+            output_dir.join(format!("{}.csv", t.name)),
+            output_dir.join(format!("{}.svg", t.name)),
+        );
+        std::fs::write(&csv, t.to_csv()).map_err(|e| format!("{}: {e}", csv.display()))?;
+        std::fs::write(&svg, t.to_svg()?).map_err(|e| format!("{}: {e}", svg.display()))?;
+        println!("== {} -> {}", t.title, svg.display());
+        for line in &t.distributions {
+            println!("   {line}");
+        }
+    }
+    eprintln!("studies done in {:.1} s", clock());
+    Ok(())
+}
