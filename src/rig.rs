@@ -1,5 +1,5 @@
 //! The rig: every physical parameter of the impactometer, with the defaults of
-//! `design/reference-rig.md`, and its validation.
+//! `docs/rig.md`, and its validation.
 //!
 //! A rig is one serde struct. Any field may be left out of a JSON document to take its
 //! default, so `{}` is the reference rig and `{"piston_mass_kg": 3.0}` changes one value.
@@ -131,7 +131,7 @@ impl Default for Valve {
     }
 }
 
-/// All parameters of the instrumented pneumatic absorber. Defaults: `design/reference-rig.md`.
+/// All parameters of the instrumented pneumatic absorber. Defaults: `docs/rig.md`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]

@@ -117,6 +117,9 @@ pub struct IdentifyOptions {
     pub map_id: Option<String>,
     /// Method and feature set.
     pub options: Options,
+    /// What reading the trace's file gave to know (for example a record read in SI units
+    /// because it had no unit label); they lead the identification's warnings.
+    pub input_warnings: Vec<String>,
 }
 
 /// The identification with its valve recommendation.
@@ -358,7 +361,14 @@ impl Service {
         opts: &IdentifyOptions,
     ) -> Result<IdentifyOutcome, ServiceError> {
         let map = self.map(opts.map_id.as_deref())?;
-        Ok(self.identify_with(&map, input, &opts.options)?)
+        let mut out = self.identify_with(&map, input, &opts.options)?;
+        if !opts.input_warnings.is_empty() {
+            let w = &mut out.identification.warnings;
+            let rest = std::mem::take(w);
+            w.extend(opts.input_warnings.iter().cloned());
+            w.extend(rest);
+        }
+        Ok(out)
     }
 
     /// [`Service::identify`] with a map already looked up (a stream looks it up once).

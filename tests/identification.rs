@@ -455,7 +455,7 @@ fn committed_reference_map_matches_what_the_build_command_produces() {
     );
     let bytes = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/maps/reference.json")).unwrap();
     assert!(
-        rebuilt.to_bytes() == bytes,
+        rebuilt.to_bytes().unwrap() == bytes,
         "maps/reference.json drifted from `impactometer map build`; regenerate it"
     );
 }
@@ -509,7 +509,7 @@ fn corrupt_truncated_wrong_version_and_inconsistent_maps_are_rejected() {
         || {},
     )
     .unwrap();
-    let mut doc: serde_json::Value = serde_json::from_slice(&small.to_bytes()).unwrap();
+    let mut doc: serde_json::Value = serde_json::from_slice(&small.to_bytes().unwrap()).unwrap();
     doc["values"].as_array_mut().unwrap().pop();
     // The documented canonical form: checksum "", keys sorted (serde_json's default map), compact.
     doc["checksum"] = "".into();

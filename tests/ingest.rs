@@ -131,3 +131,42 @@ fn malformed_csv_names_the_row_and_column() {
     let e = ingest::csv(b"time_s,contact_force_n\n0,1\n0.1,2\n0.3,3\n", None, None).unwrap_err();
     assert!(e.message.contains("evenly"), "{e}");
 }
+
+#[test]
+fn uff_records_without_unit_labels_are_read_by_their_data_characteristic() {
+    let text = String::from_utf8(fixture("trace-30kg-0.2m-150kPa.uff")).unwrap();
+    // Blank every ordinate unit label (record 9, columns 48-67) and the channel names, as
+    // exporters that write no labels do: only record 9's data characteristic (13 force,
+    // 12 acceleration) says what each record is.
+    let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+    for i in 0..lines.len() {
+        if lines[i].trim() == "58" {
+            lines[i + 1] = "Point1".into();
+            let r9 = &mut lines[i + 9];
+            let head: String = r9.chars().take(47).collect();
+            *r9 = format!("{head}{:<20}", "NONE");
+        }
+    }
+    let blank = lines.join("\n") + "\n";
+    // The file stores the acceleration in g: say so; the force is left to the default (N).
+    let g = ingest::UffUnits {
+        force: None,
+        acceleration: Some("g".into()),
+    };
+    let (t, warnings) = ingest::uff_read(blank.as_bytes(), Some(150_000.0), &g).unwrap();
+    let reference = ingest::uff(&fixture("trace-30kg-0.2m-150kPa.uff"), Some(150_000.0)).unwrap();
+    same_channels(&t, &reference);
+    assert_eq!(warnings.len(), 1, "{warnings:?}");
+    assert!(
+        warnings[0].contains("record 1 (force) has no unit label"),
+        "{warnings:?}"
+    );
+    // A stated unit is used instead, without a warning for that record.
+    let units = ingest::UffUnits {
+        force: Some("kN".into()),
+        acceleration: Some("g".into()),
+    };
+    let (k, w) = ingest::uff_read(blank.as_bytes(), None, &units).unwrap();
+    assert!((k.force_n[100] / reference.force_n[100] - 1000.0).abs() < 1e-6);
+    assert!(w.is_empty(), "{w:?}");
+}

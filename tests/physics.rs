@@ -578,3 +578,18 @@ fn stage_ratio_grows_with_mass_and_height_and_exceeds_5_in_the_high_energy_corne
         "light slow impacts keep stage A dominant"
     );
 }
+
+#[test]
+fn the_rig_document_is_the_code_default() {
+    let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/rig.md")).unwrap();
+    let block = doc
+        .split("```json")
+        .nth(1)
+        .and_then(|b| b.split("```").next())
+        .expect("docs/rig.md has a JSON block");
+    let documented: serde_json::Value = serde_json::from_str(block).unwrap();
+    let code = serde_json::to_value(impactometer::Rig::default()).unwrap();
+    assert_eq!(documented, code, "docs/rig.md and Rig::default() differ");
+    let parsed: impactometer::Rig = serde_json::from_str(block).unwrap();
+    assert_eq!(parsed, impactometer::Rig::default());
+}

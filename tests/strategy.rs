@@ -170,7 +170,7 @@ fn committed_strategy_map_matches_what_the_build_command_produces() {
     ))
     .unwrap();
     assert!(
-        rebuilt.to_bytes() == bytes,
+        rebuilt.to_bytes().unwrap() == bytes,
         "maps/strategies/reference.json drifted: run `impactometer strategy-map build`"
     );
 }

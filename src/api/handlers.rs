@@ -99,23 +99,50 @@ pub struct IdentifyQuery {
     pub feature_set: Option<FeatureSet>,
     /// Map id.
     pub map_id: Option<String>,
+    /// Unit of UFF force records without a unit label: `N` or `kN` (default: N, with a warning).
+    pub force_units: Option<String>,
+    /// Unit of UFF acceleration records without a unit label: `m/s^2` or `g` (default: m/s^2,
+    /// with a warning).
+    pub acceleration_units: Option<String>,
 }
 
 /// The query parameters [`IdentifyQuery`] accepts.
-const QUERY_PARAMS: [&str; 5] = [
+const QUERY_PARAMS: [&str; 7] = [
     "sample_rate_hz",
     "initial_gauge_pressure_pa",
     "method",
     "feature_set",
     "map_id",
+    "force_units",
+    "acceleration_units",
 ];
 
-/// The identify body in any accepted format, as an [`IdentifyRequest`], with the room it
-/// holds in the server's body budget until the answer is sent.
-pub struct TraceBody(
-    pub IdentifyRequest,
-    pub Option<tokio::sync::OwnedSemaphorePermit>,
-);
+/// The identify body in any accepted format: the trace, the options for the door, and the room
+/// the body holds in the server's body budget until the answer is sent.
+pub struct TraceBody {
+    /// The trace.
+    pub input: TraceInput,
+    /// Map, method, feature set, and what reading the file gave to know.
+    pub options: IdentifyOptions,
+    /// Room in the body budget.
+    pub room: Option<tokio::sync::OwnedSemaphorePermit>,
+}
+
+fn options(
+    map_id: Option<String>,
+    method: Option<IdMethod>,
+    feature_set: Option<FeatureSet>,
+    input_warnings: Vec<String>,
+) -> IdentifyOptions {
+    IdentifyOptions {
+        map_id,
+        options: Options {
+            method: method.unwrap_or_default(),
+            feature_set: feature_set.unwrap_or_default(),
+        },
+        input_warnings,
+    }
+}
 
 impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
     type Rejection = ApiError;
@@ -133,7 +160,16 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
             "text/csv" | "application/x-uff" | "application/octet-stream"
         ) {
             let ApiJson(r) = ApiJson::<IdentifyRequest>::from_request(req, state).await?;
-            return Ok(TraceBody(r, None));
+            return Ok(TraceBody {
+                input: TraceInput {
+                    sample_rate_hz: r.sample_rate_hz,
+                    force_n: r.force_n,
+                    piston_acceleration_m_s2: r.piston_acceleration_m_s2,
+                    initial_gauge_pressure_pa: r.initial_gauge_pressure_pa,
+                },
+                options: options(r.map_id, r.method, r.feature_set, Vec::new()),
+                room: None,
+            });
         }
         let q = axum::extract::Query::<IdentifyQuery>::try_from_uri(req.uri())
             .map_err(|e| {
@@ -154,24 +190,27 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
             })?
             .0;
         let (bytes, room) = super::error::read_body(req, state).await?;
-        let trace = if mime == "text/csv" {
-            crate::ingest::csv(&bytes, q.sample_rate_hz, q.initial_gauge_pressure_pa)?
+        let (input, warnings) = if mime == "text/csv" {
+            (
+                crate::ingest::csv(&bytes, q.sample_rate_hz, q.initial_gauge_pressure_pa)?,
+                Vec::new(),
+            )
         } else {
-            crate::ingest::uff(&bytes, q.initial_gauge_pressure_pa)?
+            crate::ingest::uff_read(
+                &bytes,
+                q.initial_gauge_pressure_pa,
+                &crate::ingest::UffUnits {
+                    force: q.force_units.clone(),
+                    acceleration: q.acceleration_units.clone(),
+                },
+            )?
         };
         drop(bytes);
-        Ok(TraceBody(
-            IdentifyRequest {
-                sample_rate_hz: trace.sample_rate_hz,
-                force_n: trace.force_n,
-                piston_acceleration_m_s2: trace.piston_acceleration_m_s2,
-                initial_gauge_pressure_pa: trace.initial_gauge_pressure_pa,
-                method: q.method,
-                feature_set: q.feature_set,
-                map_id: q.map_id,
-            },
+        Ok(TraceBody {
+            input,
+            options: options(q.map_id, q.method, q.feature_set, warnings),
             room,
-        ))
+        })
     }
 }
 
@@ -195,21 +234,13 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
 )]
 pub async fn identify(
     State(state): State<Arc<AppState>>,
-    TraceBody(req, _room): TraceBody,
+    body: TraceBody,
 ) -> Result<Json<IdentifyResponse>, ApiError> {
-    let input = TraceInput {
-        sample_rate_hz: req.sample_rate_hz,
-        force_n: req.force_n,
-        piston_acceleration_m_s2: req.piston_acceleration_m_s2,
-        initial_gauge_pressure_pa: req.initial_gauge_pressure_pa,
-    };
-    let opts = IdentifyOptions {
-        map_id: req.map_id,
-        options: Options {
-            method: req.method.unwrap_or_default(),
-            feature_set: req.feature_set.unwrap_or_default(),
-        },
-    };
+    let TraceBody {
+        input,
+        options: opts,
+        room: _room,
+    } = body;
     let st = state.clone();
     let (result, micros) = state
         .compute(Work::Identify, move || {

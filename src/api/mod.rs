@@ -11,6 +11,7 @@ pub mod error;
 pub mod handlers;
 pub mod metrics;
 pub mod stream;
+pub mod web;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -411,6 +412,10 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/readyz", get(handlers::readyz))
         .route("/metrics", get(handlers::metrics))
         .route("/openapi.json", get(handlers::openapi_json))
+        .route("/", get(web::index))
+        .route("/api", get(web::api_reference))
+        .route("/assets/{*path}", get(web::asset))
+        .route("/examples/{name}", get(web::example))
         .fallback(handlers::not_found)
         .method_not_allowed_fallback(handlers::method_not_allowed);
     api.layer(middleware::from_fn_with_state(state.clone(), observe))

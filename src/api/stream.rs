@@ -159,7 +159,10 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
                 Err(e) => return close(socket, 1007, format!("start message: {e}")).await,
             },
             Ok(Some(Message::Ping(_) | Message::Pong(_))) => continue,
-            Ok(Some(Message::Close(_))) => return,
+            Ok(Some(Message::Close(_))) => {
+                let _ = futures_util::SinkExt::close(&mut socket).await;
+                return;
+            }
             Ok(Some(Message::Binary(_))) => {
                 return close(
                     socket,
@@ -224,7 +227,12 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
         values.clear();
         match next(&mut socket, &mut stopping).await {
             Err((code, why)) => return close(socket, code, why).await,
-            Ok(None) | Ok(Some(Message::Close(_))) => return,
+            Ok(None) => return,
+            // Answer the client's close (tungstenite queued the reply; flush it).
+            Ok(Some(Message::Close(_))) => {
+                let _ = futures_util::SinkExt::close(&mut socket).await;
+                return;
+            }
             Ok(Some(Message::Ping(_) | Message::Pong(_))) => continue,
             Ok(Some(Message::Text(t))) => {
                 if let Err(e) = frames::decode_text(t.as_str(), ch, &mut values) {

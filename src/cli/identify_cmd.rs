@@ -25,6 +25,9 @@ pub struct IdentifyArgs {
     /// Features of the response map's objective.
     #[arg(long, value_enum, default_value_t = FeatureSetArg::Waveform)]
     pub feature_set: FeatureSetArg,
+    /// Units of unlabelled UFF records.
+    #[command(flatten)]
+    pub units: UnitArgs,
 }
 
 pub fn run(args: IdentifyArgs) -> Result<(), String> {
@@ -35,10 +38,12 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         map,
         method,
         feature_set,
+        units,
     } = args;
 
     let map = load_map(&map)?;
-    let input = read_trace_file(&trace, sample_rate_hz, pressure_pa)?;
+    let (input, input_warnings) =
+        read_trace_file_with(&trace, sample_rate_hz, pressure_pa, &units)?;
     let opts = identify::Options {
         method: match method {
             MethodArg::Auto => Method::Auto,
@@ -62,6 +67,7 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
             &impactometer::service::IdentifyOptions {
                 map_id: None,
                 options: opts,
+                input_warnings,
             },
         )
         .map_err(|e| e.to_string())?;

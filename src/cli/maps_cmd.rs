@@ -126,7 +126,7 @@ pub fn run(command: MapCommand) -> Result<(), String> {
                     m
                 }
             };
-            std::fs::write(&output, map.to_bytes())
+            std::fs::write(&output, map.to_bytes().map_err(|e| e.to_string())?)
                 .map_err(|e| format!("{}: {e}", output.display()))?;
             eprintln!(
                 "wrote {} ({}) in {:.2} s",

@@ -184,11 +184,35 @@ pub fn load_map(path: &Option<PathBuf>) -> Result<MapFile, String> {
     MapFile::from_bytes(&bytes, &name).map_err(|e| e.to_string())
 }
 
+/// Units for unlabelled UFF records, as flags.
+#[derive(Args, Debug, Clone, Default)]
+pub struct UnitArgs {
+    /// Unit of UFF force records without a unit label: N or kN (default N, with a warning).
+    #[arg(long)]
+    pub force_units: Option<String>,
+    /// Unit of UFF acceleration records without a unit label: m/s^2 or g (default m/s^2, with
+    /// a warning).
+    #[arg(long)]
+    pub acceleration_units: Option<String>,
+}
+
 pub fn read_trace_file(
     trace: &std::path::Path,
     sample_rate_hz: Option<f64>,
     pressure_pa: Option<f64>,
 ) -> Result<TraceInput, String> {
+    read_trace_file_with(trace, sample_rate_hz, pressure_pa, &UnitArgs::default()).map(|(t, _)| t)
+}
+
+/// [`read_trace_file`], with units for unlabelled UFF records; also returns what reading the
+/// file gave to know.
+pub fn read_trace_file_with(
+    trace: &std::path::Path,
+    sample_rate_hz: Option<f64>,
+    pressure_pa: Option<f64>,
+    units: &UnitArgs,
+) -> Result<(TraceInput, Vec<String>), String> {
+    let mut warnings = Vec::new();
     let bytes = std::fs::read(trace).map_err(|e| format!("{}: {e}", trace.display()))?;
     let ext = trace
         .extension()
@@ -197,7 +221,18 @@ pub fn read_trace_file(
         .to_ascii_lowercase();
     let mut input: TraceInput = match ext.as_str() {
         "csv" => impactometer::ingest::csv(&bytes, sample_rate_hz, pressure_pa),
-        "uff" | "unv" => impactometer::ingest::uff(&bytes, pressure_pa),
+        "uff" | "unv" => impactometer::ingest::uff_read(
+            &bytes,
+            pressure_pa,
+            &impactometer::ingest::UffUnits {
+                force: units.force_units.clone(),
+                acceleration: units.acceleration_units.clone(),
+            },
+        )
+        .map(|(t, w)| {
+            warnings = w;
+            t
+        }),
         _ => serde_json::from_slice(&bytes)
             .map_err(|e| impactometer::InvalidField::new("file", e.to_string())),
     }
@@ -208,7 +243,7 @@ pub fn read_trace_file(
     input
         .validate()
         .map_err(|e| format!("{}: {e}", trace.display()))?;
-    Ok(input)
+    Ok((input, warnings))
 }
 
 pub fn suffixed(prefix: &std::path::Path, ext: &str) -> PathBuf {

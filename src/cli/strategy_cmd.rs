@@ -161,7 +161,7 @@ pub fn run(command: StrategyMapCommand) -> Result<(), String> {
             if let Some(dir) = output.parent() {
                 std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
             }
-            std::fs::write(&output, m.to_bytes())
+            std::fs::write(&output, m.to_bytes().map_err(|e| e.to_string())?)
                 .map_err(|e| format!("{}: {e}", output.display()))?;
             eprintln!(
                 "wrote {} ({}) in {:.1} s",

@@ -495,6 +495,12 @@ pub fn identify<M: HasReference + ?Sized>(
                     "the peak-to-peak method needs piston_acceleration_m_s2".into(),
                 )
             })?;
+            if map.peak_to_peak.impacts == 0 {
+                warnings.push(format!(
+                    "map '{}' has no peak-to-peak calibration (it failed when the map was built: no labelled impact with a second contact phase): the elastic shifts of Eq. 17 (zero) are assumed",
+                    map.id
+                ));
+            }
             let r =
                 peak_to_peak::identify_with(&input.force_n, accel, fs, &feat, map.peak_to_peak)?;
             // Uncertainty from the calibration's mean error on labelled impacts (the method's

@@ -152,6 +152,8 @@ pub struct Record {
     pub name: String,
     /// Ordinate units label (record 9, field 6).
     pub units: String,
+    /// Ordinate data characteristic (record 9, field 1: 12 acceleration, 13 force, 0 unknown).
+    pub ordinate_kind: i64,
     /// Abscissa increment (s).
     pub increment_s: f64,
     /// The values.
@@ -292,6 +294,7 @@ pub fn uff_records(bytes: &[u8]) -> Result<Vec<Record>, InvalidField> {
         }
         // Record 9: I10, 3I5, 2(1X, 20A1): axis label, then units label at columns 48-67.
         let units = field(lines[8], 47, 67).to_string();
+        let ordinate_kind = field(lines[8], 0, 10).parse::<i64>().unwrap_or(0);
         let values = if binary {
             let little = header.get(1).map(|v| *v != "2").unwrap_or(true);
             let width = if dtype == 4 { 8 } else { 4 };
@@ -350,6 +353,7 @@ pub fn uff_records(bytes: &[u8]) -> Result<Vec<Record>, InvalidField> {
         out.push(Record {
             name,
             units,
+            ordinate_kind,
             increment_s: inc,
             values,
         });
@@ -390,24 +394,73 @@ fn truncate(s: &str) -> String {
 
 /// Reads a UFF 58/58b file into a trace: one record per channel, same length and spacing.
 pub fn uff(bytes: &[u8], pressure_pa: Option<f64>) -> Result<TraceInput, InvalidField> {
+    uff_read(bytes, pressure_pa, &UffUnits::default()).map(|(t, _)| t)
+}
+
+/// Units for UFF records whose unit label is empty or `NONE` (some exporters write none).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct UffUnits {
+    /// `N` or `kN`.
+    pub force: Option<String>,
+    /// `m/s^2` or `g`.
+    pub acceleration: Option<String>,
+}
+
+/// Record 9's ordinate data characteristic: acceleration.
+const UFF_ACCELERATION: i64 = 12;
+/// Record 9's ordinate data characteristic: force.
+const UFF_FORCE: i64 = 13;
+
+fn unlabelled(units: &str) -> bool {
+    units.is_empty() || units.eq_ignore_ascii_case("none")
+}
+
+/// [`uff`], with units for unlabelled records, and the warnings the reading gave (a record
+/// read in SI units because its label was empty, for example).
+pub fn uff_read(
+    bytes: &[u8],
+    pressure_pa: Option<f64>,
+    given: &UffUnits,
+) -> Result<(TraceInput, Vec<String>), InvalidField> {
     let records = uff_records(bytes)?;
+    let mut warnings = Vec::new();
     let is_force = |r: &Record| {
         r.name == "contact_force_n"
             || r.name == "force_n"
-            || (r.name != "piston_acceleration_m_s2" && matches!(r.units.as_str(), "N" | "kN"))
+            || (r.name != "piston_acceleration_m_s2"
+                && (matches!(r.units.as_str(), "N" | "kN")
+                    || (unlabelled(&r.units) && r.ordinate_kind == UFF_FORCE)))
     };
     let is_accel = |r: &Record| {
         r.name == "piston_acceleration_m_s2"
-            || (!is_force(r) && matches!(r.units.as_str(), "m/s^2" | "m/s2" | "m/s**2" | "g" | "G"))
+            || (!is_force(r)
+                && (matches!(r.units.as_str(), "m/s^2" | "m/s2" | "m/s**2" | "g" | "G")
+                    || (unlabelled(&r.units) && r.ordinate_kind == UFF_ACCELERATION)))
+    };
+    // The unit of a record: its label, else the one given, else SI (said in a warning).
+    let mut units_of = |i: usize, r: &Record, given: &Option<String>, si: &str, what: &str| {
+        if !unlabelled(&r.units) {
+            return r.units.clone();
+        }
+        match given {
+            Some(u) => u.clone(),
+            None => {
+                warnings.push(format!(
+                    "record {} ({what}) has no unit label: read in {si}; state the unit (force_units / acceleration_units) if it is not",
+                    i + 1
+                ));
+                si.to_string()
+            }
+        }
     };
     let fi = records.iter().position(is_force).ok_or_else(|| {
         bad(
             "body",
-            "no force record (ID line 1 contact_force_n, or units N)",
+            "no force record (ID line 1 contact_force_n, units N, or data characteristic 13 = force)",
         )
     })?;
     let f = &records[fi];
-    let fscale = match f.units.as_str() {
+    let fscale = match units_of(fi, f, &given.force, "N", "force").as_str() {
         "N" => 1.0,
         "kN" => 1000.0,
         other => {
@@ -420,7 +473,7 @@ pub fn uff(bytes: &[u8], pressure_pa: Option<f64>) -> Result<TraceInput, Invalid
     let mut accel = None;
     if let Some(ai) = records.iter().position(is_accel) {
         let a = &records[ai];
-        let ascale = match a.units.as_str() {
+        let ascale = match units_of(ai, a, &given.acceleration, "m/s^2", "acceleration").as_str() {
             "m/s^2" | "m/s2" | "m/s**2" => 1.0,
             "g" | "G" => STANDARD_GRAVITY,
             other => {
@@ -452,10 +505,13 @@ pub fn uff(bytes: &[u8], pressure_pa: Option<f64>) -> Result<TraceInput, Invalid
         }
         accel = Some(a.values.iter().map(|v| v * ascale).collect());
     }
-    Ok(TraceInput {
-        sample_rate_hz: rate_from_increment(f.increment_s),
-        force_n: f.values.iter().map(|v| v * fscale).collect(),
-        piston_acceleration_m_s2: accel,
-        initial_gauge_pressure_pa: pressure_pa,
-    })
+    Ok((
+        TraceInput {
+            sample_rate_hz: rate_from_increment(f.increment_s),
+            force_n: f.values.iter().map(|v| v * fscale).collect(),
+            piston_acceleration_m_s2: accel,
+            initial_gauge_pressure_pa: pressure_pa,
+        },
+        warnings,
+    ))
 }

@@ -327,13 +327,21 @@ fn hex(bytes: &[u8]) -> String {
 /// SHA-256 of the canonical form: the document with `"checksum": ""`, keys sorted, compact
 /// JSON (what any JSON tool gives with sorted keys), so the checksum can be checked without
 /// this program.
-pub(crate) fn checksum_of_value(v: &serde_json::Value) -> String {
+pub(crate) fn checksum_of_value(v: &serde_json::Value) -> Result<String, MapError> {
     let mut v = v.clone();
     if let Some(o) = v.as_object_mut() {
         o.insert("checksum".into(), serde_json::Value::String(String::new()));
     }
-    let text = serde_json::to_vec(&v).unwrap_or_default();
-    format!("sha256:{}", hex(&Sha256::digest(&text)))
+    let text = serde_json::to_vec(&v).map_err(|e| serialisation_error("the document", e))?;
+    Ok(format!("sha256:{}", hex(&Sha256::digest(&text))))
+}
+
+/// A map that cannot be written as JSON (a bug, never silently an empty or `null` file).
+pub(crate) fn serialisation_error(what: &str, e: serde_json::Error) -> MapError {
+    MapError {
+        file: what.to_string(),
+        problem: format!("could not be serialised as JSON: {e}"),
+    }
 }
 
 /// Parses a map file's JSON and checks the envelope every map file of the project shares: the
@@ -364,7 +372,7 @@ pub(crate) fn open_envelope(
             "format_version {v:?} is not supported (this build reads {version}); rebuild with `{rebuild}`"
         )));
     }
-    let expected = checksum_of_value(&value);
+    let expected = checksum_of_value(&value)?;
     let stated = value.get("checksum").and_then(|v| v.as_str()).unwrap_or("");
     if stated != expected {
         return Err(err(format!(
@@ -374,12 +382,12 @@ pub(crate) fn open_envelope(
     Ok(value)
 }
 
-fn checksum_of(doc: &Document) -> String {
-    checksum_of_value(&serde_json::to_value(doc).unwrap_or_default())
+fn checksum_of(doc: &Document) -> Result<String, MapError> {
+    checksum_of_value(&serde_json::to_value(doc).map_err(|e| serialisation_error(&doc.id, e))?)
 }
 
 impl MapFile {
-    fn to_document(&self) -> Document {
+    fn to_document(&self) -> Result<Document, MapError> {
         let mut doc = Document {
             format: FORMAT.into(),
             format_version: FORMAT_VERSION,
@@ -416,15 +424,16 @@ impl MapFile {
             generation: self.generation.clone(),
             checksum: String::new(),
         };
-        doc.checksum = checksum_of(&doc);
-        doc
+        doc.checksum = checksum_of(&doc)?;
+        Ok(doc)
     }
 
     /// The file's bytes (compact JSON), checksum included.
-    pub fn to_bytes(&self) -> Vec<u8> {
-        let mut v = serde_json::to_vec(&self.to_document()).unwrap_or_default();
+    pub fn to_bytes(&self) -> Result<Vec<u8>, MapError> {
+        let mut v = serde_json::to_vec(&self.to_document()?)
+            .map_err(|e| serialisation_error(&self.id, e))?;
         v.push(b'\n');
-        v
+        Ok(v)
     }
 
     /// Loads and validates a map from bytes; `file` names it in errors.
@@ -520,7 +529,7 @@ impl MapFile {
 
     /// The map after a round trip through its file format (values rounded as stored).
     pub fn normalized(&self) -> Result<MapFile, MapError> {
-        MapFile::from_bytes(&self.to_bytes(), &self.id)
+        MapFile::from_bytes(&self.to_bytes()?, &self.id)
     }
 }
 
@@ -649,6 +658,8 @@ pub fn build_from_simulation<P: Fn() + Sync>(
             velocity_m_s: vs[node % nv],
         })
         .collect();
+    // A failed calibration is stored as the elastic one with `impacts: 0`; identifications with
+    // such a map say so in their warnings.
     let calibration = peak_to_peak::calibrate(&labelled).unwrap_or_else(|_| Calibration::elastic());
     let map = MapFile {
         id: id.into(),
@@ -763,6 +774,8 @@ pub fn build_from_measurements(
             })
         })
         .collect();
+    // A failed calibration is stored as the elastic one with `impacts: 0`; identifications with
+    // such a map say so in their warnings.
     let calibration = peak_to_peak::calibrate(&labelled).unwrap_or_else(|_| Calibration::elastic());
     let traces = set
         .iter()

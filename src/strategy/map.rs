@@ -8,7 +8,9 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{assemble, optimize, Prediction, Recommendation, StrategyOptions};
-use crate::maps::{checksum_of_value, open_envelope, round_sig, MapError, Range};
+use crate::maps::{
+    checksum_of_value, open_envelope, round_sig, serialisation_error, MapError, Range,
+};
 use crate::rig::{velocity_from_drop_height, Rig};
 
 /// The `format` string of a strategy map.
@@ -187,10 +189,11 @@ impl StrategyMap {
             built_by: format!("impactometer {}", env!("CARGO_PKG_VERSION")),
             checksum: String::new(),
         };
-        StrategyMap::from_bytes(&m.to_bytes(), id).map_err(|e| e.to_string())
+        StrategyMap::from_bytes(&m.to_bytes().map_err(|e| e.to_string())?, id)
+            .map_err(|e| e.to_string())
     }
 
-    fn document(&self) -> Document {
+    fn document(&self) -> Result<Document, MapError> {
         let mut d = Document {
             format: FORMAT.into(),
             format_version: FORMAT_VERSION,
@@ -207,15 +210,18 @@ impl StrategyMap {
             built_by: self.built_by.clone(),
             checksum: String::new(),
         };
-        d.checksum = checksum_of_value(&serde_json::to_value(&d).unwrap_or_default());
-        d
+        d.checksum = checksum_of_value(
+            &serde_json::to_value(&d).map_err(|e| serialisation_error(&self.id, e))?,
+        )?;
+        Ok(d)
     }
 
     /// The file's bytes.
-    pub fn to_bytes(&self) -> Vec<u8> {
-        let mut v = serde_json::to_vec(&self.document()).unwrap_or_default();
+    pub fn to_bytes(&self) -> Result<Vec<u8>, MapError> {
+        let mut v =
+            serde_json::to_vec(&self.document()?).map_err(|e| serialisation_error(&self.id, e))?;
         v.push(b'\n');
-        v
+        Ok(v)
     }
 
     /// Loads and validates a strategy map from bytes; `file` names it in errors.
