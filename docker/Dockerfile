@@ -10,6 +10,8 @@ COPY src ./src
 COPY benches ./benches
 COPY tests ./tests
 COPY maps ./maps
+# The page and its example traces are embedded in the binary.
+COPY web ./web
 RUN cargo build --release --locked --bin impactometer
 
 # -- runtime stage: small, non-root, the maps baked in (a volume can replace them) ---------

@@ -561,6 +561,21 @@ fn the_container_uses_the_readmes_build_step_and_flags_the_binary_knows() {
         }
     }
     assert!(dockerfile.contains("HEALTHCHECK") && dockerfile.contains("\"healthcheck\""));
+    // Every folder the binary embeds files from is copied into the build stage.
+    for src in ["src/main.rs", "src/cli/mod.rs", "src/api/web.rs"] {
+        let code = std::fs::read_to_string(format!("{root}/{src}")).unwrap();
+        for inc in code.split("include_bytes!(\"").skip(1) {
+            let path = inc.split('"').next().unwrap();
+            let top = path
+                .split('/')
+                .find(|p| !p.is_empty() && *p != "..")
+                .unwrap();
+            assert!(
+                dockerfile.contains(&format!("COPY {top} ./{top}")),
+                "{src} embeds {path}: the Dockerfile must COPY {top}"
+            );
+        }
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -361,8 +361,12 @@ where
         {
             return Err(ApiError::unsupported_media(&ct));
         }
-        let (bytes, _room) = read_body(req, state).await?;
-        parse_json(&bytes).map(ApiJson)
+        let (bytes, room) = read_body(req, state).await?;
+        let parsed = parse_json(&bytes);
+        // The body first, then its room (which returns freed memory to the system).
+        drop(bytes);
+        drop(room);
+        parsed.map(ApiJson)
     }
 }
 
@@ -424,7 +428,7 @@ pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
 pub async fn read_body<S: Send + Sync>(
     req: Request,
     state: &S,
-) -> Result<(axum::body::Bytes, Option<tokio::sync::OwnedSemaphorePermit>), ApiError> {
+) -> Result<(axum::body::Bytes, Option<super::memory::BodyRoom>), ApiError> {
     let limit = req
         .extensions()
         .get::<BodyLimit>()

@@ -125,7 +125,7 @@ pub struct TraceBody {
     /// Map, method, feature set, and what reading the file gave to know.
     pub options: IdentifyOptions,
     /// Room in the body budget.
-    pub room: Option<tokio::sync::OwnedSemaphorePermit>,
+    pub room: Option<super::memory::BodyRoom>,
 }
 
 fn options(

@@ -9,6 +9,7 @@
 
 pub mod error;
 pub mod handlers;
+pub mod memory;
 pub mod metrics;
 pub mod stream;
 pub mod web;
@@ -183,10 +184,7 @@ impl AppState {
     }
 
     /// Waits (up to the queue timeout) for room to hold a body of `bytes`.
-    pub async fn body_room(
-        &self,
-        bytes: usize,
-    ) -> Result<tokio::sync::OwnedSemaphorePermit, ApiError> {
+    pub async fn body_room(&self, bytes: usize) -> Result<memory::BodyRoom, ApiError> {
         let units = bytes.div_ceil(BUDGET_UNIT).clamp(1, Semaphore::MAX_PERMITS) as u32;
         let units = units.min((self.config.body_budget_bytes / BUDGET_UNIT).max(1) as u32);
         tokio::time::timeout(
@@ -201,6 +199,7 @@ impl AppState {
             )
         })?
         .map_err(|_| ApiError::internal("body budget closed"))
+        .map(|permit| memory::BodyRoom::new(permit, bytes))
     }
 
     /// Runs `f` on the blocking pool once a slot of `work`'s budget is free (shedding with 503

@@ -110,6 +110,8 @@ pub async fn stream(
                 .on_upgrade(move |socket| async move {
                     run(socket, state).await;
                     drop(slot);
+                    // The stream's buffers are gone: give their memory back.
+                    super::memory::release_freed();
                 })
         }
         Err(e) => ApiError::malformed(format!("GET /v1/stream is a WebSocket endpoint: {e}"))

@@ -508,6 +508,10 @@ pub fn second_impact_s(force: &[f64], fs: f64, feat: &Features, from: usize) -> 
         .iter()
         .fold(0.0f64, |m, &v| m.max(v - off));
     let quiet_needed = (0.02 * fs).ceil() as usize;
+    if force.len() < from.saturating_add(quiet_needed) {
+        // Too little left after what was read for an impact to end and another to start.
+        return None;
+    }
     let mut quiet = 0usize;
     let mut ended = false;
     for (i, &v) in force.iter().enumerate().skip(from) {

@@ -120,6 +120,12 @@ pub mod samples {
     }
 }
 
+/// Whether every value is finite, without an early exit so that it vectorises (the index of a
+/// bad value is looked for only when there is one).
+fn all_finite(x: &[f64]) -> bool {
+    x.iter().fold(true, |ok, v| ok & v.is_finite())
+}
+
 /// A measured trace as a lab sends it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -159,7 +165,12 @@ impl TraceInput {
                 format!("got {n} samples, accepted: 32 to {MAX_TRACE_SAMPLES}"),
             ));
         }
-        if let Some(i) = self.force_n.iter().position(|v| !v.is_finite()) {
+        if !all_finite(&self.force_n) {
+            let i = self
+                .force_n
+                .iter()
+                .position(|v| !v.is_finite())
+                .unwrap_or(0);
             return Err(InvalidField::new(
                 format!("force_n[{i}]"),
                 "not a finite number",
@@ -175,7 +186,8 @@ impl TraceInput {
                     ),
                 ));
             }
-            if let Some(i) = a.iter().position(|v| !v.is_finite()) {
+            if !all_finite(a) {
+                let i = a.iter().position(|v| !v.is_finite()).unwrap_or(0);
                 return Err(InvalidField::new(
                     format!("piston_acceleration_m_s2[{i}]"),
                     "not a finite number",

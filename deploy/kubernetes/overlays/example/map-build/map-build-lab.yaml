@@ -1,0 +1,32 @@
+# The lab map: the lab rig (rig.json: a stiffer bumper, a heavier piston) over the lab's
+# test envelope, finer than the reference grid: 0-400 kPa in 5 kPa steps (81), 5-60 kg (45),
+# drop heights 0.05-0.6 m (45) = 164,025 scenarios, about 30 s of CPU per shard at 7 shards.
+apiVersion: batch/v1
+kind: Job
+metadata:
+  name: impactometer-map-build
+spec:
+  completions: 7
+  parallelism: 7
+  template:
+    spec:
+      containers:
+        - name: map-build
+          args:
+            - map
+            - build
+            - --id
+            - lab
+            - --rig
+            - /config/rig.json
+            - --pressure-pa
+            - 0,400000,81
+            - --mass-kg
+            - 5,60,45
+            - --drop-height-m
+            - 0.05,0.6,45
+            - -o
+            - /maps/parts/lab/shard-$(JOB_COMPLETION_INDEX).part.json
+          env:
+            - name: IMPACTOMETER_SHARD_COUNT
+              value: "7"

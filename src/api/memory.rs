@@ -1,0 +1,54 @@
+//! Giving freed memory back to the system.
+//!
+//! glibc keeps the memory of large freed allocations (a 32 MB request body, its parsed
+//! samples) in its heaps for reuse, so a burst of large bodies would leave the process
+//! hundreds of megabytes larger than it needs to be. After a large body is done with, the
+//! service asks glibc to return free heap pages ([`release_freed`]). Measured in the README
+//! ("Hostile and unlucky input"): 16 concurrent 32 MB bodies peak at about 300 MB and the
+//! resident size returns near its start afterwards.
+
+/// Bodies at least this large trigger a release when they are done with.
+pub const RELEASE_AFTER_BYTES: usize = 1 << 20;
+
+/// Returns free heap memory to the system (glibc's `malloc_trim`); a no-op elsewhere.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+pub fn release_freed() {
+    extern "C" {
+        fn malloc_trim(pad: usize) -> std::os::raw::c_int;
+    }
+    // SAFETY: malloc_trim takes no pointer and touches only glibc's own free lists; it is
+    // thread-safe (it locks each arena). This is the crate's one FFI call: no safe wrapper of
+    // it is maintained on crates.io, and a different allocator (tried: mimalloc) kept more.
+    unsafe {
+        malloc_trim(0);
+    }
+}
+
+/// Returns free heap memory to the system (glibc's `malloc_trim`); a no-op elsewhere.
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+pub fn release_freed() {}
+
+/// Room held in the server's body budget; when a large body's room is given back, freed
+/// memory is returned to the system.
+pub struct BodyRoom {
+    _permit: tokio::sync::OwnedSemaphorePermit,
+    bytes: usize,
+}
+
+impl BodyRoom {
+    /// Room of `bytes` held by `permit`.
+    pub fn new(permit: tokio::sync::OwnedSemaphorePermit, bytes: usize) -> BodyRoom {
+        BodyRoom {
+            _permit: permit,
+            bytes,
+        }
+    }
+}
+
+impl Drop for BodyRoom {
+    fn drop(&mut self) {
+        if self.bytes >= RELEASE_AFTER_BYTES {
+            release_freed();
+        }
+    }
+}
