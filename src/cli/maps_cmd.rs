@@ -28,6 +28,26 @@ pub enum MapCommand {
         /// Drop-height axis MIN,MAX,N (m), converted to evenly spaced velocities.
         #[arg(long, value_parser = parse_axis)]
         drop_height_m: Option<(f64, f64, usize)>,
+        /// Build one share of the grid, K/N (K from 0), and write it as a part file for
+        /// `map merge`; or give --shard-count (and --shard-index).
+        #[arg(long, value_parser = parse_shard, conflicts_with_all = ["shard_count", "shard_index"])]
+        shard: Option<(usize, usize)>,
+        /// Number of shards (with --shard-index, or the index a Kubernetes Indexed Job sets).
+        #[arg(long, env = "IMPACTOMETER_SHARD_COUNT")]
+        shard_count: Option<usize>,
+        /// This shard's index, from 0 (default: JOB_COMPLETION_INDEX, set by an Indexed Job).
+        #[arg(long, env = "JOB_COMPLETION_INDEX")]
+        shard_index: Option<usize>,
+    },
+    /// Assemble the part files of a sharded build into the map (byte-identical to building it
+    /// on one machine): checks that they belong together and that every shard is there once.
+    Merge {
+        /// Part files, or folders whose *.part.json files are all taken.
+        #[arg(required = true)]
+        parts: Vec<PathBuf>,
+        /// Where to write the map (atomically: a temporary file, then a rename).
+        #[arg(long, short)]
+        output: PathBuf,
     },
     /// Load a map file, check it and print its header.
     Check {
@@ -49,6 +69,41 @@ pub fn run(command: MapCommand) -> Result<(), String> {
         );
             Ok(())
         }
+        MapCommand::Merge { parts, output } => {
+            let mut files = Vec::new();
+            for p in &parts {
+                if p.is_dir() {
+                    let mut inside: Vec<PathBuf> = std::fs::read_dir(p)
+                        .map_err(|e| format!("{}: {e}", p.display()))?
+                        .filter_map(|e| e.ok().map(|e| e.path()))
+                        .filter(|f| f.to_string_lossy().ends_with(".part.json"))
+                        .collect();
+                    inside.sort();
+                    files.extend(inside);
+                } else {
+                    files.push(p.clone());
+                }
+            }
+            let mut loaded = Vec::new();
+            for f in &files {
+                let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
+                loaded.push(
+                    maps::MapPart::from_bytes(&bytes, &f.display().to_string())
+                        .map_err(|e| e.to_string())?,
+                );
+            }
+            let t0 = std::time::Instant::now();
+            let map = maps::merge_parts(&loaded).map_err(|e| e.to_string())?;
+            write_atomically(&output, &map.to_bytes().map_err(|e| e.to_string())?)?;
+            eprintln!(
+                "merged {} parts into {} ({}) in {:.2} s",
+                loaded.len(),
+                output.display(),
+                map.checksum,
+                t0.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
         MapCommand::Build {
             output,
             id,
@@ -57,7 +112,21 @@ pub fn run(command: MapCommand) -> Result<(), String> {
             pressure_pa,
             mass_kg,
             drop_height_m,
+            shard,
+            shard_count,
+            shard_index,
         } => {
+            let shard = match (shard, shard_count) {
+                (Some(s), _) => Some(s),
+                (None, Some(n)) => Some((
+                    shard_index.ok_or("--shard-count needs --shard-index (or JOB_COMPLETION_INDEX)")?,
+                    n,
+                )),
+                (None, None) => None,
+            };
+            if shard.is_some() && from_traces.is_some() {
+                return Err("--shard: only simulated maps are built in shards".into());
+            }
             let rig = read_rig(&rig)?;
             let cfg = identify::features::FeatureConfig::default();
             let t0 = std::time::Instant::now();
@@ -107,7 +176,13 @@ pub fn run(command: MapCommand) -> Result<(), String> {
                             count: n,
                         };
                     }
-                    let bar = progress_bar(spec.scenarios(), "scenarios")?;
+                    let bar = progress_bar(
+                        match shard {
+                            Some((k, n)) => maps::shard_nodes(spec.scenarios(), k, n).len(),
+                            None => spec.scenarios(),
+                        },
+                        "scenarios",
+                    )?;
                     let description = format!(
                         "simulated response map: {}-{} kPa, {}-{} kg, {:.3}-{:.3} m/s",
                         spec.pressure_nodes_pa[0] / 1e3,
@@ -117,6 +192,32 @@ pub fn run(command: MapCommand) -> Result<(), String> {
                         spec.velocity_m_s.min,
                         spec.velocity_m_s.max
                     );
+                    if let Some((k, n)) = shard {
+                        let part = maps::build_shard(
+                            &id,
+                            &description,
+                            &rig,
+                            &cfg,
+                            &spec,
+                            k,
+                            n,
+                            || bar.inc(1),
+                        )
+                        .map_err(|e| e.to_string())?;
+                        bar.finish();
+                        if let Some(dir) = output.parent().filter(|d| !d.as_os_str().is_empty()) {
+                            std::fs::create_dir_all(dir)
+                                .map_err(|e| format!("{}: {e}", dir.display()))?;
+                        }
+                        write_atomically(&output, &part.to_bytes().map_err(|e| e.to_string())?)?;
+                        eprintln!(
+                            "wrote shard {k}/{n} ({} nodes) to {} in {:.2} s",
+                            part.values.len(),
+                            output.display(),
+                            t0.elapsed().as_secs_f64()
+                        );
+                        return Ok(());
+                    }
                     let m =
                         maps::build_from_simulation(&id, &description, &rig, &cfg, &spec, || {
                             bar.inc(1)
@@ -126,8 +227,7 @@ pub fn run(command: MapCommand) -> Result<(), String> {
                     m
                 }
             };
-            std::fs::write(&output, map.to_bytes().map_err(|e| e.to_string())?)
-                .map_err(|e| format!("{}: {e}", output.display()))?;
+            write_atomically(&output, &map.to_bytes().map_err(|e| e.to_string())?)?;
             eprintln!(
                 "wrote {} ({}) in {:.2} s",
                 output.display(),
@@ -137,4 +237,19 @@ pub fn run(command: MapCommand) -> Result<(), String> {
             Ok(())
         }
     }
+}
+
+/// `K/N` with K < N.
+fn parse_shard(s: &str) -> Result<(usize, usize), String> {
+    let (k, n) = s
+        .split_once('/')
+        .ok_or_else(|| format!("{s:?}: expected K/N, e.g. 2/7"))?;
+    let (k, n): (usize, usize) = (
+        k.trim().parse().map_err(|_| format!("{s:?}: K is not a number"))?,
+        n.trim().parse().map_err(|_| format!("{s:?}: N is not a number"))?,
+    );
+    if n == 0 || k >= n {
+        return Err(format!("{s:?}: accepted 0 <= K < N"));
+    }
+    Ok((k, n))
 }
