@@ -189,7 +189,7 @@ for r, docs in renders.items():
         psc = spec.get("securityContext", {})
         for field, want in (("automountServiceAccountToken", False), ("enableServiceLinks", False)):
             if spec.get(field) is not want:
-                err(w, f"{field} must be {want}")
+                err(w, f"{field} must be {str(want).lower()}")
         if d["kind"] == "Deployment" and not matches(d["spec"]["selector"]["matchLabels"], labels):
             err(w, "selector does not match the pod template's labels")
         for tsc in spec.get("topologySpreadConstraints", []):
@@ -444,4 +444,4 @@ if errors:
 print(f"cross-checks passed: {len(all_docs)} rendered resources, {len(templates)} templates, {len(used)} contract items")
 PY
 
-echo "$docs manifests valid (kubernetes-validate --strict, Kubernetes $(echo $versions | sed 's/ / and /g'); cross-checks passed)"
+echo "$docs manifests valid (kubernetes-validate --strict, Kubernetes ${versions// / and }; cross-checks passed)"

@@ -627,6 +627,26 @@ impl Service {
         .map_err(|e| ServiceError::Build(e.0))
     }
 
+    /// Loads `map`, replacing a loaded map of the same id (a map file that changed); refuses a
+    /// new id when the service holds its maximum.
+    pub fn upsert_map(&self, map: MapFile) -> Result<(), ServiceError> {
+        let mut maps = self.maps.write().unwrap_or_else(|p| p.into_inner());
+        if !maps.contains_key(&map.id) && maps.len() >= self.limits.max_maps {
+            return Err(ServiceError::Conflict(format!(
+                "the server holds its maximum of {} maps",
+                self.limits.max_maps
+            )));
+        }
+        maps.insert(map.id.clone(), Arc::new(map));
+        Ok(())
+    }
+
+    /// Unloads map `id`; whether it was loaded.
+    pub fn remove_map(&self, id: &str) -> bool {
+        let mut maps = self.maps.write().unwrap_or_else(|p| p.into_inner());
+        maps.remove(id).is_some()
+    }
+
     /// Loads a built map; refuses an id in use or a full service.
     pub fn insert_map(&self, map: MapFile) -> Result<MapInfo, ServiceError> {
         let mut maps = self.maps.write().unwrap_or_else(|p| p.into_inner());

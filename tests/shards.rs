@@ -80,7 +80,12 @@ fn a_sharded_build_merges_into_the_one_machine_map_byte_for_byte() {
             h.join().unwrap();
         }
         let merged = dir.join(format!("merged-{n}.json"));
-        run(bin().arg("map").arg("merge").arg(&parts).arg("-o").arg(&merged));
+        run(bin()
+            .arg("map")
+            .arg("merge")
+            .arg(&parts)
+            .arg("-o")
+            .arg(&merged));
         assert!(
             std::fs::read(&merged).unwrap() == reference,
             "N = {n}: the merged map differs from the one-machine build"
@@ -102,9 +107,16 @@ fn a_sharded_build_merges_into_the_one_machine_map_byte_for_byte() {
         assert!(err.contains(what), "{err}");
     };
     refuse(vec![&parts3[0], &parts3[2]], "missing");
-    refuse(vec![&parts3[0], &parts3[1], &parts3[1], &parts3[2]], "twice");
     refuse(
-        vec![&parts3[0], &parts3[1], &dir.join("parts-7/shard-2.part.json")],
+        vec![&parts3[0], &parts3[1], &parts3[1], &parts3[2]],
+        "twice",
+    );
+    refuse(
+        vec![
+            &parts3[0],
+            &parts3[1],
+            &dir.join("parts-7/shard-2.part.json"),
+        ],
         "does not belong",
     );
     std::fs::remove_dir_all(&dir).ok();

@@ -206,6 +206,16 @@ impl ApiError {
         }
     }
 
+    /// 507: the maps folder could not be written.
+    pub fn storage(detail: impl Into<String>) -> Self {
+        Self::new(
+            StatusCode::INSUFFICIENT_STORAGE,
+            "storage",
+            "Maps folder not writable",
+            detail,
+        )
+    }
+
     /// 500: a bug.
     pub fn internal(detail: impl Into<String>) -> Self {
         Self::new(

@@ -82,6 +82,10 @@ pub struct Health {
     pub status: String,
     /// Maps loaded.
     pub maps: usize,
+    /// Map files in the maps folder that did not load at the last look (file: reason); they
+    /// are skipped, the server stays ready while it has a map.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub map_file_errors: Vec<String>,
 }
 
 /// Query parameters of `POST /v1/identify` for CSV and UFF bodies (JSON bodies carry them inside).
@@ -387,10 +391,117 @@ pub async fn post_map(
         .compute(Work::Heavy, move || st.run_build(req))
         .await??;
     let (id, checksum) = (built.id.clone(), built.checksum.clone());
+    // Written into the maps folder (atomically) before it is served, so it survives a restart
+    // and other replicas sharing the folder load it too.
+    let built = if state.maps_dir.is_some() {
+        let st = state.clone();
+        tokio::task::spawn_blocking(move || {
+            let r = st.maps_dir.as_ref().map(|d| d.write(&built));
+            (built, r)
+        })
+        .await
+        .map_err(|e| ApiError::internal(format!("writing the map failed: {e}")))
+        .and_then(|(built, r)| match r {
+            Some(Err(e)) => Err(ApiError::storage(format!(
+                "the map was built but could not be written to the maps folder: {e}"
+            ))),
+            _ => Ok(built),
+        })?
+    } else {
+        state
+            .built_in_memory
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(id.clone());
+        built
+    };
     let body = state.service.insert_map(built)?;
     state.metrics.set_maps_loaded(state.service.map_count());
     tracing::info!(id = %id, checksum = %checksum, "map built and loaded");
     Ok((StatusCode::CREATED, Json(body)).into_response())
+}
+
+/// Download a loaded map's file (what `impactometer map build` writes; its checksum is the one
+/// `GET /v1/maps/{id}` reports).
+#[utoipa::path(
+    get, path = "/v1/maps/{id}/file", tag = "maps",
+    params(("id" = String, Path, description = "Map id")),
+    responses(
+        (status = 200, description = "The map file (JSON)", body = Object),
+        (status = 404, description = "No such map", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn get_map_file(
+    State(state): State<Arc<AppState>>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let map = state
+        .service
+        .map(Some(&id))
+        .map_err(|_| ApiError::not_found(format!("no map {id:?} is loaded")))?;
+    let bytes = tokio::task::spawn_blocking(move || map.to_bytes())
+        .await
+        .map_err(|e| ApiError::internal(format!("serialising the map failed: {e}")))?
+        .map_err(|e| ApiError::internal(e.to_string()))?;
+    let mut resp = bytes.into_response();
+    let h = resp.headers_mut();
+    h.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/json"),
+    );
+    if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"{id}.json\"")) {
+        h.insert(header::CONTENT_DISPOSITION, v);
+    }
+    Ok(resp)
+}
+
+/// Remove a map: unloaded, and its file deleted from the maps folder (API key). The embedded
+/// reference map cannot be removed.
+#[utoipa::path(
+    delete, path = "/v1/maps/{id}", tag = "maps",
+    params(("id" = String, Path, description = "Map id"), ("X-Api-Key" = Option<String>, Header, description = "The server's API key, when it has one")),
+    responses(
+        (status = 204, description = "Removed"),
+        (status = 401, description = "API key missing or wrong", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such map", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Not stored in the maps folder (the embedded reference map)", body = Problem, content_type = "application/problem+json"),
+        (status = 507, description = "The file could not be removed", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn delete_map(
+    State(state): State<Arc<AppState>>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    if state.service.map(Some(&id)).is_err() {
+        return Err(ApiError::not_found(format!("no map {id:?} is loaded")));
+    }
+    let in_memory = state
+        .built_in_memory
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .remove(&id);
+    if !in_memory {
+        let st = state.clone();
+        let key = id.clone();
+        let removed = tokio::task::spawn_blocking(move || {
+            st.maps_dir
+                .as_ref()
+                .map(|d| d.remove(&key))
+                .unwrap_or(Ok(false))
+        })
+        .await
+        .map_err(|e| ApiError::internal(format!("removing the map failed: {e}")))?
+        .map_err(ApiError::storage)?;
+        if !removed {
+            return Err(ApiError::conflict(format!(
+                "map {id:?} is not stored in the maps folder (the embedded reference map): it cannot be removed"
+            )));
+        }
+    }
+    state.service.remove_map(&id);
+    state.metrics.set_maps_loaded(state.service.map_count());
+    tracing::info!(id = %id, "map removed");
+    Ok(StatusCode::NO_CONTENT.into_response())
 }
 
 /// The default rig (the reference rig's parameters).
@@ -406,6 +517,7 @@ pub async fn healthz(State(state): State<Arc<AppState>>) -> Json<Health> {
     Json(Health {
         status: "ok".into(),
         maps: n,
+        map_file_errors: Vec::new(),
     })
 }
 
@@ -427,6 +539,11 @@ pub async fn readyz(State(state): State<Arc<AppState>>) -> (StatusCode, Json<Hea
         Json(Health {
             status: status.into(),
             maps: n,
+            map_file_errors: state
+                .maps_dir
+                .as_ref()
+                .map(|d| d.errors())
+                .unwrap_or_default(),
         }),
     )
 }
@@ -473,7 +590,7 @@ pub async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {
         description = "On-line impact load identification for an instrumented pneumatic absorber: the striking mass and velocity from the first milliseconds of contact force, simulations of the rig, response maps. Errors are RFC 9457 problem+json.",
         license(name = "MIT OR Apache-2.0")
     ),
-    paths(identify, super::stream::stream, simulate, strategy, list_maps, get_map, post_map, get_rig, healthz, readyz, metrics, openapi_json),
+    paths(identify, super::stream::stream, simulate, strategy, list_maps, get_map, get_map_file, post_map, delete_map, get_rig, healthz, readyz, metrics, openapi_json),
     components(schemas(Problem, super::stream::StreamStart)),
     tags(
         (name = "identification", description = "Mass and velocity from a measured trace"),

@@ -31,6 +31,7 @@ pub struct Metrics {
     identify_response_map: AtomicU64,
     identify_peak_to_peak: AtomicU64,
     maps_loaded: AtomicU64,
+    map_errors: AtomicU64,
     /// Requests shed with 503, by budget (a fixed set of labels).
     shed: [AtomicU64; SHED_KINDS.len()],
     /// Computations cancelled, by reason.
@@ -80,6 +81,11 @@ impl Metrics {
         if let Some(i) = CANCEL_REASONS.iter().position(|k| *k == reason) {
             self.cancelled[i].fetch_add(1, Ordering::Relaxed);
         }
+    }
+
+    /// Sets the number of map files that did not load at the last look at the folder.
+    pub fn set_map_errors(&self, n: usize) {
+        self.map_errors.store(n as u64, Ordering::Relaxed);
     }
 
     /// Sets the number of loaded maps.
@@ -162,6 +168,16 @@ impl Metrics {
                 n.load(Ordering::Relaxed)
             );
         }
+        let _ = writeln!(
+            s,
+            "# HELP impactometer_map_file_errors Map files in the folder that did not load (skipped)."
+        );
+        let _ = writeln!(s, "# TYPE impactometer_map_file_errors gauge");
+        let _ = writeln!(
+            s,
+            "impactometer_map_file_errors {}",
+            self.map_errors.load(Ordering::Relaxed)
+        );
         let _ = writeln!(s, "# HELP impactometer_maps_loaded Response maps loaded.");
         let _ = writeln!(s, "# TYPE impactometer_maps_loaded gauge");
         let _ = writeln!(

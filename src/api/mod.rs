@@ -9,6 +9,7 @@
 
 pub mod error;
 pub mod handlers;
+pub mod maps_dir;
 pub mod memory;
 pub mod metrics;
 pub mod stream;
@@ -69,6 +70,11 @@ pub struct Config {
     pub shutdown_grace: Duration,
     /// The library door's caps (simulations, map builds, streams).
     pub limits: Limits,
+    /// The maps folder: maps built over HTTP are written into it, and it is watched for maps
+    /// other processes add, change or remove. `None`: maps live in memory only.
+    pub maps_dir: Option<std::path::PathBuf>,
+    /// How often the maps folder is looked at (`None`: never after startup).
+    pub maps_watch: Option<Duration>,
 }
 
 impl Default for Config {
@@ -90,6 +96,8 @@ impl Default for Config {
             max_streams: 128,
             api_key: None,
             shutdown_grace: Duration::from_secs(10),
+            maps_dir: None,
+            maps_watch: Some(Duration::from_secs(2)),
             limits: Limits {
                 build_threads: heavy,
                 ..Limits::default()
@@ -121,6 +129,10 @@ pub struct AppState {
     body_budget: Arc<Semaphore>,
     shutdown: watch::Sender<bool>,
     build_pool: Option<rayon::ThreadPool>,
+    /// The maps folder, when the server has one.
+    pub maps_dir: Option<maps_dir::MapsDir>,
+    /// Maps built over HTTP and held in memory only (no folder): deletable.
+    pub built_in_memory: std::sync::Mutex<std::collections::BTreeSet<String>>,
 }
 
 /// Body bytes are budgeted in KiB permits.
@@ -157,6 +169,8 @@ impl AppState {
             body_budget: Arc::new(Semaphore::new(budget_units)),
             shutdown: watch::channel(false).0,
             build_pool,
+            maps_dir: config.maps_dir.clone().map(maps_dir::MapsDir::new),
+            built_in_memory: Default::default(),
             config,
         })
     }
@@ -351,7 +365,7 @@ async fn require_key(
     req: Request,
     next: Next,
 ) -> Response {
-    if req.method() == Method::POST {
+    if req.method() == Method::POST || req.method() == Method::DELETE {
         if let Some(key) = &state.config.api_key {
             let h = req.headers();
             let given = h
@@ -405,11 +419,14 @@ pub fn app(state: Arc<AppState>) -> Router {
                 .post(handlers::post_map)
                 .route_layer(middleware::from_fn_with_state(state.clone(), require_key)),
         )
-        .route("/v1/maps/{id}", get(handlers::get_map))
+        .route(
+            "/v1/maps/{id}",
+            get(handlers::get_map)
+                .delete(handlers::delete_map)
+                .route_layer(middleware::from_fn_with_state(state.clone(), require_key)),
+        )
+        .route("/v1/maps/{id}/file", get(handlers::get_map_file))
         .route("/v1/rig", get(handlers::get_rig))
-        .route("/healthz", get(handlers::healthz))
-        .route("/readyz", get(handlers::readyz))
-        .route("/metrics", get(handlers::metrics))
         .route("/openapi.json", get(handlers::openapi_json))
         .route("/", get(web::index))
         .route("/api", get(web::api_reference))
@@ -417,6 +434,21 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/examples/{name}", get(web::example))
         .fallback(handlers::not_found)
         .method_not_allowed_fallback(handlers::method_not_allowed);
+    // The probes and metrics are never shed nor queued behind the API's in-flight limit: an
+    // overloaded replica must not be restarted by its liveness probe.
+    let ops = Router::new()
+        .route("/healthz", get(handlers::healthz))
+        .route("/readyz", get(handlers::readyz))
+        .route("/metrics", get(handlers::metrics))
+        .layer(middleware::from_fn_with_state(state.clone(), observe))
+        .layer(
+            ServiceBuilder::new()
+                .layer(SetRequestIdLayer::x_request_id(CounterId::default()))
+                .layer(PropagateRequestIdLayer::x_request_id())
+                .layer(tower_http::catch_panic::CatchPanicLayer::custom(
+                    panic_response,
+                )),
+        );
     api.layer(middleware::from_fn_with_state(state.clone(), observe))
         .layer(
             ServiceBuilder::new()
@@ -433,6 +465,7 @@ pub fn app(state: Arc<AppState>) -> Router {
                 .layer(tower_http::compression::CompressionLayer::new())
                 .layer(axum::extract::DefaultBodyLimit::max(cfg.body_limit_bytes)),
         )
+        .merge(ops)
         .with_state(state)
 }
 

@@ -119,7 +119,8 @@ pub fn run(command: MapCommand) -> Result<(), String> {
             let shard = match (shard, shard_count) {
                 (Some(s), _) => Some(s),
                 (None, Some(n)) => Some((
-                    shard_index.ok_or("--shard-count needs --shard-index (or JOB_COMPLETION_INDEX)")?,
+                    shard_index
+                        .ok_or("--shard-count needs --shard-index (or JOB_COMPLETION_INDEX)")?,
                     n,
                 )),
                 (None, None) => None,
@@ -193,17 +194,11 @@ pub fn run(command: MapCommand) -> Result<(), String> {
                         spec.velocity_m_s.max
                     );
                     if let Some((k, n)) = shard {
-                        let part = maps::build_shard(
-                            &id,
-                            &description,
-                            &rig,
-                            &cfg,
-                            &spec,
-                            k,
-                            n,
-                            || bar.inc(1),
-                        )
-                        .map_err(|e| e.to_string())?;
+                        let part =
+                            maps::build_shard(&id, &description, &rig, &cfg, &spec, k, n, || {
+                                bar.inc(1)
+                            })
+                            .map_err(|e| e.to_string())?;
                         bar.finish();
                         if let Some(dir) = output.parent().filter(|d| !d.as_os_str().is_empty()) {
                             std::fs::create_dir_all(dir)
@@ -245,8 +240,12 @@ fn parse_shard(s: &str) -> Result<(usize, usize), String> {
         .split_once('/')
         .ok_or_else(|| format!("{s:?}: expected K/N, e.g. 2/7"))?;
     let (k, n): (usize, usize) = (
-        k.trim().parse().map_err(|_| format!("{s:?}: K is not a number"))?,
-        n.trim().parse().map_err(|_| format!("{s:?}: N is not a number"))?,
+        k.trim()
+            .parse()
+            .map_err(|_| format!("{s:?}: K is not a number"))?,
+        n.trim()
+            .parse()
+            .map_err(|_| format!("{s:?}: N is not a number"))?,
     );
     if n == 0 || k >= n {
         return Err(format!("{s:?}: accepted 0 <= K < N"));

@@ -196,6 +196,7 @@ pub struct UnitArgs {
     pub acceleration_units: Option<String>,
 }
 
+#[cfg_attr(not(feature = "server"), allow(dead_code))]
 pub fn read_trace_file(
     trace: &std::path::Path,
     sample_rate_hz: Option<f64>,
@@ -293,6 +294,15 @@ pub fn write_out(output: &Option<PathBuf>, text: &str) -> Result<(), String> {
 /// renamed over the target, so a reader (a server watching the folder) never sees half a file.
 pub fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> Result<(), String> {
     use std::io::Write;
+    // Unique among processes that share the folder (the pid alone is 1 in every container).
+    let temporary_name = |target: &str| {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::SystemTime::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0);
+        let host = std::env::var("HOSTNAME").unwrap_or_default();
+        format!(".{target}.{host}.{}.{nanos}.tmp", std::process::id())
+    };
     let dir = path
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
@@ -301,7 +311,7 @@ pub fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> Result<(), Stri
         .file_name()
         .map(|n| n.to_string_lossy().to_string())
         .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    let tmp = dir.join(temporary_name(&name));
     let write = || -> std::io::Result<()> {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;

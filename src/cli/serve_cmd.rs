@@ -108,30 +108,45 @@ pub async fn replay(
 }
 
 #[cfg(feature = "server")]
-pub fn load_maps_dir(dir: &std::path::Path) -> Result<Vec<MapFile>, String> {
+pub fn load_maps_dir(dir: &std::path::Path, lenient: bool) -> Result<Vec<MapFile>, String> {
+    let embedded = || MapFile::from_bytes(EMBEDDED_MAP, "embedded").map_err(|e| e.to_string());
     if !dir.exists() {
         tracing::warn!(folder = %dir.display(), "maps folder absent: serving the embedded reference map");
-        return Ok(vec![
-            MapFile::from_bytes(EMBEDDED_MAP, "embedded").map_err(|e| e.to_string())?
-        ]);
+        return Ok(vec![embedded()?]);
     }
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| format!("{}: {e}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .filter(|p| impactometer::api::maps_dir::is_map_file(p))
         .collect();
     files.sort();
     let mut maps: Vec<MapFile> = Vec::new();
     for f in files {
-        let bytes = std::fs::read(&f).map_err(|e| format!("{}: {e}", f.display()))?;
-        let m = MapFile::from_bytes(&bytes, &f.display().to_string()).map_err(|e| e.to_string())?;
-        if maps.iter().any(|o| o.id == m.id) {
-            return Err(format!(
-                "map {}: id {:?} is used by another file",
-                f.display(),
-                m.id
-            ));
-        }
+        let loaded = std::fs::read(&f)
+            .map_err(|e| format!("{}: {e}", f.display()))
+            .and_then(|bytes| {
+                MapFile::from_bytes(&bytes, &f.display().to_string()).map_err(|e| e.to_string())
+            })
+            .and_then(|m| {
+                if maps.iter().any(|o| o.id == m.id) {
+                    Err(format!(
+                        "map {}: id {:?} is used by another file",
+                        f.display(),
+                        m.id
+                    ))
+                } else {
+                    Ok(m)
+                }
+            });
+        let m = match loaded {
+            Ok(m) => m,
+            Err(e) if lenient => {
+                // The watcher reports it in /readyz too (it sees the file as not loaded).
+                tracing::warn!(file = %f.display(), problem = %e, "map file skipped");
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         let r = &m.map;
         tracing::info!(
             file = %f.display(), id = %m.id, checksum = %m.checksum,
@@ -142,9 +157,11 @@ pub fn load_maps_dir(dir: &std::path::Path) -> Result<Vec<MapFile>, String> {
         );
         maps.push(m);
     }
-    if maps.is_empty() {
-        tracing::warn!(folder = %dir.display(), "no map in the folder: serving the embedded reference map");
-        maps.push(MapFile::from_bytes(EMBEDDED_MAP, "embedded").map_err(|e| e.to_string())?);
+    // The reference map is always served: from the folder when it holds one, else embedded
+    // (a lab map added to the folder does not hide it).
+    if !maps.iter().any(|m| m.id == "reference") {
+        tracing::info!(folder = %dir.display(), "no reference map in the folder: serving the embedded one beside the folder's");
+        maps.push(embedded()?);
     }
     Ok(maps)
 }
@@ -159,6 +176,14 @@ pub struct ServeArgs {
     /// Folder of map files (*.json); when absent, the map embedded in the binary.
     #[arg(long, env = "IMPACTOMETER_MAPS", default_value = "maps")]
     pub maps: PathBuf,
+    /// Look at the maps folder every this many seconds for maps added, changed or removed by
+    /// other processes (0: only at startup).
+    #[arg(long, env = "IMPACTOMETER_MAPS_WATCH_S", default_value_t = 2.0)]
+    pub maps_watch_s: f64,
+    /// At startup, skip map files that do not load (logged, reported in /readyz) instead of
+    /// refusing to start: for replicas that share one maps volume.
+    #[arg(long, env = "IMPACTOMETER_MAPS_LENIENT")]
+    pub maps_lenient: bool,
     /// Largest request body (bytes).
     #[arg(long, env = "IMPACTOMETER_BODY_LIMIT_BYTES", default_value_t = 32 * 1024 * 1024)]
     pub body_limit_bytes: usize,
@@ -211,6 +236,8 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
     let ServeArgs {
         addr,
         maps,
+        maps_watch_s,
+        maps_lenient,
         body_limit_bytes,
         request_timeout_s,
         compute_slots,
@@ -254,7 +281,10 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
     if body_budget_bytes < body_limit_bytes {
         return Err("--body-budget-bytes: accepted at least --body-limit-bytes".into());
     }
-    let loaded = load_maps_dir(&maps)?;
+    if !(maps_watch_s.is_finite() && (0.0..=3600.0).contains(&maps_watch_s)) {
+        return Err("--maps-watch-s: accepted [0, 3600]".into());
+    }
+    let loaded = load_maps_dir(&maps, maps_lenient)?;
     let mut config = impactometer::api::Config {
         body_limit_bytes,
         body_budget_bytes,
@@ -265,6 +295,8 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
         max_connections: max_connections.max(1),
         max_streams: max_streams.max(1),
         api_key: api_key.filter(|k| !k.is_empty()),
+        maps_dir: maps.is_dir().then(|| maps.clone()),
+        maps_watch: (maps_watch_s > 0.0).then(|| std::time::Duration::from_secs_f64(maps_watch_s)),
         ..Default::default()
     };
     config.limits.max_stream_sample_rate_hz = max_stream_rate_hz;
@@ -298,6 +330,9 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
         let local = listener.local_addr().map_err(|e| e.to_string())?;
         tracing::info!(addr = %local, maps = state.service.map_count(), "impactometer listening");
         let config = state.config.clone();
+        if let Some(every) = config.maps_watch.filter(|_| state.maps_dir.is_some()) {
+            impactometer::api::maps_dir::spawn_watcher(state.clone(), every);
+        }
         let app = impactometer::api::app(state.clone());
         let shutdown = async move {
             impactometer::api::shutdown_signal().await;

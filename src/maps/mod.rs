@@ -812,10 +812,9 @@ pub fn build_shard<P: Fn() + Sync>(
         built_by: format!("impactometer {}", env!("CARGO_PKG_VERSION")),
         checksum: String::new(),
     };
-    part.checksum = checksum_of_value(
-        &serde_json::to_value(&part).map_err(|e| BuildError(e.to_string()))?,
-    )
-    .map_err(|e| BuildError(e.to_string()))?;
+    part.checksum =
+        checksum_of_value(&serde_json::to_value(&part).map_err(|e| BuildError(e.to_string()))?)
+            .map_err(|e| BuildError(e.to_string()))?;
     Ok(part)
 }
 

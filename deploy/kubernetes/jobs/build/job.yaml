@@ -24,6 +24,10 @@ spec:
   backoffLimitPerIndex: 2
   maxFailedIndexes: 0
   activeDeadlineSeconds: 3600
+  # A replacement pod starts only once the pod it replaces has fully terminated (not while
+  # it is still shutting down on a lost node): never two pods writing the same file on the
+  # shared volume.
+  podReplacementPolicy: Failed
   # Deleted a day after it finished; the parts stay on the volume.
   ttlSecondsAfterFinished: 86400
   template:

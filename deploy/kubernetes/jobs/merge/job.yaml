@@ -19,6 +19,10 @@ spec:
   # A merge that fails on its input fails again: one retry, for a lost node.
   backoffLimit: 1
   activeDeadlineSeconds: 1800
+  # A replacement pod starts only once the pod it replaces has fully terminated (not while
+  # it is still shutting down on a lost node): never two pods writing the same file on the
+  # shared volume.
+  podReplacementPolicy: Failed
   ttlSecondsAfterFinished: 86400
   template:
     metadata:

@@ -1,0 +1,286 @@
+//! The maps folder as the service's store: maps built over HTTP are written into it
+//! atomically (a temporary file, fsync, rename) and so survive a restart; maps that other
+//! processes add, change or remove there (a replica sharing the volume, a Kubernetes Job
+//! writing a merged map) are noticed by polling every `--maps-watch-s` and loaded after
+//! validation, without a restart. A file that does not load at run time is logged, reported in
+//! `/readyz` and `/metrics`, and skipped: never half-loaded, never fatal to a running server.
+//!
+//! Only `*.json` files directly in the folder count; dot files and temporary files are
+//! ignored. The embedded reference map (served when the folder has none) is never removed.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, SystemTime};
+
+use serde::Deserialize;
+
+use super::AppState;
+use crate::maps::MapFile;
+
+/// What the folder held at the last look: per file, its modification time, length and the id
+/// of the map it holds.
+#[derive(Debug, Clone, PartialEq)]
+struct Seen {
+    modified: Option<SystemTime>,
+    len: u64,
+    id: Option<String>,
+}
+
+/// The maps folder and what the server knows of it.
+pub struct MapsDir {
+    dir: PathBuf,
+    seen: Mutex<BTreeMap<PathBuf, Seen>>,
+    errors: Mutex<BTreeMap<String, String>>,
+}
+
+#[derive(Deserialize)]
+struct IdOnly {
+    id: String,
+}
+
+/// Whether `path` is a map file of the folder: `*.json`, not a dot file (temporary files of
+/// an atomic write) and not a shard's part file (`*.part.json`).
+pub fn is_map_file(path: &Path) -> bool {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
+    !name.starts_with('.') && name.ends_with(".json") && !name.ends_with(".part.json")
+}
+
+/// A name for a temporary file beside `target` that no other process writing into a shared
+/// folder picks (the pid alone is 1 in every container).
+pub fn temporary_name(target: &str) -> String {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static N: AtomicU64 = AtomicU64::new(0);
+    let nanos = SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
+    let host = std::env::var("HOSTNAME").unwrap_or_default();
+    format!(
+        ".{target}.{host}.{}.{nanos}.{}.tmp",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    )
+}
+
+fn listing(dir: &Path) -> BTreeMap<PathBuf, (Option<SystemTime>, u64)> {
+    let mut out = BTreeMap::new();
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return out;
+    };
+    for e in entries.flatten() {
+        let path = e.path();
+        if !is_map_file(&path) {
+            continue;
+        }
+        if let Ok(md) = e.metadata() {
+            if md.is_file() {
+                out.insert(path, (md.modified().ok(), md.len()));
+            }
+        }
+    }
+    out
+}
+
+impl MapsDir {
+    /// The folder as it is now, taken as already loaded (the server loaded it at startup).
+    pub fn new(dir: PathBuf) -> MapsDir {
+        let seen = listing(&dir)
+            .into_iter()
+            .map(|(p, (modified, len))| {
+                let id = std::fs::read(&p)
+                    .ok()
+                    .and_then(|b| serde_json::from_slice::<IdOnly>(&b).ok())
+                    .map(|i| i.id);
+                (p, Seen { modified, len, id })
+            })
+            .collect();
+        MapsDir {
+            dir,
+            seen: Mutex::new(seen),
+            errors: Mutex::new(BTreeMap::new()),
+        }
+    }
+
+    /// The folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Files that did not load at the last look, with the reason.
+    pub fn errors(&self) -> Vec<String> {
+        let e = self.errors.lock().unwrap_or_else(|p| p.into_inner());
+        e.iter().map(|(f, why)| format!("{f}: {why}")).collect()
+    }
+
+    /// The file a map `id` is stored in.
+    pub fn path_of(&self, id: &str) -> PathBuf {
+        self.dir.join(format!("{id}.json"))
+    }
+
+    /// Writes `map` into the folder atomically and remembers it as loaded.
+    pub fn write(&self, map: &MapFile) -> Result<PathBuf, String> {
+        use std::io::Write;
+        let bytes = map.to_bytes().map_err(|e| e.to_string())?;
+        let path = self.path_of(&map.id);
+        let tmp = self.dir.join(temporary_name(&format!("{}.json", map.id)));
+        let write = || -> std::io::Result<()> {
+            let mut f = std::fs::File::create(&tmp)?;
+            f.write_all(&bytes)?;
+            f.sync_all()?;
+            std::fs::rename(&tmp, &path)?;
+            // The rename is durable once the folder itself is synced.
+            if let Ok(d) = std::fs::File::open(&self.dir) {
+                let _ = d.sync_all();
+            }
+            Ok(())
+        };
+        write().map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            format!("{}: {e}", path.display())
+        })?;
+        if let Ok(md) = std::fs::metadata(&path) {
+            let mut seen = self.seen.lock().unwrap_or_else(|p| p.into_inner());
+            seen.insert(
+                path.clone(),
+                Seen {
+                    modified: md.modified().ok(),
+                    len: md.len(),
+                    id: Some(map.id.clone()),
+                },
+            );
+        }
+        Ok(path)
+    }
+
+    /// Removes the file of map `id`, if the folder holds one.
+    pub fn remove(&self, id: &str) -> Result<bool, String> {
+        let mut seen = self.seen.lock().unwrap_or_else(|p| p.into_inner());
+        let path = seen
+            .iter()
+            .find(|(_, s)| s.id.as_deref() == Some(id))
+            .map(|(p, _)| p.clone());
+        match path {
+            Some(p) => {
+                std::fs::remove_file(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+                seen.remove(&p);
+                Ok(true)
+            }
+            None => Ok(false),
+        }
+    }
+
+    /// One look at the folder: loads new and changed files (validated, off the async
+    /// workers), unloads maps whose file is gone, records files that do not load.
+    pub async fn scan(&self, state: &Arc<AppState>) {
+        let now = listing(&self.dir);
+        let before = self.seen.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        // Gone.
+        for (path, s) in &before {
+            if !now.contains_key(path) {
+                if let Some(id) = &s.id {
+                    if state.service.remove_map(id) {
+                        tracing::info!(file = %path.display(), id = %id, "map file removed: map unloaded");
+                    }
+                }
+                self.seen
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .remove(path);
+                self.errors
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .remove(&path.display().to_string());
+            }
+        }
+        // New or changed.
+        for (path, (modified, len)) in now {
+            let unchanged = before
+                .get(&path)
+                .is_some_and(|s| s.modified == modified && s.len == len);
+            if unchanged {
+                continue;
+            }
+            let file = path.display().to_string();
+            let p = path.clone();
+            let loaded = tokio::task::spawn_blocking(move || {
+                let bytes = std::fs::read(&p).map_err(|e| e.to_string())?;
+                MapFile::from_bytes(&bytes, &p.display().to_string()).map_err(|e| e.to_string())
+            })
+            .await
+            .unwrap_or_else(|e| Err(e.to_string()));
+            let id = match loaded {
+                Ok(map) => {
+                    let owner = before
+                        .iter()
+                        .find(|(q, s)| **q != path && s.id.as_deref() == Some(&map.id))
+                        .map(|(q, _)| q.display().to_string());
+                    if let Some(other) = owner {
+                        let why = format!("id {:?} is already used by {other}", map.id);
+                        tracing::warn!(file = %file, problem = %why, "map file skipped");
+                        self.record_error(&file, why);
+                        None
+                    } else {
+                        let id = map.id.clone();
+                        let checksum = map.checksum.clone();
+                        match state.service.upsert_map(map) {
+                            Ok(()) => {
+                                tracing::info!(file = %file, id = %id, checksum = %checksum, "map file loaded");
+                                self.errors
+                                    .lock()
+                                    .unwrap_or_else(|p| p.into_inner())
+                                    .remove(&file);
+                                Some(id)
+                            }
+                            Err(e) => {
+                                tracing::warn!(file = %file, problem = %e, "map file skipped");
+                                self.record_error(&file, e.to_string());
+                                None
+                            }
+                        }
+                    }
+                }
+                Err(why) => {
+                    tracing::warn!(file = %file, problem = %why, "map file skipped: it does not load");
+                    self.record_error(&file, why);
+                    // What is served is only ever a whole, valid map: a file that was valid
+                    // and no longer loads keeps its last valid version loaded.
+                    before.get(&path).and_then(|s| s.id.clone())
+                }
+            };
+            self.seen
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .insert(path, Seen { modified, len, id });
+        }
+        state.metrics.set_maps_loaded(state.service.map_count());
+        state.metrics.set_map_errors(self.errors().len());
+    }
+
+    fn record_error(&self, file: &str, why: String) {
+        self.errors
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(file.to_string(), why);
+    }
+}
+
+/// Polls the maps folder every `every` until the server stops.
+pub fn spawn_watcher(state: Arc<AppState>, every: Duration) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let stopping = state.stopping();
+        tokio::pin!(stopping);
+        loop {
+            tokio::select! {
+                _ = tokio::time::sleep(every) => {}
+                _ = &mut stopping => return,
+            }
+            if let Some(d) = &state.maps_dir {
+                d.scan(&state).await;
+            }
+        }
+    })
+}
