@@ -121,3 +121,39 @@ fn a_sharded_build_merges_into_the_one_machine_map_byte_for_byte() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_sharded_strategy_map_build_merges_into_the_committed_strategy_map() {
+    let dir = std::env::temp_dir().join(format!("impactometer-sshards-{}", std::process::id()));
+    let parts = dir.join("parts");
+    std::fs::create_dir_all(&parts).unwrap();
+    let handles: Vec<_> = (0..3)
+        .map(|k| {
+            let out = parts.join(format!("s-{k}.part.json"));
+            std::thread::spawn(move || {
+                run(bin()
+                    .args(["strategy-map", "build", "--shard", &format!("{k}/3"), "-o"])
+                    .arg(&out));
+            })
+        })
+        .collect();
+    for h in handles {
+        h.join().unwrap();
+    }
+    let merged = dir.join("strategy.json");
+    run(bin()
+        .args(["strategy-map", "merge"])
+        .arg(&parts)
+        .arg("-o")
+        .arg(&merged));
+    let committed = std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/maps/strategies/reference.json"
+    ))
+    .unwrap();
+    assert!(
+        std::fs::read(&merged).unwrap() == committed,
+        "the merged strategy map differs from maps/strategies/reference.json"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

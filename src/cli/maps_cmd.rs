@@ -70,20 +70,7 @@ pub fn run(command: MapCommand) -> Result<(), String> {
             Ok(())
         }
         MapCommand::Merge { parts, output } => {
-            let mut files = Vec::new();
-            for p in &parts {
-                if p.is_dir() {
-                    let mut inside: Vec<PathBuf> = std::fs::read_dir(p)
-                        .map_err(|e| format!("{}: {e}", p.display()))?
-                        .filter_map(|e| e.ok().map(|e| e.path()))
-                        .filter(|f| f.to_string_lossy().ends_with(".part.json"))
-                        .collect();
-                    inside.sort();
-                    files.extend(inside);
-                } else {
-                    files.push(p.clone());
-                }
-            }
+            let files = part_files(&parts)?;
             let mut loaded = Vec::new();
             for f in &files {
                 let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
@@ -116,15 +103,7 @@ pub fn run(command: MapCommand) -> Result<(), String> {
             shard_count,
             shard_index,
         } => {
-            let shard = match (shard, shard_count) {
-                (Some(s), _) => Some(s),
-                (None, Some(n)) => Some((
-                    shard_index
-                        .ok_or("--shard-count needs --shard-index (or JOB_COMPLETION_INDEX)")?,
-                    n,
-                )),
-                (None, None) => None,
-            };
+            let shard = resolve_shard(shard, shard_count, shard_index)?;
             if shard.is_some() && from_traces.is_some() {
                 return Err("--shard: only simulated maps are built in shards".into());
             }
@@ -232,23 +211,4 @@ pub fn run(command: MapCommand) -> Result<(), String> {
             Ok(())
         }
     }
-}
-
-/// `K/N` with K < N.
-fn parse_shard(s: &str) -> Result<(usize, usize), String> {
-    let (k, n) = s
-        .split_once('/')
-        .ok_or_else(|| format!("{s:?}: expected K/N, e.g. 2/7"))?;
-    let (k, n): (usize, usize) = (
-        k.trim()
-            .parse()
-            .map_err(|_| format!("{s:?}: K is not a number"))?,
-        n.trim()
-            .parse()
-            .map_err(|_| format!("{s:?}: N is not a number"))?,
-    );
-    if n == 0 || k >= n {
-        return Err(format!("{s:?}: accepted 0 <= K < N"));
-    }
-    Ok((k, n))
 }

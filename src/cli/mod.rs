@@ -323,3 +323,61 @@ pub fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> Result<(), Stri
         format!("{}: {e}", path.display())
     })
 }
+
+/// `K/N` with K < N.
+pub fn parse_shard(s: &str) -> Result<(usize, usize), String> {
+    let (k, n) = s
+        .split_once('/')
+        .ok_or_else(|| format!("{s:?}: expected K/N, e.g. 2/7"))?;
+    let (k, n): (usize, usize) = (
+        k.trim()
+            .parse()
+            .map_err(|_| format!("{s:?}: K is not a number"))?,
+        n.trim()
+            .parse()
+            .map_err(|_| format!("{s:?}: N is not a number"))?,
+    );
+    if n == 0 || k >= n {
+        return Err(format!("{s:?}: accepted 0 <= K < N"));
+    }
+    Ok((k, n))
+}
+
+/// The shard of a build: `--shard K/N`, or `--shard-count N` with `--shard-index K` (by default
+/// the `JOB_COMPLETION_INDEX` a Kubernetes Indexed Job sets).
+pub fn resolve_shard(
+    shard: Option<(usize, usize)>,
+    count: Option<usize>,
+    index: Option<usize>,
+) -> Result<Option<(usize, usize)>, String> {
+    match (shard, count) {
+        (Some(s), _) => Ok(Some(s)),
+        (None, Some(n)) => {
+            let k = index.ok_or("--shard-count needs --shard-index (or JOB_COMPLETION_INDEX)")?;
+            if n == 0 || k >= n {
+                return Err(format!("shard {k}/{n}: accepted 0 <= index < count"));
+            }
+            Ok(Some((k, n)))
+        }
+        (None, None) => Ok(None),
+    }
+}
+
+/// Part files given as files or folders (every `*.part.json` in a folder, sorted).
+pub fn part_files(parts: &[PathBuf]) -> Result<Vec<PathBuf>, String> {
+    let mut files = Vec::new();
+    for p in parts {
+        if p.is_dir() {
+            let mut inside: Vec<PathBuf> = std::fs::read_dir(p)
+                .map_err(|e| format!("{}: {e}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.to_string_lossy().ends_with(".part.json"))
+                .collect();
+            inside.sort();
+            files.extend(inside);
+        } else {
+            files.push(p.clone());
+        }
+    }
+    Ok(files)
+}

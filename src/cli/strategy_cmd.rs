@@ -6,8 +6,32 @@ use super::*;
 pub enum StrategyMapCommand {
     /// Optimise the strategies over the reference grid and write the strategy map.
     Build {
-        /// Where to write it.
+        /// Where to write it (or the part file, with --shard).
         #[arg(long, short, default_value = DEFAULT_STRATEGY_MAP_PATH)]
+        output: PathBuf,
+        /// Strategy map id.
+        #[arg(long, default_value = "reference")]
+        id: String,
+        /// Rig file (JSON, partial; default: the reference rig), e.g. a calibrated lab rig.
+        #[arg(long)]
+        rig: Option<PathBuf>,
+        /// Build one share of the grid, K/N (K from 0), as a part file for `strategy-map merge`.
+        #[arg(long, value_parser = parse_shard, conflicts_with_all = ["shard_count", "shard_index"])]
+        shard: Option<(usize, usize)>,
+        /// Number of shards (with --shard-index, or the index a Kubernetes Indexed Job sets).
+        #[arg(long, env = "IMPACTOMETER_SHARD_COUNT")]
+        shard_count: Option<usize>,
+        /// This shard's index, from 0 (default: JOB_COMPLETION_INDEX, set by an Indexed Job).
+        #[arg(long, env = "JOB_COMPLETION_INDEX")]
+        shard_index: Option<usize>,
+    },
+    /// Assemble the part files of a sharded strategy-map build (byte-identical to one machine's).
+    Merge {
+        /// Part files, or folders whose *.part.json files are all taken.
+        #[arg(required = true)]
+        parts: Vec<PathBuf>,
+        /// Where to write the strategy map (atomically).
+        #[arg(long, short)]
         output: PathBuf,
     },
     /// Heat map of the peak-force reduction of the recommended strategy over mass x velocity.
@@ -141,28 +165,73 @@ pub fn strategy_command(args: StrategyArgs) -> Result<(), String> {
 /// Runs one `StrategyMapCommand`.
 pub fn run(command: StrategyMapCommand) -> Result<(), String> {
     match command {
-        StrategyMapCommand::Build { output } => {
+        StrategyMapCommand::Merge { parts, output } => {
+            use impactometer::strategy::map::{StrategyMap, StrategyPart};
+            let mut loaded = Vec::new();
+            for f in part_files(&parts)? {
+                let bytes = std::fs::read(&f).map_err(|e| format!("{}: {e}", f.display()))?;
+                loaded.push(
+                    StrategyPart::from_bytes(&bytes, &f.display().to_string())
+                        .map_err(|e| e.to_string())?,
+                );
+            }
+            let m = StrategyMap::merge(&loaded)?;
+            write_atomically(&output, &m.to_bytes().map_err(|e| e.to_string())?)?;
+            eprintln!(
+                "merged {} parts into {} ({})",
+                loaded.len(),
+                output.display(),
+                m.checksum
+            );
+            Ok(())
+        }
+        StrategyMapCommand::Build {
+            output,
+            id,
+            rig,
+            shard,
+            shard_count,
+            shard_index,
+        } => {
             use impactometer::strategy::{
                 map::{StrategyGrid, StrategyMap},
                 StrategyOptions,
             };
+            let rig = read_rig(&rig)?;
+            let shard = resolve_shard(shard, shard_count, shard_index)?;
             let grid = StrategyGrid::reference();
             let n = grid.pressure_nodes_pa.len() * grid.mass_kg.count * grid.velocity_m_s.count;
-            let bar = progress_bar(n, "impacts optimised")?;
+            let todo = shard.map_or(n, |(k, c)| impactometer::maps::shard_nodes(n, k, c).len());
+            let bar = progress_bar(todo, "impacts optimised")?;
             let t0 = std::time::Instant::now();
-            let m = StrategyMap::build(
-                "reference",
-                &Rig::default(),
-                &StrategyOptions::default(),
-                &grid,
-                || bar.inc(1),
-            )?;
-            bar.finish();
-            if let Some(dir) = output.parent() {
+            if let Some(dir) = output.parent().filter(|d| !d.as_os_str().is_empty()) {
                 std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
             }
-            std::fs::write(&output, m.to_bytes().map_err(|e| e.to_string())?)
-                .map_err(|e| format!("{}: {e}", output.display()))?;
+            if let Some(sh) = shard {
+                let part = StrategyMap::build_shard(
+                    &id,
+                    &rig,
+                    &StrategyOptions::default(),
+                    &grid,
+                    sh,
+                    || bar.inc(1),
+                )?;
+                bar.finish();
+                write_atomically(&output, &part.to_bytes().map_err(|e| e.to_string())?)?;
+                eprintln!(
+                    "wrote shard {}/{} ({} nodes) to {} in {:.1} s",
+                    sh.0,
+                    sh.1,
+                    part.values.len(),
+                    output.display(),
+                    t0.elapsed().as_secs_f64()
+                );
+                return Ok(());
+            }
+            let m =
+                StrategyMap::build(&id, &rig, &StrategyOptions::default(), &grid, || bar.inc(1))?;
+            bar.finish();
+            write_atomically(&output, &m.to_bytes().map_err(|e| e.to_string())?)?;
             eprintln!(
                 "wrote {} ({}) in {:.1} s",
                 output.display(),

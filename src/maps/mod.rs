@@ -737,6 +737,27 @@ fn finish_map(
     map.normalized().map_err(|e| BuildError(e.to_string()))
 }
 
+/// Serde for node values that may hold NaN (a feature that does not exist, a strategy without
+/// a set point): JSON has no NaN, so it is written as `null` and read back as NaN.
+pub(crate) mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &[Vec<f64>], s: S) -> Result<S::Ok, S::Error> {
+        let o: Vec<Vec<Option<f64>>> = v
+            .iter()
+            .map(|r| r.iter().map(|x| x.is_finite().then_some(*x)).collect())
+            .collect();
+        o.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Vec<f64>>, D::Error> {
+        let o: Vec<Vec<Option<f64>>> = Vec::deserialize(d)?;
+        Ok(o.into_iter()
+            .map(|r| r.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect())
+            .collect())
+    }
+}
+
 /// Format name of a map part file.
 pub const PART_FORMAT: &str = "impactometer-map-part";
 /// Version of the part format.
@@ -765,7 +786,8 @@ pub struct MapPart {
     pub shard_index: usize,
     /// Number of shards.
     pub shard_count: usize,
-    /// Features of this shard's nodes, in node order.
+    /// Features of this shard's nodes, in node order (`null` where a feature does not exist).
+    #[serde(with = "nan_as_null")]
     pub values: Vec<Vec<f64>>,
     /// The program that built it.
     pub built_by: String,

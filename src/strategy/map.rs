@@ -82,6 +82,62 @@ struct Document {
     checksum: String,
 }
 
+/// Format name of a strategy-map part file.
+pub const PART_FORMAT: &str = "impactometer-strategy-map-part";
+
+/// One share of a sharded strategy-map build (see [`StrategyMap::build_shard`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StrategyPart {
+    /// Always [`PART_FORMAT`].
+    pub format: String,
+    /// The strategy-map format version.
+    pub format_version: u32,
+    /// The map's id.
+    pub id: String,
+    /// The rig.
+    pub rig: Rig,
+    /// The options.
+    pub options: StrategyOptions,
+    /// The grid.
+    pub grid: StrategyGrid,
+    /// This shard's index, 0-based.
+    pub shard_index: usize,
+    /// Number of shards.
+    pub shard_count: usize,
+    /// Values of this shard's nodes, in node order (`null` for no set point).
+    #[serde(with = "crate::maps::nan_as_null")]
+    pub values: Vec<Vec<f64>>,
+    /// The program that built it.
+    pub built_by: String,
+    /// SHA-256 of the canonical document.
+    pub checksum: String,
+}
+
+impl StrategyPart {
+    /// The part file's bytes.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, MapError> {
+        let mut v = serde_json::to_vec(self).map_err(|e| serialisation_error(&self.id, e))?;
+        v.push(b'\n');
+        Ok(v)
+    }
+
+    /// Loads and checks a part file; `file` names it in errors.
+    pub fn from_bytes(bytes: &[u8], file: &str) -> Result<StrategyPart, MapError> {
+        let value = open_envelope(
+            bytes,
+            file,
+            PART_FORMAT,
+            FORMAT_VERSION,
+            "a strategy-map part file",
+            "impactometer strategy-map build --shard K/N",
+        )?;
+        serde_json::from_value(value).map_err(|e| MapError {
+            file: file.into(),
+            problem: format!("not a valid part file ({e})"),
+        })
+    }
+}
+
 /// A loaded strategy map.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StrategyMap {
@@ -115,14 +171,12 @@ fn lin(a: &[f64], x: f64) -> (usize, usize, f64) {
 }
 
 impl StrategyMap {
-    /// Optimises every node of `grid` on `rig` (in parallel); `progress` once per node.
-    pub fn build<P: Fn() + Sync>(
-        id: &str,
+    /// The grid's nodes, checked.
+    fn nodes_of(
         rig: &Rig,
         options: &StrategyOptions,
         grid: &StrategyGrid,
-        progress: P,
-    ) -> Result<StrategyMap, String> {
+    ) -> Result<(Vec<f64>, Vec<f64>, Vec<f64>), String> {
         rig.validate().map_err(|e| format!("rig.{e}"))?;
         options.validate(rig).map_err(|e| e.to_string())?;
         let (ps, ms, vs) = (
@@ -139,11 +193,23 @@ impl StrategyMap {
         if n > 5000 {
             return Err(format!("grid: {n} nodes, at most 5000"));
         }
+        Ok((ps, ms, vs))
+    }
+
+    /// Optimises the nodes `nodes` of the grid (in parallel), in the order given.
+    fn optimise_nodes<P: Fn() + Sync>(
+        rig: &Rig,
+        options: &StrategyOptions,
+        grid: &StrategyGrid,
+        nodes: &[usize],
+        progress: P,
+    ) -> Result<Vec<Vec<f64>>, String> {
+        let (ps, ms, vs) = Self::nodes_of(rig, options, grid)?;
         // Each node runs in the caller's cancellation scope (rayon runs it on other threads).
         let token = crate::cancel::current();
-        let values: Vec<Vec<f64>> = (0..n)
-            .into_par_iter()
-            .map(|node| {
+        nodes
+            .par_iter()
+            .map(|&node| {
                 if token.as_ref().is_some_and(|t| t.is_cancelled()) {
                     return Err("cancelled: the strategy map is no longer wanted".to_string());
                 }
@@ -172,7 +238,17 @@ impl StrategyMap {
                 v.extend(p(&rec.real_time));
                 Ok(v)
             })
-            .collect::<Result<_, String>>()?;
+            .collect()
+    }
+
+    fn assemble(
+        id: &str,
+        rig: &Rig,
+        options: &StrategyOptions,
+        grid: &StrategyGrid,
+        values: Vec<Vec<f64>>,
+    ) -> Result<StrategyMap, String> {
+        let (ps, ms, vs) = Self::nodes_of(rig, options, grid)?;
         let m = StrategyMap {
             id: id.into(),
             rig: *rig,
@@ -191,6 +267,116 @@ impl StrategyMap {
         };
         StrategyMap::from_bytes(&m.to_bytes().map_err(|e| e.to_string())?, id)
             .map_err(|e| e.to_string())
+    }
+
+    /// Optimises every node of `grid` on `rig` (in parallel); `progress` once per node.
+    pub fn build<P: Fn() + Sync>(
+        id: &str,
+        rig: &Rig,
+        options: &StrategyOptions,
+        grid: &StrategyGrid,
+        progress: P,
+    ) -> Result<StrategyMap, String> {
+        let (ps, ms, vs) = Self::nodes_of(rig, options, grid)?;
+        let all: Vec<usize> = (0..ps.len() * ms.len() * vs.len()).collect();
+        let values = Self::optimise_nodes(rig, options, grid, &all, progress)?;
+        Self::assemble(id, rig, options, grid, values)
+    }
+
+    /// Shard `index` of `count` of the strategy map [`StrategyMap::build`] would build (nodes
+    /// `index, index + count, ...`).
+    pub fn build_shard<P: Fn() + Sync>(
+        id: &str,
+        rig: &Rig,
+        options: &StrategyOptions,
+        grid: &StrategyGrid,
+        (index, count): (usize, usize),
+        progress: P,
+    ) -> Result<StrategyPart, String> {
+        let (ps, ms, vs) = Self::nodes_of(rig, options, grid)?;
+        if count == 0 || index >= count {
+            return Err(format!(
+                "shard {index}/{count}: accepted 0 <= index < count"
+            ));
+        }
+        let nodes = crate::maps::shard_nodes(ps.len() * ms.len() * vs.len(), index, count);
+        let values = Self::optimise_nodes(rig, options, grid, &nodes, progress)?;
+        let mut part = StrategyPart {
+            format: PART_FORMAT.into(),
+            format_version: FORMAT_VERSION,
+            id: id.into(),
+            rig: *rig,
+            options: *options,
+            grid: grid.clone(),
+            shard_index: index,
+            shard_count: count,
+            values,
+            built_by: format!("impactometer {}", env!("CARGO_PKG_VERSION")),
+            checksum: String::new(),
+        };
+        part.checksum = checksum_of_value(
+            &serde_json::to_value(&part).map_err(|e| serialisation_error(id, e).to_string())?,
+        )
+        .map_err(|e| e.to_string())?;
+        Ok(part)
+    }
+
+    /// Assembles the parts of one sharded strategy-map build (byte-identical to
+    /// [`StrategyMap::build`]); refuses parts that do not belong together, a missing or
+    /// repeated shard.
+    pub fn merge(parts: &[StrategyPart]) -> Result<StrategyMap, String> {
+        let first = parts.first().ok_or("no part files to merge")?;
+        let count = first.shard_count;
+        for p in parts {
+            if !(p.id == first.id
+                && p.rig == first.rig
+                && p.options == first.options
+                && p.grid == first.grid
+                && p.shard_count == count)
+            {
+                return Err(format!(
+                    "shard {}/{} of {:?} does not belong with shard {}/{} of {:?} (id, rig, options, grid and shard count must agree)",
+                    p.shard_index, p.shard_count, p.id, first.shard_index, first.shard_count, first.id
+                ));
+            }
+        }
+        let (ps, ms, vs) = Self::nodes_of(&first.rig, &first.options, &first.grid)?;
+        let n = ps.len() * ms.len() * vs.len();
+        let mut seen = vec![false; count];
+        let mut values: Vec<Vec<f64>> = vec![Vec::new(); n];
+        for p in parts {
+            match seen.get_mut(p.shard_index) {
+                Some(true) => {
+                    return Err(format!("shard {}/{count} is given twice", p.shard_index))
+                }
+                Some(s) => *s = true,
+                None => {
+                    return Err(format!(
+                        "shard index {} is out of range for {count} shards",
+                        p.shard_index
+                    ))
+                }
+            }
+            let nodes = crate::maps::shard_nodes(n, p.shard_index, count);
+            if nodes.len() != p.values.len() {
+                return Err(format!(
+                    "shard {}/{count} holds {} nodes, the grid gives it {}",
+                    p.shard_index,
+                    p.values.len(),
+                    nodes.len()
+                ));
+            }
+            for (node, v) in nodes.into_iter().zip(&p.values) {
+                values[node] = v.clone();
+            }
+        }
+        if let Some(missing) = seen.iter().position(|s| !s) {
+            return Err(format!(
+                "shard {missing}/{count} is missing ({} of {count} given)",
+                parts.len()
+            ));
+        }
+        Self::assemble(&first.id, &first.rig, &first.options, &first.grid, values)
     }
 
     fn document(&self) -> Result<Document, MapError> {
