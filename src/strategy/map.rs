@@ -82,6 +82,9 @@ struct Document {
     checksum: String,
 }
 
+/// A grid's pressure, mass and velocity nodes.
+type Nodes = (Vec<f64>, Vec<f64>, Vec<f64>);
+
 /// Format name of a strategy-map part file.
 pub const PART_FORMAT: &str = "impactometer-strategy-map-part";
 
@@ -176,7 +179,7 @@ impl StrategyMap {
         rig: &Rig,
         options: &StrategyOptions,
         grid: &StrategyGrid,
-    ) -> Result<(Vec<f64>, Vec<f64>, Vec<f64>), String> {
+    ) -> Result<Nodes, String> {
         rig.validate().map_err(|e| format!("rig.{e}"))?;
         options.validate(rig).map_err(|e| e.to_string())?;
         let (ps, ms, vs) = (
