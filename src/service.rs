@@ -20,7 +20,7 @@ use thiserror::Error;
 
 use crate::error::{InvalidField, SimError};
 use crate::identify::features::FeatureConfig;
-use crate::identify::{self, Identification, IdentifyError, Options, TraceInput};
+use crate::identify::{self, FitVerdict, Identification, IdentifyError, Options, TraceInput};
 use crate::maps::{self, Generation, LabelledTrace, MapFile, SimulationSpec};
 use crate::rig::{Impact, Rig};
 use crate::simulate::{self, Scenario, Simulation};
@@ -291,6 +291,19 @@ pub fn same_rig_but_charge(a: &Rig, b: &Rig) -> bool {
     a == *b
 }
 
+/// The safe recommendation when the identification cannot be trusted: keep the valve closed
+/// (the gas spring the absorber is without control).
+fn safe_closed(mut rec: Recommendation) -> Recommendation {
+    rec.note = format!(
+        "the valve stays closed, the safe choice, because the trace does not fit the map's rig (the {} the strategy map would choose assumes an identification that cannot be trusted)",
+        rec.strategy
+    );
+    rec.strategy = "closed".into();
+    rec.opening = 0.0;
+    rec.set_point_pa = None;
+    rec
+}
+
 /// The loaded maps, the strategy map and the limits: the library's door.
 pub struct Service {
     maps: RwLock<BTreeMap<String, Arc<MapFile>>>,
@@ -362,6 +375,31 @@ impl Service {
     ) -> Result<IdentifyOutcome, ServiceError> {
         let map = self.map(opts.map_id.as_deref())?;
         let mut out = self.identify_with(&map, input, &opts.options)?;
+        if out
+            .identification
+            .fit
+            .is_some_and(|f| f.verdict == FitVerdict::Mismatch)
+        {
+            // Which loaded map, if any, explains the trace.
+            let others: Vec<Arc<MapFile>> = {
+                let maps = self.maps.read().unwrap_or_else(|p| p.into_inner());
+                maps.values().filter(|m| m.id != map.id).cloned().collect()
+            };
+            let better = others
+                .iter()
+                .filter_map(|m| {
+                    let r = identify::identify(input, m.as_ref(), &opts.options).ok()?;
+                    let f = r.fit?;
+                    (f.verdict != FitVerdict::Mismatch)
+                        .then(|| (m.id.clone(), f.reduced_chi_square))
+                })
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            if let Some((id, x)) = better {
+                out.identification.warnings.push(format!(
+                    "map '{id}' fits this trace (reduced chi-square {x:.2}): send map_id '{id}'"
+                ));
+            }
+        }
         if !opts.input_warnings.is_empty() {
             let w = &mut out.identification.warnings;
             let rest = std::mem::take(w);
@@ -391,6 +429,33 @@ impl Service {
     /// features came later than the instant the strategy map assumes; otherwise none, and a
     /// warning on the identification says why.
     pub fn recommend(
+        &self,
+        map_rig: &Rig,
+        identification: &mut Identification,
+    ) -> Option<Recommendation> {
+        let rec = self.recommend_for_fit(map_rig, identification)?;
+        match identification.fit {
+            Some(f) if f.verdict == FitVerdict::Mismatch => {
+                identification.warnings.push(format!(
+                    "the trace does not fit the rig of map '{}' (reduced chi-square {:.0}; drops of the map's own rig stay below {:.0}): its mass and velocity are not to be trusted. The rig differs from the map's: calibrate it from a few labelled drops and build its map, or use a map of this rig",
+                    identification.map_id,
+                    f.reduced_chi_square,
+                    identify::FIT_POOR
+                ));
+                Some(safe_closed(rec))
+            }
+            Some(f) if f.verdict == FitVerdict::Poor => {
+                identification.warnings.push(format!(
+                    "the trace fits the rig of map '{}' worse than its own drops do (reduced chi-square {:.1}): use the answer with care",
+                    identification.map_id, f.reduced_chi_square
+                ));
+                Some(rec)
+            }
+            _ => Some(rec),
+        }
+    }
+
+    fn recommend_for_fit(
         &self,
         map_rig: &Rig,
         identification: &mut Identification,

@@ -455,14 +455,16 @@ pub async fn get_map_file(
     Ok(resp)
 }
 
-/// Remove a map: unloaded, and its file deleted from the maps folder (API key). The embedded
-/// reference map cannot be removed.
+/// Remove a map: unloaded, and its file deleted from the maps folder. Needs the API key, and
+/// a server that has one (an open server refuses with 403). The embedded reference map cannot
+/// be removed.
 #[utoipa::path(
     delete, path = "/v1/maps/{id}", tag = "maps",
     params(("id" = String, Path, description = "Map id"), ("X-Api-Key" = Option<String>, Header, description = "The server's API key, when it has one")),
     responses(
         (status = 204, description = "Removed"),
         (status = 401, description = "API key missing or wrong", body = Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The server has no API key: maps cannot be deleted over HTTP", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such map", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "Not stored in the maps folder (the embedded reference map)", body = Problem, content_type = "application/problem+json"),
         (status = 507, description = "The file could not be removed", body = Problem, content_type = "application/problem+json"),
@@ -472,6 +474,12 @@ pub async fn delete_map(
     State(state): State<Arc<AppState>>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
+    // Deleting is destructive: only a server that checks keys allows it.
+    if state.config.api_key.is_none() {
+        return Err(ApiError::forbidden(
+            "this server has no API key: start it with --api-key to allow deleting maps over HTTP",
+        ));
+    }
     if state.service.map(Some(&id)).is_err() {
         return Err(ApiError::not_found(format!("no map {id:?} is loaded")));
     }
@@ -498,8 +506,7 @@ pub async fn delete_map(
             )));
         }
     }
-    state.service.remove_map(&id);
-    state.metrics.set_maps_loaded(state.service.map_count());
+    state.unload_map(&id);
     tracing::info!(id = %id, "map removed");
     Ok(StatusCode::NO_CONTENT.into_response())
 }

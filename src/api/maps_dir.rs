@@ -182,7 +182,7 @@ impl MapsDir {
         for (path, s) in &before {
             if !now.contains_key(path) {
                 if let Some(id) = &s.id {
-                    if state.service.remove_map(id) {
+                    if state.unload_map(id) {
                         tracing::info!(file = %path.display(), id = %id, "map file removed: map unloaded");
                     }
                 }

@@ -133,6 +133,8 @@ pub struct AppState {
     pub maps_dir: Option<maps_dir::MapsDir>,
     /// Maps built over HTTP and held in memory only (no folder): deletable.
     pub built_in_memory: std::sync::Mutex<std::collections::BTreeSet<String>>,
+    /// Served again when the folder's map of the same id goes away (the embedded reference).
+    fallback_maps: std::sync::Mutex<Vec<Arc<MapFile>>>,
 }
 
 /// Body bytes are budgeted in KiB permits.
@@ -171,6 +173,7 @@ impl AppState {
             build_pool,
             maps_dir: config.maps_dir.clone().map(maps_dir::MapsDir::new),
             built_in_memory: Default::default(),
+            fallback_maps: Default::default(),
             config,
         })
     }
@@ -178,6 +181,31 @@ impl AppState {
     /// The map `id`, or the default one.
     pub fn map(&self, id: Option<&str>) -> Result<Arc<MapFile>, ApiError> {
         Ok(self.service.map(id)?)
+    }
+
+    /// Maps to serve again whenever the folder's map of the same id is removed (the binary's
+    /// embedded reference map).
+    pub fn set_fallback_maps(&self, maps: Vec<MapFile>) {
+        *self.fallback_maps.lock().unwrap_or_else(|p| p.into_inner()) =
+            maps.into_iter().map(Arc::new).collect();
+    }
+
+    /// Unloads map `id`; a fallback map of that id takes its place.
+    pub fn unload_map(&self, id: &str) -> bool {
+        let removed = self.service.remove_map(id);
+        let fallback = self
+            .fallback_maps
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .find(|m| m.id == id)
+            .cloned();
+        if let Some(m) = fallback {
+            let _ = self.service.upsert_map((*m).clone());
+            tracing::info!(id = %id, "the embedded map of this id is served again");
+        }
+        self.metrics.set_maps_loaded(self.service.map_count());
+        removed
     }
 
     /// Tells in-flight work and open streams that the server is stopping: streams close with

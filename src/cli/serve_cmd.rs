@@ -329,6 +329,9 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
             .map_err(|e| format!("--addr {addr}: {e}"))?;
         let local = listener.local_addr().map_err(|e| e.to_string())?;
         tracing::info!(addr = %local, maps = state.service.map_count(), "impactometer listening");
+        state.set_fallback_maps(vec![
+            MapFile::from_bytes(EMBEDDED_MAP, "embedded").map_err(|e| e.to_string())?
+        ]);
         let config = state.config.clone();
         if let Some(every) = config.maps_watch.filter(|_| state.maps_dir.is_some()) {
             impactometer::api::maps_dir::spawn_watcher(state.clone(), every);

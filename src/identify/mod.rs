@@ -301,9 +301,97 @@ pub struct Identification {
     pub feature_set: Option<FeatureSet>,
     /// The extractor's reading of the trace.
     pub features: Features,
+    /// How well the trace fits the map's rig; `None` when it cannot be assessed (the pressure
+    /// is outside the map).
+    pub fit: Option<Fit>,
     /// Anything the user should know about this answer.
     pub warnings: Vec<String>,
 }
+
+/// What a client can branch on: does the map's rig explain the trace?
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum FitVerdict {
+    /// The map explains the trace within the sensor noise and the map's own interpolation.
+    Good,
+    /// Worse than reference-rig drops usually fit, but not far off: use the answer with care.
+    Poor,
+    /// No point of the map explains the trace: the rig differs from the map's (calibrate), or
+    /// the trace is not an impact of this kind.
+    Mismatch,
+}
+
+/// Goodness of fit of the trace's features against the map at the answer.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Fit {
+    /// Sum over the waveform features of ((measured - map) / sigma)^2 divided by the degrees of
+    /// freedom (features - 2), sigma from the baseline noise (and 0.5% of the feature, for the
+    /// map's interpolation).
+    pub reduced_chi_square: f64,
+    /// [`FitVerdict::Good`] up to [`FIT_POOR`], [`FitVerdict::Poor`] up to [`FIT_MISMATCH`],
+    /// [`FitVerdict::Mismatch`] above.
+    pub verdict: FitVerdict,
+}
+
+/// Reduced chi-square above which a fit is poor (see `tests/fit_guard.rs` for how the
+/// thresholds were set from reference-rig and perturbed-rig drops).
+pub const FIT_POOR: f64 = 25.0;
+/// Reduced chi-square above which the map does not explain the trace.
+pub const FIT_MISMATCH: f64 = 100.0;
+
+impl Fit {
+    fn of(reduced_chi_square: f64) -> Fit {
+        let verdict = if reduced_chi_square.is_nan() || reduced_chi_square > FIT_MISMATCH {
+            FitVerdict::Mismatch
+        } else if reduced_chi_square > FIT_POOR {
+            FitVerdict::Poor
+        } else {
+            FitVerdict::Good
+        };
+        Fit {
+            reduced_chi_square,
+            verdict,
+        }
+    }
+}
+
+/// The reduced chi-square of the waveform features against the map at its best point (the
+/// response-map solve), for any method.
+fn assess_fit(
+    rm: &response_map::ResponseMap,
+    cfg: &features::FeatureConfig,
+    pressure: f64,
+    feat: &Features,
+) -> Option<f64> {
+    let set = FeatureSet::Waveform;
+    let idx = set.indices(cfg);
+    let measured: Vec<f64> = idx.iter().map(|&k| feat.values[k]).collect();
+    if measured.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    let target = Target::new(&idx, &measured, set.common_scale());
+    let (_, sens) = rm.solve_with_sensitivity(pressure, &target)?;
+    Some(reduced_chi_square(&idx, &measured, &sens.features, feat))
+}
+
+/// sum ((y_measured - y_map) / sigma)^2 / (k - 2), sigma the feature's noise sigma floored at
+/// 0.5% of the feature (the map's interpolation and f32 storage).
+fn reduced_chi_square(idx: &[usize], measured: &[f64], map: &[f64], feat: &Features) -> f64 {
+    let mut chi2 = 0.0;
+    for j in 0..idx.len() {
+        let sigma = feat.sigmas[idx[j]]
+            .max(FIT_MODEL_FLOOR * measured[j].abs())
+            .max(1e-12);
+        let r = (measured[j] - map[j]) / sigma;
+        chi2 += r * r;
+    }
+    chi2 / (idx.len() as f64 - 2.0).max(1.0)
+}
+
+/// Relative floor of a feature's sigma in the fit (interpolation between map nodes).
+const FIT_MODEL_FLOOR: f64 = 0.005;
 
 fn energy_and_uncertainty(m: f64, v: f64, cov: &Matrix2<f64>) -> (f64, Uncertainty) {
     let e = 0.5 * m * v * v;
@@ -465,6 +553,12 @@ pub fn identify<M: HasReference + ?Sized>(
                 .unwrap_or(Matrix2::from_diagonal_element(f64::INFINITY))
                 * (chi2 / dof).max(1.0);
             let (energy, unc) = energy_and_uncertainty(sol.mass_kg, sol.velocity_m_s, &cov);
+            let rchi2 = if opts.feature_set == FeatureSet::Waveform {
+                Some(reduced_chi_square(&idx, &measured, y, &feat))
+            } else {
+                assess_fit(rm, cfg, pressure, &feat)
+            };
+            let fit = rchi2.map(Fit::of);
             let eps_m = 1e-6 * (rm.mass.max() - rm.mass.min());
             let eps_v = 1e-6 * (rm.velocity.max() - rm.velocity.min());
             let boundary = Boundary {
@@ -498,6 +592,7 @@ pub fn identify<M: HasReference + ?Sized>(
                 pressure_source: pressure_source.into(),
                 feature_set: Some(opts.feature_set),
                 features: feat,
+                fit,
                 warnings,
             })
         }
@@ -535,6 +630,16 @@ pub fn identify<M: HasReference + ?Sized>(
                 velocity_low: r.velocity_m_s < rm.velocity.min(),
                 velocity_high: r.velocity_m_s > rm.velocity.max(),
             };
+            // The fit is judged on the map's own features (the peak-to-peak extraction reads a
+            // longer window).
+            let fit = if in_range {
+                features::extract(&input.force_n, fs, cfg)
+                    .ok()
+                    .and_then(|f| assess_fit(rm, cfg, pressure, &f))
+                    .map(Fit::of)
+            } else {
+                None
+            };
             let complete = r.t11_s
                 + (feat.second_peak_confirmed_s.unwrap_or(r.t11_s)
                     - feat.second_peak_s.unwrap_or(r.t11_s))
@@ -555,6 +660,7 @@ pub fn identify<M: HasReference + ?Sized>(
                 pressure_source: pressure_source.into(),
                 feature_set: None,
                 features: feat,
+                fit,
                 warnings,
             })
         }
