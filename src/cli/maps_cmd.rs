@@ -28,16 +28,9 @@ pub enum MapCommand {
         /// Drop-height axis MIN,MAX,N (m), converted to evenly spaced velocities.
         #[arg(long, value_parser = parse_axis)]
         drop_height_m: Option<(f64, f64, usize)>,
-        /// Build one share of the grid, K/N (K from 0), and write it as a part file for
-        /// `map merge`; or give --shard-count (and --shard-index).
-        #[arg(long, value_parser = parse_shard, conflicts_with_all = ["shard_count", "shard_index"])]
-        shard: Option<(usize, usize)>,
-        /// Number of shards (with --shard-index, or the index a Kubernetes Indexed Job sets).
-        #[arg(long, env = "IMPACTOMETER_SHARD_COUNT")]
-        shard_count: Option<usize>,
-        /// This shard's index, from 0 (default: JOB_COMPLETION_INDEX, set by an Indexed Job).
-        #[arg(long, env = "JOB_COMPLETION_INDEX")]
-        shard_index: Option<usize>,
+        /// Which share of the grid to build.
+        #[command(flatten)]
+        shard: ShardArgs,
     },
     /// Assemble the part files of a sharded build into the map (byte-identical to building it
     /// on one machine): checks that they belong together and that every shard is there once.
@@ -100,10 +93,8 @@ pub fn run(command: MapCommand) -> Result<(), String> {
             mass_kg,
             drop_height_m,
             shard,
-            shard_count,
-            shard_index,
         } => {
-            let shard = resolve_shard(shard, shard_count, shard_index)?;
+            let shard = shard.resolve()?;
             if shard.is_some() && from_traces.is_some() {
                 return Err("--shard: only simulated maps are built in shards".into());
             }

@@ -94,6 +94,39 @@ pub struct ImpactArgs {
     pub drop_height_m: Option<f64>,
 }
 
+impl ImpactArgs {
+    /// The impact, as the rig doc names it.
+    pub fn impact(&self) -> Impact {
+        Impact {
+            mass_kg: self.mass_kg,
+            velocity_m_s: self.velocity_m_s,
+            drop_height_m: self.drop_height_m,
+        }
+    }
+}
+
+/// Which share of a grid a build computes, as `map build` and `strategy-map build` take it.
+#[derive(Args, Debug, Clone, Copy)]
+pub struct ShardArgs {
+    /// Build one share of the grid, K/N (K from 0), and write it as a part file for the
+    /// matching `merge`; or give --shard-count (and --shard-index).
+    #[arg(long, value_parser = parse_shard, conflicts_with_all = ["shard_count", "shard_index"])]
+    pub shard: Option<(usize, usize)>,
+    /// Number of shards (with --shard-index, or the index a Kubernetes Indexed Job sets).
+    #[arg(long, env = "IMPACTOMETER_SHARD_COUNT")]
+    pub shard_count: Option<usize>,
+    /// This shard's index, from 0 (default: JOB_COMPLETION_INDEX, set by an Indexed Job).
+    #[arg(long, env = "JOB_COMPLETION_INDEX")]
+    pub shard_index: Option<usize>,
+}
+
+impl ShardArgs {
+    /// The shard (K, N), if one was asked for.
+    pub fn resolve(&self) -> Result<Option<(usize, usize)>, String> {
+        resolve_shard(self.shard, self.shard_count, self.shard_index)
+    }
+}
+
 /// Runs one command.
 pub fn run(cli: Cli) -> Result<(), String> {
     match cli.command {
@@ -146,13 +179,7 @@ pub enum FeatureSetArg {
 }
 
 pub fn parse_range(s: &str) -> Result<(f64, f64, usize), String> {
-    let p: Vec<&str> = s.split(',').collect();
-    if p.len() != 3 {
-        return Err("expected MIN,MAX,N".into());
-    }
-    let lo: f64 = p[0].trim().parse().map_err(|e| format!("MIN: {e}"))?;
-    let hi: f64 = p[1].trim().parse().map_err(|e| format!("MAX: {e}"))?;
-    let n: usize = p[2].trim().parse().map_err(|e| format!("N: {e}"))?;
+    let (lo, hi, n) = parse_axis(s)?;
     if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi >= lo && (1..=200).contains(&n)) {
         return Err("expected 0 < MIN <= MAX and 1 <= N <= 200".into());
     }

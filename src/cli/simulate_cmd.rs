@@ -48,12 +48,7 @@ pub struct SimulateArgs {
 
 pub fn simulate_command(args: SimulateArgs) -> Result<(), String> {
     let SimulateArgs {
-        impact:
-            ImpactArgs {
-                mass_kg,
-                velocity_m_s,
-                drop_height_m,
-            },
+        impact,
         pressure_pa,
         rig,
         duration_s,
@@ -73,11 +68,7 @@ pub fn simulate_command(args: SimulateArgs) -> Result<(), String> {
         rig.initial_gauge_pressure_pa = p;
     }
     let scenario = Scenario {
-        impact: Impact {
-            mass_kg,
-            velocity_m_s,
-            drop_height_m,
-        },
+        impact: impact.impact(),
         rig,
         duration_s,
         sample_rate_hz,
@@ -102,7 +93,8 @@ pub fn simulate_command(args: SimulateArgs) -> Result<(), String> {
         let svg = impactometer::study::plot::trace_plot(
             &sim.trace,
             &format!(
-                "{mass_kg} kg at {:.3} m/s, {:.0} kPa",
+                "{} kg at {:.3} m/s, {:.0} kPa",
+                impact.mass_kg,
                 scenario.impact.resolve().map(|x| x.1).unwrap_or(f64::NAN),
                 scenario.rig.initial_gauge_pressure_pa / 1e3
             ),

@@ -15,15 +15,9 @@ pub enum StrategyMapCommand {
         /// Rig file (JSON, partial; default: the reference rig), e.g. a calibrated lab rig.
         #[arg(long)]
         rig: Option<PathBuf>,
-        /// Build one share of the grid, K/N (K from 0), as a part file for `strategy-map merge`.
-        #[arg(long, value_parser = parse_shard, conflicts_with_all = ["shard_count", "shard_index"])]
-        shard: Option<(usize, usize)>,
-        /// Number of shards (with --shard-index, or the index a Kubernetes Indexed Job sets).
-        #[arg(long, env = "IMPACTOMETER_SHARD_COUNT")]
-        shard_count: Option<usize>,
-        /// This shard's index, from 0 (default: JOB_COMPLETION_INDEX, set by an Indexed Job).
-        #[arg(long, env = "JOB_COMPLETION_INDEX")]
-        shard_index: Option<usize>,
+        /// Which share of the grid to build.
+        #[command(flatten)]
+        shard: ShardArgs,
     },
     /// Assemble the part files of a sharded strategy-map build (byte-identical to one machine's).
     Merge {
@@ -68,12 +62,7 @@ pub struct StrategyArgs {
 
 pub fn strategy_command(args: StrategyArgs) -> Result<(), String> {
     let StrategyArgs {
-        impact:
-            ImpactArgs {
-                mass_kg,
-                velocity_m_s,
-                drop_height_m,
-            },
+        impact,
         pressure_pa,
         decision_time_s,
         valve_lag_s,
@@ -81,13 +70,7 @@ pub fn strategy_command(args: StrategyArgs) -> Result<(), String> {
     } = args;
 
     use impactometer::strategy::{self, StrategyOptions};
-    let (m, v) = Impact {
-        mass_kg,
-        velocity_m_s,
-        drop_height_m,
-    }
-    .resolve()
-    .map_err(|e| e.to_string())?;
+    let (m, v) = impact.impact().resolve().map_err(|e| e.to_string())?;
     let rig = Rig {
         initial_gauge_pressure_pa: pressure_pa,
         ..Rig::default()
@@ -190,15 +173,13 @@ pub fn run(command: StrategyMapCommand) -> Result<(), String> {
             id,
             rig,
             shard,
-            shard_count,
-            shard_index,
         } => {
             use impactometer::strategy::{
                 map::{StrategyGrid, StrategyMap},
                 StrategyOptions,
             };
             let rig = read_rig(&rig)?;
-            let shard = resolve_shard(shard, shard_count, shard_index)?;
+            let shard = shard.resolve()?;
             let grid = StrategyGrid::reference();
             let n = grid.pressure_nodes_pa.len() * grid.mass_kg.count * grid.velocity_m_s.count;
             let todo = shard.map_or(n, |(k, c)| impactometer::maps::shard_nodes(n, k, c).len());
