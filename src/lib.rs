@@ -26,6 +26,8 @@
 //! - [`ingest`]: trace formats from lab software (CSV, UFF 58/58b) and the stream's sample
 //!   blocks, read from bytes.
 //! - [`study`]: parameter sweeps (Figs. 4, 7, 12-16) and their plots.
+//! - [`validation`]: held-out simulated impacts recorded as a DAQ would (studies, tests, the
+//!   uncertainty calibration of a map build).
 //! - [`cancel`]: cooperative cancellation of long work.
 //!
 //! The door and the entrances:
@@ -58,6 +60,7 @@ pub mod simulate;
 pub mod solver;
 pub mod strategy;
 pub mod study;
+pub mod validation;
 
 pub use error::{InvalidField, SimError};
 pub use rig::{Impact, Rig};

@@ -437,6 +437,37 @@ pub struct Reference<'a> {
     pub map: &'a response_map::ResponseMap,
     /// The time shifts of the peak-to-peak method.
     pub peak_to_peak: &'a peak_to_peak::Calibration,
+    /// The calibration of the stated uncertainties, when the map carries one.
+    pub uncertainty: Option<&'a UncertaintyCalibration>,
+}
+
+/// How a map's stated uncertainties are made honest: measured on held-out impacts when the
+/// map was built (`maps::uncertainty`), so that the one-sigma values mean what they say (the
+/// 2-sigma interval holds the truth in about 95% of impacts). The noise alone misses the map's
+/// interpolation error and, for peak-to-peak, how the noise moves the instants t01 and t11.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct UncertaintyCalibration {
+    /// Factors on the response map's noise-derived one-sigma (mass, velocity), per feature set
+    /// (waveform, peaks, max_integral).
+    pub response_map: [[f64; 2]; 3],
+    /// Peak-to-peak relative one-sigma a + b n, n the force noise RMS relative to the first
+    /// peak: (a, b) for the mass, then for the velocity.
+    pub peak_to_peak: [[f64; 2]; 2],
+    /// Correlation of peak-to-peak's mass and velocity errors (for the energy's sigma).
+    #[serde(default)]
+    pub peak_to_peak_correlation: f64,
+    /// Held-out impacts it was measured on.
+    pub impacts: usize,
+}
+
+impl UncertaintyCalibration {
+    fn set_index(set: FeatureSet) -> usize {
+        match set {
+            FeatureSet::Waveform => 0,
+            FeatureSet::Peaks => 1,
+            FeatureSet::MaxIntegral => 2,
+        }
+    }
 }
 
 /// Anything that holds a [`Reference`] (a map file does).
@@ -548,10 +579,15 @@ pub fn identify<M: HasReference + ?Sized>(
                 chi2 += r * r;
             }
             let dof = (k as f64 - 2.0).max(1.0);
-            let cov = fisher
+            let mut cov = fisher
                 .try_inverse()
                 .unwrap_or(Matrix2::from_diagonal_element(f64::INFINITY))
                 * (chi2 / dof).max(1.0);
+            if let Some(c) = map.uncertainty {
+                let [fm, fv] = c.response_map[UncertaintyCalibration::set_index(opts.feature_set)];
+                let d = Matrix2::new(fm, 0.0, 0.0, fv);
+                cov = d * cov * d;
+            }
             let (energy, unc) = energy_and_uncertainty(sol.mass_kg, sol.velocity_m_s, &cov);
             let rchi2 = if opts.feature_set == FeatureSet::Waveform {
                 Some(reduced_chi_square(&idx, &measured, y, &feat))
@@ -617,12 +653,20 @@ pub fn identify<M: HasReference + ?Sized>(
             } else {
                 0.05
             };
-            let cov = Matrix2::new(
-                (rel * r.mass_kg).powi(2),
-                0.0,
-                0.0,
-                (0.005 * r.velocity_m_s).powi(2),
-            );
+            let (rel_m, rel_v, rho) = match map.uncertainty {
+                Some(c) => {
+                    let n = feat.noise_rms_n / feat.values[features::F_FIRST_PEAK].abs().max(1e-9);
+                    let model = |[a, b]: [f64; 2]| a + b * n;
+                    (
+                        model(c.peak_to_peak[0]),
+                        model(c.peak_to_peak[1]),
+                        c.peak_to_peak_correlation,
+                    )
+                }
+                None => (rel, 0.005, 0.0),
+            };
+            let (sm, sv) = (rel_m * r.mass_kg, rel_v * r.velocity_m_s);
+            let cov = Matrix2::new(sm * sm, rho * sm * sv, rho * sm * sv, sv * sv);
             let (energy, unc) = energy_and_uncertainty(r.mass_kg, r.velocity_m_s, &cov);
             let boundary = Boundary {
                 mass_low: r.mass_kg < rm.mass.min(),

@@ -28,7 +28,9 @@ use thiserror::Error;
 use crate::identify::features::{self, FeatureConfig};
 use crate::identify::peak_to_peak::{self, Calibration, Labelled};
 use crate::identify::response_map::{Axis, ResponseMap};
-use crate::identify::TraceInput;
+use crate::identify::{TraceInput, UncertaintyCalibration};
+
+pub mod uncertainty;
 use crate::rig::{velocity_from_drop_height, Rig};
 use crate::simulate::{self, StopRule, ValveSpec};
 use crate::solver::Tolerances;
@@ -280,6 +282,8 @@ struct Document {
     axes: Axes,
     values: Vec<Option<f64>>,
     peak_to_peak: Calibration,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    uncertainty: Option<UncertaintyCalibration>,
     generation: Generation,
     checksum: String,
 }
@@ -299,6 +303,9 @@ pub struct MapFile {
     pub map: ResponseMap,
     /// Peak-to-peak calibration for the same rig.
     pub peak_to_peak: Calibration,
+    /// How the stated uncertainties are made honest (measured on held-out impacts when the
+    /// map was built by simulation); `None` for maps built from lab traces.
+    pub uncertainty: Option<UncertaintyCalibration>,
     /// Provenance.
     pub generation: Generation,
     /// The file's checksum.
@@ -421,6 +428,12 @@ impl MapFile {
                 impacts: self.peak_to_peak.impacts,
                 mean_mass_error: round_sig(self.peak_to_peak.mean_mass_error),
             },
+            uncertainty: self.uncertainty.map(|u| UncertaintyCalibration {
+                response_map: u.response_map.map(|r| r.map(round_sig)),
+                peak_to_peak: u.peak_to_peak.map(|r| r.map(round_sig)),
+                peak_to_peak_correlation: round_sig(u.peak_to_peak_correlation),
+                impacts: u.impacts,
+            }),
             generation: self.generation.clone(),
             checksum: String::new(),
         };
@@ -522,6 +535,7 @@ impl MapFile {
                     .collect(),
             },
             peak_to_peak: doc.peak_to_peak,
+            uncertainty: doc.uncertainty,
             generation: doc.generation,
             checksum: doc.checksum,
         })
@@ -541,6 +555,7 @@ impl crate::identify::HasReference for MapFile {
             features: &self.features,
             map: &self.map,
             peak_to_peak: &self.peak_to_peak,
+            uncertainty: self.uncertainty.as_ref(),
         }
     }
 }
@@ -728,12 +743,16 @@ fn finish_map(
             values: values.into_iter().flatten().map(|v| v as f32).collect(),
         },
         peak_to_peak: calibration,
+        uncertainty: None,
         generation: Generation::Simulation {
             settings: spec.clone(),
             built_by: format!("impactometer {}", env!("CARGO_PKG_VERSION")),
         },
         checksum: String::new(),
     };
+    let mut map = map.normalized().map_err(|e| BuildError(e.to_string()))?;
+    // The stated uncertainties, measured on held-out impacts of the map as stored.
+    map.uncertainty = uncertainty::calibrate(&map);
     map.normalized().map_err(|e| BuildError(e.to_string()))
 }
 
@@ -1064,6 +1083,7 @@ pub fn build_from_measurements(
             values,
         },
         peak_to_peak: calibration,
+        uncertainty: None,
         generation: Generation::Measurements { traces },
         checksum: String::new(),
     };

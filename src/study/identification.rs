@@ -6,124 +6,12 @@
 //! (1-5 ms), a random force offset, Gaussian noise as a fraction of each channel's RMS, and,
 //! optionally, another sampling rate.
 
-use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::identify::{self, Identification, IdentifyError, Options, TraceInput};
+use crate::identify::{self, Identification, IdentifyError, Options};
 use crate::maps::MapFile;
-use crate::rig::{velocity_from_drop_height, Rig};
-use crate::signal::{self, Noise};
-use crate::simulate::{self, StopRule, ValveSpec};
-use crate::solver::Tolerances;
-
-/// One held-out impact.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Impact {
-    /// Initial gauge pressure (Pa).
-    pub pressure_pa: f64,
-    /// Mass (kg).
-    pub mass_kg: f64,
-    /// Velocity (m/s).
-    pub velocity_m_s: f64,
-}
-
-/// `n` impacts drawn uniformly (seeded) in mass x drop height x pressure.
-pub fn random_impacts(
-    n: usize,
-    seed: u64,
-    mass: (f64, f64),
-    drop: (f64, f64),
-    pressure: (f64, f64),
-) -> Vec<Impact> {
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
-    (0..n)
-        .map(|_| Impact {
-            mass_kg: rng.random_range(mass.0..=mass.1),
-            velocity_m_s: velocity_from_drop_height(rng.random_range(drop.0..=drop.1)),
-            pressure_pa: rng.random_range(pressure.0..=pressure.1),
-        })
-        .collect()
-}
-
-/// Impacts inside the default map's range (mass 10-55 kg, drop 0.05-0.5 m, 0-400 kPa), kept
-/// a hair inside the edges.
-pub fn default_impacts(n: usize, seed: u64) -> Vec<Impact> {
-    random_impacts(n, seed, (10.5, 54.5), (0.055, 0.495), (0.0, 400_000.0))
-}
-
-/// How the measurement is made.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Measurement {
-    /// DAQ sampling rate (Hz).
-    pub sample_rate_hz: f64,
-    /// Force noise as a fraction of its RMS.
-    pub force_noise: f64,
-    /// Acceleration noise as a fraction of its RMS.
-    pub acceleration_noise: f64,
-    /// Seed of the noise, pre-trigger length and offset.
-    pub seed: u64,
-    /// Length of the recorded trace after contact (s); the noise RMS is relative to the RMS
-    /// of what is recorded.
-    pub duration_s: f64,
-}
-
-impl Default for Measurement {
-    fn default() -> Self {
-        Measurement {
-            sample_rate_hz: 50_000.0,
-            force_noise: 0.01,
-            acceleration_noise: 0.01,
-            seed: 1,
-            duration_s: 0.05,
-        }
-    }
-}
-
-/// Simulates `imp` on `rig` and records it as a DAQ would.
-pub fn measure(
-    rig: &Rig,
-    imp: &Impact,
-    meas: &Measurement,
-    k: usize,
-) -> Result<TraceInput, crate::SimError> {
-    let mut r = *rig;
-    r.initial_gauge_pressure_pa = imp.pressure_pa;
-    let sim_rate = 50_000.0f64.max(meas.sample_rate_hz);
-    let sim = simulate::run(
-        &r,
-        imp.mass_kg,
-        imp.velocity_m_s,
-        &ValveSpec::Closed,
-        meas.duration_s,
-        sim_rate,
-        &Tolerances::default(),
-        StopRule::Duration,
-    )?;
-    let mut rng =
-        rand_pcg::Pcg64::seed_from_u64(meas.seed.wrapping_mul(1_000_003).wrapping_add(k as u64));
-    let pre = rng.random_range(0.001..0.005);
-    let offset = rng.random_range(-20.0..20.0);
-    // Contact falls anywhere between two samples: shift the sampling grid by a random phase.
-    let mut trace = signal::with_pretrigger(&sim.trace, pre);
-    if (meas.sample_rate_hz - sim_rate).abs() > 1e-9 {
-        trace = signal::resample_trace(&trace, meas.sample_rate_hz);
-    }
-    signal::add_noise(
-        &mut trace,
-        &Noise {
-            force_rms_fraction: meas.force_noise,
-            acceleration_rms_fraction: meas.acceleration_noise,
-            seed: rng.random(),
-        },
-    );
-    Ok(TraceInput {
-        sample_rate_hz: meas.sample_rate_hz,
-        force_n: trace.contact_force_n.iter().map(|f| f + offset).collect(),
-        piston_acceleration_m_s2: Some(trace.piston_acceleration_m_s2),
-        initial_gauge_pressure_pa: Some(imp.pressure_pa),
-    })
-}
+pub use crate::validation::{default_impacts, measure, random_impacts, Impact, Measurement};
 
 /// One evaluated impact.
 #[derive(Debug, Clone, PartialEq, Serialize)]

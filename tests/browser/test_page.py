@@ -146,9 +146,19 @@ def compare_identification(page, expected):
 
 
 def problem_shown(page, container):
-    page.wait_for_selector("%s .problem" % container, timeout=60000)
-    return page.eval_on_selector("%s .problem" % container,
-                                 "e => ({title: e.dataset.title, detail: e.dataset.detail, text: e.innerText})")
+    # The page may re-render the problem between the wait and the read (a second render of the
+    # same answer): read it in the same step as the wait, and retry if it was replaced.
+    sel = "%s .problem" % container
+    last = None
+    for _ in range(20):
+        page.wait_for_selector(sel, timeout=60000)
+        try:
+            return page.eval_on_selector(
+                sel, "e => ({title: e.dataset.title, detail: e.dataset.detail, text: e.innerText})")
+        except Exception as e:  # the element was replaced in between
+            last = e
+            time.sleep(0.1)
+    raise last
 
 
 # ---- the checks -----------------------------------------------------------------------------

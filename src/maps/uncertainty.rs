@@ -1,0 +1,205 @@
+//! Honest uncertainty: the stated one-sigma values of a map's identifications, calibrated on
+//! held-out impacts when the map is built.
+//!
+//! The response map's sigma comes from the features' sensitivity and the baseline noise
+//! (the Fisher information of Eq. 21's features); it misses the map's own interpolation error
+//! and the ill-conditioning that noise alone does not show, so on held-out impacts the truth
+//! fell inside the 2-sigma interval for only about 70% of masses. Peak-to-peak's sigma was a
+//! constant fraction, blind to how the noise moves the instants t01 and t11.
+//!
+//! A map build therefore identifies [`IMPACTS_PER_NOISE`] held-out impacts at 1% and as many
+//! at 3% noise (seeded, uniform inside the map's range, never on nodes, random pre-trigger and
+//! offset: [`crate::validation`]) with the map as stored, and records:
+//!
+//! - for the response map, per feature set and for mass and velocity, the factor that makes
+//!   the 95th percentile of |error| / sigma equal 2 (so that the 2-sigma interval holds about
+//!   95%); drop height and energy follow from the scaled covariance;
+//! - for peak-to-peak, a relative sigma a + b n in the relative force noise n (a line through
+//!   the median relative errors of the quieter and the noisier half), scaled the same way.
+//!
+//! `tests/identification.rs` checks the coverage on another seeded set.
+
+use rayon::prelude::*;
+
+use crate::identify::features::{FeatureSet, F_FIRST_PEAK};
+use crate::identify::{self, Method, Options, UncertaintyCalibration};
+use crate::rig::drop_height_from_velocity;
+use crate::validation::{measure, random_impacts, Measurement};
+
+use super::MapFile;
+
+/// Held-out impacts per noise level.
+pub const IMPACTS_PER_NOISE: usize = 120;
+/// Noise levels (fraction of each channel's RMS).
+pub const NOISE_LEVELS: [f64; 2] = [0.01, 0.03];
+
+/// The quantile of |error| / sigma that peak-to-peak's scale puts at 2.
+const P2P_QUANTILE: f64 = 0.90;
+
+const SETS: [FeatureSet; 3] = [
+    FeatureSet::Waveform,
+    FeatureSet::Peaks,
+    FeatureSet::MaxIntegral,
+];
+
+/// What one held-out impact gave: per feature set the (mass, velocity) z-scores; for
+/// peak-to-peak the relative errors and the relative noise.
+struct Sample {
+    z: [Option<[f64; 2]>; 3],
+    p2p: Option<([f64; 2], f64)>,
+}
+
+fn quantile(mut x: Vec<f64>, q: f64) -> Option<f64> {
+    if x.is_empty() {
+        return None;
+    }
+    x.sort_by(f64::total_cmp);
+    Some(x[(((x.len() - 1) as f64) * q).round() as usize])
+}
+
+/// The calibration of `map` (built with no calibration yet); `None` when too few held-out
+/// impacts could be identified to measure it.
+pub fn calibrate(map: &MapFile) -> Option<UncertaintyCalibration> {
+    let rm = &map.map;
+    let shrink = |lo: f64, hi: f64| (lo + 0.03 * (hi - lo), hi - 0.03 * (hi - lo));
+    let mass = shrink(rm.mass.min(), rm.mass.max());
+    let (v0, v1) = shrink(rm.velocity.min(), rm.velocity.max());
+    let drop = (drop_height_from_velocity(v0), drop_height_from_velocity(v1));
+    let pressure = (rm.pressure.min(), rm.pressure.max());
+    let token = crate::cancel::current();
+    let samples: Vec<Sample> = NOISE_LEVELS
+        .iter()
+        .enumerate()
+        .flat_map(|(j, &noise)| {
+            random_impacts(IMPACTS_PER_NOISE, 7_001 + j as u64, mass, drop, pressure)
+                .into_iter()
+                .enumerate()
+                .map(move |(k, imp)| (noise, k + j * IMPACTS_PER_NOISE, imp))
+        })
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .filter_map(|(noise, k, imp)| {
+            crate::cancel::scope(token.as_ref(), || {
+                let meas = Measurement {
+                    force_noise: noise,
+                    acceleration_noise: noise,
+                    seed: 4_242 + k as u64,
+                    ..Measurement::default()
+                };
+                let t = measure(&map.rig, &imp, &meas, k).ok()?;
+                let mut z = [None; 3];
+                for (i, set) in SETS.iter().enumerate() {
+                    let opts = Options {
+                        method: Method::ResponseMap,
+                        feature_set: *set,
+                    };
+                    if let Ok(r) = identify::identify(&t, map, &opts) {
+                        let (sm, sv) = (r.uncertainty.mass_kg, r.uncertainty.velocity_m_s);
+                        if sm > 0.0 && sv > 0.0 && sm.is_finite() && sv.is_finite() {
+                            z[i] = Some([
+                                (r.mass_kg - imp.mass_kg).abs() / sm,
+                                (r.velocity_m_s - imp.velocity_m_s).abs() / sv,
+                            ]);
+                        }
+                    }
+                }
+                let p2p = identify::identify(
+                    &t,
+                    map,
+                    &Options {
+                        method: Method::PeakToPeak,
+                        ..Options::default()
+                    },
+                )
+                .ok()
+                .map(|r| {
+                    let n =
+                        r.features.noise_rms_n / r.features.values[F_FIRST_PEAK].abs().max(1e-9);
+                    (
+                        [
+                            r.mass_kg / imp.mass_kg - 1.0,
+                            r.velocity_m_s / imp.velocity_m_s - 1.0,
+                        ],
+                        n,
+                    )
+                });
+                Some(Sample { z, p2p })
+            })
+        })
+        .collect();
+    if samples.len() < 40 {
+        return None;
+    }
+    // Response map: the factor that puts the 95th percentile of |z| at 2.
+    let mut response_map = [[1.0; 2]; 3];
+    for (i, factors) in response_map.iter_mut().enumerate() {
+        for (q, f) in factors.iter_mut().enumerate() {
+            let zs: Vec<f64> = samples
+                .iter()
+                .filter_map(|s| s.z[i].map(|z| z[q]))
+                .collect();
+            if zs.len() >= 40 {
+                if let Some(p95) = quantile(zs, 0.95) {
+                    *f = (p95 / 2.0).clamp(0.25, 50.0);
+                }
+            }
+        }
+    }
+    // Peak-to-peak: |r| = a + b n by least squares on log-free, outlier-tolerant terms (the
+    // median of |r| / (a + b n) over bands of n), then the 95th-percentile scaling.
+    let p2p: Vec<([f64; 2], f64)> = samples.iter().filter_map(|s| s.p2p).collect();
+    let mut peak_to_peak = [[0.05, 0.0], [0.005, 0.0]];
+    if p2p.len() >= 40 {
+        for (q, ab) in peak_to_peak.iter_mut().enumerate() {
+            // Median |r| in the lower and upper half of the noise: a line through them.
+            let mut by_n: Vec<(f64, f64)> = p2p.iter().map(|(r, n)| (*n, r[q].abs())).collect();
+            by_n.sort_by(|x, y| x.0.total_cmp(&y.0));
+            let half = by_n.len() / 2;
+            let med = |v: &[(f64, f64)]| {
+                let n = quantile(v.iter().map(|x| x.0).collect(), 0.5).unwrap_or(0.0);
+                let r = quantile(v.iter().map(|x| x.1).collect(), 0.5).unwrap_or(0.0);
+                (n, r)
+            };
+            let ((n1, r1), (n2, r2)) = (med(&by_n[..half]), med(&by_n[half..]));
+            let b = if n2 > n1 {
+                ((r2 - r1) / (n2 - n1)).max(0.0)
+            } else {
+                0.0
+            };
+            let a = (r1 - b * n1).max(1e-4);
+            let zs: Vec<f64> = p2p.iter().map(|(r, n)| r[q].abs() / (a + b * n)).collect();
+            // Peak-to-peak errors are heavy-tailed: a few outliers set the 95th percentile, so
+            // the scale is set at the 90th (measured coverage on another set: README).
+            let k = quantile(zs, P2P_QUANTILE).map_or(1.0, |p| (p / 2.0).clamp(0.25, 50.0));
+            *ab = [a * k, b * k];
+        }
+    }
+    // The correlation of the mass and velocity errors (relative to their sigmas), for the
+    // energy's sigma.
+    let z2: Vec<[f64; 2]> = p2p
+        .iter()
+        .map(|(r, n)| {
+            [
+                r[0] / (peak_to_peak[0][0] + peak_to_peak[0][1] * n),
+                r[1] / (peak_to_peak[1][0] + peak_to_peak[1][1] * n),
+            ]
+        })
+        .collect();
+    let corr = if z2.len() >= 40 {
+        let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+        for [x, y] in &z2 {
+            sxy += x * y;
+            sxx += x * x;
+            syy += y * y;
+        }
+        (sxy / (sxx * syy).sqrt().max(1e-300)).clamp(-0.99, 0.99)
+    } else {
+        0.0
+    };
+    Some(UncertaintyCalibration {
+        response_map,
+        peak_to_peak,
+        peak_to_peak_correlation: corr,
+        impacts: samples.len(),
+    })
+}
