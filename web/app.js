@@ -476,8 +476,8 @@ function renderIdentification(r) {
   setValue("height", r.drop_height_m, r.uncertainty.drop_height_m, 3);
   setValue("energy", r.energy_j, r.uncertainty.energy_j, 1);
   $("result-sigma-note").textContent = r.method === "peak_to_peak"
-    ? "± one standard deviation (1σ), from the peak-to-peak calibration's mean error on labelled impacts."
-    : "± one standard deviation (1σ), from the features' sensitivity and the measured noise (scaled up when the residual exceeds the noise).";
+    ? "± one standard deviation (1σ): the map's peak-to-peak error model for this noise level, measured on held-out impacts when the map was built."
+    : "± one standard deviation (1σ), from the features' sensitivity and the measured noise, scaled by the map's calibration on held-out impacts (the 2σ interval holds the truth in about 95% of impacts).";
 
   const facts = $("fit-facts");
   facts.textContent = "";
@@ -491,8 +491,19 @@ function renderIdentification(r) {
   add("Method", `${METHOD_NAMES[r.method] || r.method}${r.feature_set ? `, features: ${r.feature_set.replace(/_/g, " ")}` : ""}`);
   add("Map", r.map_id);
   add("Initial pressure", `${kPa(r.initial_gauge_pressure_pa)} (${r.pressure_source === "request" ? "as given" : "the map rig's default"})`);
+  const VERDICTS = {
+    good: "good: the map's rig explains this trace",
+    poor: "poor: worse than the map's own drops fit; use with care",
+    mismatch: "mismatch: the map's rig does not explain this trace (calibrate, or use a map of this rig)",
+  };
+  if (r.fit) {
+    add("Fit verdict", `${VERDICTS[r.fit.verdict] || r.fit.verdict} (reduced χ² ${r.fit.reduced_chi_square.toPrecision(3)})`, "fit-verdict");
+    $("fit-verdict").dataset.verdict = r.fit.verdict;
+  } else {
+    add("Fit verdict", "not assessed: the pressure is outside the map", "fit-verdict");
+  }
   if (r.method === "peak_to_peak") {
-    add("Fit", "peak-to-peak is a direct computation from the impulse and the acceleration: no fit residual");
+    add("Residual L (Eq. 21)", "peak-to-peak is a direct computation from the impulse and the acceleration (the fit above is judged on the map's features)", "fit-residual");
   } else {
     add("Residual L (Eq. 21)", r.residual.toExponential(3), "fit-residual");
   }

@@ -209,6 +209,9 @@ class Suite:
         check(b["text"].strip() != "", "boundary in words is empty")
         if self.expected["method"] != "peak_to_peak":
             check(p.is_visible("#fit-residual"), "residual not shown")
+            fit = self.expected.get("fit") or {}
+            check(p.get_attribute("#fit-verdict", "data-verdict") == fit.get("verdict"),
+                  "fit verdict %r, API %r" % (p.get_attribute("#fit-verdict", "data-verdict"), fit.get("verdict")))
         # the pressure came from the file
         check(p.input_value("#pressure-input") == "150", "pressure control %r" % p.input_value("#pressure-input"))
 
