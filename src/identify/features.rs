@@ -503,15 +503,15 @@ pub fn extend_second_peak(force: &[f64], fs: f64, cfg: &FeatureConfig, feat: &mu
 /// of an impact), then rise above 20% of it. Only a batch trace can hold one; a stream reports
 /// each impact in turn.
 pub fn second_impact_s(force: &[f64], fs: f64, feat: &Features, from: usize) -> Option<f64> {
-    let off = feat.offset_n;
-    let mut peak = force[..from.min(force.len())]
-        .iter()
-        .fold(0.0f64, |m, &v| m.max(v - off));
     let quiet_needed = (0.02 * fs).ceil() as usize;
     if force.len() < from.saturating_add(quiet_needed) {
         // Too little left after what was read for an impact to end and another to start.
         return None;
     }
+    let off = feat.offset_n;
+    let mut peak = force[..from.min(force.len())]
+        .iter()
+        .fold(0.0f64, |m, &v| m.max(v - off));
     let mut quiet = 0usize;
     let mut ended = false;
     for (i, &v) in force.iter().enumerate().skip(from) {
