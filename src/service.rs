@@ -219,6 +219,8 @@ pub struct AxisInfo {
     pub max: f64,
     /// Number of nodes.
     pub nodes: usize,
+    /// The nodes themselves, increasing (not always evenly spaced).
+    pub values: Vec<f64>,
 }
 
 /// How to build a new map.
@@ -261,6 +263,7 @@ pub fn map_info(m: &MapFile) -> MapInfo {
         min: a.min(),
         max: a.max(),
         nodes: a.len(),
+        values: a.0.clone(),
     };
     MapInfo {
         id: m.id.clone(),

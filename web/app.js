@@ -594,7 +594,7 @@ async function renderMap(r, gen) {
       + (pIn ? `the map is interpolated along pressure between its ${map.pressure_pa.nodes} pressure nodes (${kPa(map.pressure_pa.min)} – ${kPa(map.pressure_pa.max)}). `
         : `this pressure is outside the map's ${kPa(map.pressure_pa.min)} – ${kPa(map.pressure_pa.max)}. `)
       + (withEllipse
-        ? "Ellipses: 1σ (filled) and 2σ (dashed), axis-aligned because the API gives the two standard deviations but not their correlation."
+        ? "Ellipses: 1σ (filled) and 2σ (dashed), tilted by the correlation of the mass and velocity errors the API reports."
         : "No uncertainty ellipse: the uncertainty is not finite.");
   } catch (e) {
     if (gen !== state.generation) return;

@@ -491,14 +491,30 @@ export function drawMap(container, map, id) {
     width: sx(mAx.max) - sx(mAx.min), height: sy(vAx.min) - sy(vAx.max),
   }, body);
   const nodes = el("g", { class: "nodes" }, body);
-  const nm = Math.max(1, mAx.nodes), nv = Math.max(1, vAx.nodes);
-  for (let i = 0; i < nm; i++) {
-    const m = nm === 1 ? mAx.min : mAx.min + ((mAx.max - mAx.min) * i) / (nm - 1);
-    for (let j = 0; j < nv; j++) {
-      const v = nv === 1 ? vAx.min : vAx.min + ((vAx.max - vAx.min) * j) / (nv - 1);
+  // The nodes as the map has them (not always evenly spaced); older servers give counts only.
+  const axisNodes = (ax) => Array.isArray(ax.values) && ax.values.length
+    ? ax.values
+    : Array.from({ length: Math.max(1, ax.nodes) }, (_, i, a) =>
+      a.length === 1 ? ax.min : ax.min + ((ax.max - ax.min) * i) / (a.length - 1));
+  for (const m of axisNodes(mAx)) {
+    for (const v of axisNodes(vAx)) {
       el("circle", { class: "node", cx: sx(m).toFixed(1), cy: sy(v).toFixed(1), r: 1.8 }, nodes);
     }
   }
+  // A k-sigma ellipse of the (mass, velocity) covariance in pixels: a, b are the 1-sigma
+  // half-axes along x and y, rho the correlation (screen y points down).
+  const rho = id && id.uncertainty && Number.isFinite(id.uncertainty.mass_velocity_correlation)
+    ? id.uncertainty.mass_velocity_correlation : 0;
+  const covEllipse = (parent, cls, cx, cy, a, b, k) => {
+    const c = -rho * a * b;
+    const p = (a * a + b * b) / 2, q = Math.sqrt(((a * a - b * b) / 2) ** 2 + c * c);
+    const th = (0.5 * Math.atan2(2 * c, a * a - b * b) * 180) / Math.PI;
+    return el("ellipse", {
+      class: cls, cx, cy,
+      rx: (k * Math.sqrt(p + q)).toFixed(2), ry: Math.max(0.5, k * Math.sqrt(Math.max(p - q, 0))).toFixed(2),
+      transform: `rotate(${th.toFixed(2)} ${cx} ${cy})`,
+    }, parent);
+  };
   // the estimate
   let inset = null;
   if (id) {
@@ -507,8 +523,8 @@ export function drawMap(container, map, id) {
     if (okSigma) {
       rx = Math.abs(sx(id.mass_kg + sm) - cx);
       ry = Math.abs(sy(id.velocity_m_s + sv) - cy);
-      el("ellipse", { class: "ellipse-2", cx, cy, rx: 2 * rx, ry: 2 * ry }, body);
-      el("ellipse", { class: "ellipse-1", cx, cy, rx, ry }, body);
+      covEllipse(body, "ellipse-2", cx, cy, rx, ry, 2);
+      covEllipse(body, "ellipse-1", cx, cy, rx, ry, 1);
     }
     el("line", { class: "estimate", x1: cx - 8, x2: cx + 8, y1: cy, y2: cy }, body);
     el("line", { class: "estimate", x1: cx, x2: cx, y1: cy - 8, y2: cy + 8 }, body);
@@ -541,8 +557,8 @@ export function drawMap(container, map, id) {
     const erx = isx(id.mass_kg + sm) - ecx, ery = ecy - isy(id.velocity_m_s + sv);
     el("line", { class: "grid", x1: x + 6, x2: x + w - 6, y1: ecy, y2: ecy }, g);
     el("line", { class: "grid", x1: ecx, x2: ecx, y1: y + 18, y2: y + h - 6 }, g);
-    el("ellipse", { class: "ellipse-2", cx: ecx, cy: ecy, rx: 2 * erx, ry: 2 * ery }, g);
-    el("ellipse", { class: "ellipse-1", cx: ecx, cy: ecy, rx: erx, ry: ery }, g);
+    covEllipse(g, "ellipse-2", ecx, ecy, erx, ery, 2);
+    covEllipse(g, "ellipse-1", ecx, ecy, erx, ery, 1);
     el("line", { class: "estimate", x1: ecx - 6, x2: ecx + 6, y1: ecy, y2: ecy }, g);
     el("line", { class: "estimate", x1: ecx, x2: ecx, y1: ecy - 6, y2: ecy + 6 }, g);
     const dm = Math.max(0, 1 - Math.floor(Math.log10(sm)));

@@ -244,6 +244,9 @@ pub struct Uncertainty {
     pub drop_height_m: f64,
     /// Of the energy (J).
     pub energy_j: f64,
+    /// Correlation of the mass and velocity errors, in [-1, 1] (the tilt of the uncertainty
+    /// ellipse in the mass x velocity plane).
+    pub mass_velocity_correlation: f64,
 }
 
 /// Where the answer sits relative to the map's ranges.
@@ -405,6 +408,14 @@ fn energy_and_uncertainty(m: f64, v: f64, cov: &Matrix2<f64>) -> (f64, Uncertain
             velocity_m_s: sv2.sqrt(),
             drop_height_m: v / GRAVITY_M_S2 * sv2.sqrt(),
             energy_j: se2.max(0.0).sqrt(),
+            mass_velocity_correlation: {
+                let d = (sm2 * sv2).sqrt();
+                if d > 0.0 && d.is_finite() && cmv.is_finite() {
+                    (cmv / d).clamp(-1.0, 1.0)
+                } else {
+                    0.0
+                }
+            },
         },
     )
 }
