@@ -25,7 +25,14 @@ seeds() {
 for t in uff csv json_trace frames; do
   seeds "$t"
   echo "== fuzz $t for ${secs} s"
-  cargo fuzz run --fuzz-dir fuzz "$t" "fuzz/corpus/$t" -- \
-    -max_total_time="$secs" -rss_limit_mb=1024 -malloc_limit_mb=256 -max_len=262144 -timeout=10 -print_final_stats=1
+  log="fuzz/$t.log"
+  if ! cargo fuzz run --fuzz-dir fuzz "$t" "fuzz/corpus/$t" -- \
+    -max_total_time="$secs" -rss_limit_mb=1024 -malloc_limit_mb=256 -max_len=262144 -timeout=10 -print_final_stats=1 \
+    >"$log" 2>&1; then
+    tail -n 80 "$log"
+    echo "fuzz $t FAILED: the crashing input is in fuzz/artifacts/$t/ (full log: $log)"
+    exit 1
+  fi
+  grep -E "^Done|stat::number_of_executed_units|stat::peak_rss_mb" "$log" || tail -n 3 "$log"
 done
 echo "fuzzing found nothing in ${secs} s per target"
