@@ -519,3 +519,64 @@ async fn shutdown_cancels_runaway_work_after_the_grace() {
     assert!(matches!(done, Ok(Ok(Ok(())))), "the server stopped");
     assert!(t0.elapsed() < Duration::from_secs(3), "{:?}", t0.elapsed());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn mutated_bodies_of_every_format_always_get_a_4xx_or_an_answer_never_a_5xx() {
+    use rand::{Rng, SeedableRng};
+    let srv = start(Config::default()).await;
+    let seeds = [
+        ("application/json", fixture("trace-30kg-0.2m-150kPa.json")),
+        ("text/csv", fixture("trace-30kg-0.2m-150kPa.csv")),
+        ("application/x-uff", fixture("trace-30kg-0.2m-150kPa.uff")),
+        (
+            "application/x-uff",
+            fixture("trace-30kg-0.2m-150kPa-58b.uff"),
+        ),
+    ];
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(1414);
+    let mut statuses = std::collections::BTreeMap::new();
+    for k in 0..160 {
+        let (ct, seed) = &seeds[k % seeds.len()];
+        let mut b = seed.clone();
+        for _ in 0..rng.random_range(1..6) {
+            let i = rng.random_range(0..b.len());
+            match rng.random_range(0..4) {
+                0 => b[i] = rng.random(),
+                1 => b.truncate(i.max(1)),
+                2 => {
+                    let d: Vec<u8> = (0..rng.random_range(1..20))
+                        .map(|_| b'0' + rng.random_range(0..10u8))
+                        .collect();
+                    b.splice(i..i, d);
+                }
+                _ => {
+                    b.splice(
+                        i..i,
+                        b"\n    -1\n    58b     1     2 99999\n".iter().copied(),
+                    );
+                }
+            }
+        }
+        let r = send(
+            srv.addr,
+            "POST",
+            "/v1/identify?initial_gauge_pressure_pa=150000",
+            &[("Content-Type", ct)],
+            &b,
+        )
+        .await;
+        assert!(
+            r.status < 500,
+            "{ct}: {} {}",
+            r.status,
+            String::from_utf8_lossy(&r.body)
+        );
+        if r.status >= 400 {
+            r.problem(r.status, r.json()["type"].as_str().unwrap());
+        }
+        *statuses.entry(r.status).or_insert(0) += 1;
+    }
+    assert!(statuses.keys().any(|s| *s >= 400), "{statuses:?}");
+    alive(srv.addr).await;
+    drop(srv.stop);
+}
