@@ -29,6 +29,7 @@
 //! - [`validation`]: held-out simulated impacts recorded as a DAQ would (studies, tests, the
 //!   uncertainty calibration of a map build).
 //! - [`cancel`]: cooperative cancellation of long work.
+//! - [`store`]: atomic file writes, for the adapters (the numerics never touch files).
 //!
 //! The door and the entrances:
 //!
@@ -58,6 +59,7 @@ pub mod service;
 pub mod signal;
 pub mod simulate;
 pub mod solver;
+pub mod store;
 pub mod strategy;
 pub mod study;
 pub mod validation;

@@ -49,23 +49,6 @@ pub fn is_map_file(path: &Path) -> bool {
     !name.starts_with('.') && name.ends_with(".json") && !name.ends_with(".part.json")
 }
 
-/// A name for a temporary file beside `target` that no other process writing into a shared
-/// folder picks (the pid alone is 1 in every container).
-pub fn temporary_name(target: &str) -> String {
-    use std::sync::atomic::{AtomicU64, Ordering};
-    static N: AtomicU64 = AtomicU64::new(0);
-    let nanos = SystemTime::now()
-        .duration_since(SystemTime::UNIX_EPOCH)
-        .map(|d| d.as_nanos())
-        .unwrap_or(0);
-    let host = std::env::var("HOSTNAME").unwrap_or_default();
-    format!(
-        ".{target}.{host}.{}.{nanos}.{}.tmp",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    )
-}
-
 fn listing(dir: &Path) -> BTreeMap<PathBuf, (Option<SystemTime>, u64)> {
     let mut out = BTreeMap::new();
     let Ok(entries) = std::fs::read_dir(dir) else {
@@ -123,25 +106,9 @@ impl MapsDir {
 
     /// Writes `map` into the folder atomically and remembers it as loaded.
     pub fn write(&self, map: &MapFile) -> Result<PathBuf, String> {
-        use std::io::Write;
         let bytes = map.to_bytes().map_err(|e| e.to_string())?;
         let path = self.path_of(&map.id);
-        let tmp = self.dir.join(temporary_name(&format!("{}.json", map.id)));
-        let write = || -> std::io::Result<()> {
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(&bytes)?;
-            f.sync_all()?;
-            std::fs::rename(&tmp, &path)?;
-            // The rename is durable once the folder itself is synced.
-            if let Ok(d) = std::fs::File::open(&self.dir) {
-                let _ = d.sync_all();
-            }
-            Ok(())
-        };
-        write().map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            format!("{}: {e}", path.display())
-        })?;
+        crate::store::write_atomically(&path, &bytes)?;
         if let Ok(md) = std::fs::metadata(&path) {
             let mut seen = self.seen.lock().unwrap_or_else(|p| p.into_inner());
             seen.insert(

@@ -317,39 +317,7 @@ pub fn write_out(output: &Option<PathBuf>, text: &str) -> Result<(), String> {
     }
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file beside it, flushed to disk, then
-/// renamed over the target, so a reader (a server watching the folder) never sees half a file.
-pub fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> Result<(), String> {
-    use std::io::Write;
-    // Unique among processes that share the folder (the pid alone is 1 in every container).
-    let temporary_name = |target: &str| {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::SystemTime::UNIX_EPOCH)
-            .map(|d| d.as_nanos())
-            .unwrap_or(0);
-        let host = std::env::var("HOSTNAME").unwrap_or_default();
-        format!(".{target}.{host}.{}.{nanos}.tmp", std::process::id())
-    };
-    let dir = path
-        .parent()
-        .filter(|d| !d.as_os_str().is_empty())
-        .unwrap_or(std::path::Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_default();
-    let tmp = dir.join(temporary_name(&name));
-    let write = || -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    };
-    write().map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        format!("{}: {e}", path.display())
-    })
-}
+pub use impactometer::store::write_atomically;
 
 /// `K/N` with K < N.
 pub fn parse_shard(s: &str) -> Result<(usize, usize), String> {
