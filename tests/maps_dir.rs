@@ -24,12 +24,17 @@ struct Server {
 
 impl Server {
     fn start(dir: &Path) -> Server {
+        Server::start_with(dir, &[])
+    }
+
+    fn start_with(dir: &Path, extra: &[&str]) -> Server {
         let port = {
             let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
             l.local_addr().unwrap().port()
         };
         let child = bin()
             .args(["serve", "--maps-watch-s", "0.3"])
+            .args(extra)
             .env("IMPACTOMETER_ADDR", format!("127.0.0.1:{port}"))
             .env("IMPACTOMETER_MAPS", dir)
             .env("IMPACTOMETER_API_KEY", "k")
@@ -182,6 +187,38 @@ fn a_map_built_over_http_survives_a_restart_and_can_be_downloaded_and_removed() 
     assert_eq!(del("/v1/maps/built", true).status, 204);
     assert!(!dir.join("built.json").exists());
     assert!(!srv.ids().iter().any(|i| i == "built"));
+    drop(srv);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_lenient_start_skips_a_bad_file_and_reports_it() {
+    let dir = std::env::temp_dir().join(format!("impactometer-lenient-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(
+        dir.join("broken.json"),
+        b"{\"format\": \"impactometer-response-map\"",
+    )
+    .unwrap();
+    // Strict (the default): startup stops, naming the file.
+    let out = bin()
+        .args(["serve", "--addr", "127.0.0.1:1"])
+        .env("IMPACTOMETER_MAPS", &dir)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("broken.json"));
+    // Lenient: served, ready, and the file is reported.
+    let srv = Server::start_with(&dir, &["--maps-lenient"]);
+    let r = srv.get("/readyz");
+    assert_eq!(r.status, 200);
+    let errs = r.json()["map_file_errors"].clone();
+    assert!(
+        errs.as_array()
+            .is_some_and(|a| a.len() == 1 && a[0].as_str().unwrap().contains("broken.json")),
+        "{errs}"
+    );
+    assert_eq!(srv.ids(), ["reference"]);
     drop(srv);
     std::fs::remove_dir_all(&dir).ok();
 }

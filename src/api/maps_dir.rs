@@ -13,8 +13,6 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime};
 
-use serde::Deserialize;
-
 use super::AppState;
 use crate::maps::MapFile;
 
@@ -32,11 +30,6 @@ pub struct MapsDir {
     dir: PathBuf,
     seen: Mutex<BTreeMap<PathBuf, Seen>>,
     errors: Mutex<BTreeMap<String, String>>,
-}
-
-#[derive(Deserialize)]
-struct IdOnly {
-    id: String,
 }
 
 /// Whether `path` is a map file of the folder: `*.json`, not a dot file (temporary files of
@@ -69,23 +62,54 @@ fn listing(dir: &Path) -> BTreeMap<PathBuf, (Option<SystemTime>, u64)> {
 }
 
 impl MapsDir {
-    /// The folder as it is now, taken as already loaded (the server loaded it at startup).
-    pub fn new(dir: PathBuf) -> MapsDir {
-        let seen = listing(&dir)
-            .into_iter()
-            .map(|(p, (modified, len))| {
-                let id = std::fs::read(&p)
-                    .ok()
-                    .and_then(|b| serde_json::from_slice::<IdOnly>(&b).ok())
-                    .map(|i| i.id);
-                (p, Seen { modified, len, id })
-            })
-            .collect();
-        MapsDir {
+    /// Reads the folder once, at startup: every map file is loaded and validated, and what it
+    /// held (and which files did not load) is remembered for the watch. A file that does not
+    /// load stops startup, naming it, unless `lenient`: then it is skipped, logged, and
+    /// reported in `/readyz` like a file that goes bad at run time.
+    pub fn open(dir: PathBuf, lenient: bool) -> Result<(MapsDir, Vec<MapFile>), String> {
+        let store = MapsDir {
             dir,
-            seen: Mutex::new(seen),
+            seen: Mutex::new(BTreeMap::new()),
             errors: Mutex::new(BTreeMap::new()),
+        };
+        let mut maps: Vec<MapFile> = Vec::new();
+        for (path, (modified, len)) in listing(&store.dir) {
+            let file = path.display().to_string();
+            let loaded = std::fs::read(&path)
+                .map_err(|e| format!("{file}: {e}"))
+                .and_then(|bytes| MapFile::from_bytes(&bytes, &file).map_err(|e| e.to_string()))
+                .and_then(|m| match maps.iter().any(|o| o.id == m.id) {
+                    true => Err(format!("map {file}: id {:?} is used by another file", m.id)),
+                    false => Ok(m),
+                });
+            let id = match loaded {
+                Ok(m) => {
+                    let r = &m.map;
+                    tracing::info!(
+                        file = %file, id = %m.id, checksum = %m.checksum,
+                        pressure_pa = %format!("{}..{}", r.pressure.min(), r.pressure.max()),
+                        mass_kg = %format!("{}..{}", r.mass.min(), r.mass.max()),
+                        velocity_m_s = %format!("{:.3}..{:.3}", r.velocity.min(), r.velocity.max()),
+                        "map loaded"
+                    );
+                    let id = m.id.clone();
+                    maps.push(m);
+                    Some(id)
+                }
+                Err(e) if lenient => {
+                    tracing::warn!(file = %file, problem = %e, "map file skipped");
+                    store.record_error(&file, e);
+                    None
+                }
+                Err(e) => return Err(e),
+            };
+            store
+                .seen
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .insert(path, Seen { modified, len, id });
         }
+        Ok((store, maps))
     }
 
     /// The folder.

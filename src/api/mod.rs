@@ -70,9 +70,6 @@ pub struct Config {
     pub shutdown_grace: Duration,
     /// The library door's caps (simulations, map builds, streams).
     pub limits: Limits,
-    /// The maps folder: maps built over HTTP are written into it, and it is watched for maps
-    /// other processes add, change or remove. `None`: maps live in memory only.
-    pub maps_dir: Option<std::path::PathBuf>,
     /// How often the maps folder is looked at (`None`: never after startup).
     pub maps_watch: Option<Duration>,
 }
@@ -96,7 +93,6 @@ impl Default for Config {
             max_streams: 128,
             api_key: None,
             shutdown_grace: Duration::from_secs(10),
-            maps_dir: None,
             maps_watch: Some(Duration::from_secs(2)),
             limits: Limits {
                 build_threads: heavy,
@@ -146,11 +142,23 @@ impl AppState {
         Self::with_strategy(maps, None, config)
     }
 
-    /// State over the given maps and strategy map.
+    /// State over the given maps and strategy map, maps held in memory only.
     pub fn with_strategy(
         maps: Vec<MapFile>,
         strategy: Option<crate::strategy::map::StrategyMap>,
         config: Config,
+    ) -> Arc<AppState> {
+        Self::with_store(maps, strategy, config, None)
+    }
+
+    /// State over the given maps and strategy map, with the maps folder they came from (see
+    /// [`maps_dir::MapsDir::open`]): maps built over HTTP are written into it, and it is
+    /// watched for maps other processes add, change or remove.
+    pub fn with_store(
+        maps: Vec<MapFile>,
+        strategy: Option<crate::strategy::map::StrategyMap>,
+        config: Config,
+        store: Option<maps_dir::MapsDir>,
     ) -> Arc<AppState> {
         let metrics = Metrics::default();
         metrics.set_maps_loaded(maps.len());
@@ -171,7 +179,7 @@ impl AppState {
             body_budget: Arc::new(Semaphore::new(budget_units)),
             shutdown: watch::channel(false).0,
             build_pool,
-            maps_dir: config.maps_dir.clone().map(maps_dir::MapsDir::new),
+            maps_dir: store,
             built_in_memory: Default::default(),
             fallback_maps: Default::default(),
             config,

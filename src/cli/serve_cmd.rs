@@ -108,62 +108,24 @@ pub async fn replay(
 }
 
 #[cfg(feature = "server")]
-pub fn load_maps_dir(dir: &std::path::Path, lenient: bool) -> Result<Vec<MapFile>, String> {
+/// Opens the maps folder (every *.json map, validated), or, when there is no folder, serves
+/// the embedded reference map alone. The reference map is always served: from the folder when
+/// it holds one, else embedded (a lab map added to the folder does not hide it).
+pub fn open_maps(
+    dir: &std::path::Path,
+    lenient: bool,
+) -> Result<(Vec<MapFile>, Option<impactometer::api::maps_dir::MapsDir>), String> {
     let embedded = || MapFile::from_bytes(EMBEDDED_MAP, "embedded").map_err(|e| e.to_string());
-    if !dir.exists() {
+    if !dir.is_dir() {
         tracing::warn!(folder = %dir.display(), "maps folder absent: serving the embedded reference map");
-        return Ok(vec![embedded()?]);
+        return Ok((vec![embedded()?], None));
     }
-    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(|e| format!("{}: {e}", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| impactometer::api::maps_dir::is_map_file(p))
-        .collect();
-    files.sort();
-    let mut maps: Vec<MapFile> = Vec::new();
-    for f in files {
-        let loaded = std::fs::read(&f)
-            .map_err(|e| format!("{}: {e}", f.display()))
-            .and_then(|bytes| {
-                MapFile::from_bytes(&bytes, &f.display().to_string()).map_err(|e| e.to_string())
-            })
-            .and_then(|m| {
-                if maps.iter().any(|o| o.id == m.id) {
-                    Err(format!(
-                        "map {}: id {:?} is used by another file",
-                        f.display(),
-                        m.id
-                    ))
-                } else {
-                    Ok(m)
-                }
-            });
-        let m = match loaded {
-            Ok(m) => m,
-            Err(e) if lenient => {
-                // The watcher reports it in /readyz too (it sees the file as not loaded).
-                tracing::warn!(file = %f.display(), problem = %e, "map file skipped");
-                continue;
-            }
-            Err(e) => return Err(e),
-        };
-        let r = &m.map;
-        tracing::info!(
-            file = %f.display(), id = %m.id, checksum = %m.checksum,
-            pressure_pa = %format!("{}..{}", r.pressure.min(), r.pressure.max()),
-            mass_kg = %format!("{}..{}", r.mass.min(), r.mass.max()),
-            velocity_m_s = %format!("{:.3}..{:.3}", r.velocity.min(), r.velocity.max()),
-            "map loaded"
-        );
-        maps.push(m);
-    }
-    // The reference map is always served: from the folder when it holds one, else embedded
-    // (a lab map added to the folder does not hide it).
+    let (store, mut maps) = impactometer::api::maps_dir::MapsDir::open(dir.to_path_buf(), lenient)?;
     if !maps.iter().any(|m| m.id == "reference") {
         tracing::info!(folder = %dir.display(), "no reference map in the folder: serving the embedded one beside the folder's");
         maps.push(embedded()?);
     }
-    Ok(maps)
+    Ok((maps, Some(store)))
 }
 
 #[cfg(feature = "server")]
@@ -284,7 +246,7 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
     if !(maps_watch_s.is_finite() && (0.0..=3600.0).contains(&maps_watch_s)) {
         return Err("--maps-watch-s: accepted [0, 3600]".into());
     }
-    let loaded = load_maps_dir(&maps, maps_lenient)?;
+    let (loaded, store) = open_maps(&maps, maps_lenient)?;
     let mut config = impactometer::api::Config {
         body_limit_bytes,
         body_budget_bytes,
@@ -295,7 +257,6 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
         max_connections: max_connections.max(1),
         max_streams: max_streams.max(1),
         api_key: api_key.filter(|k| !k.is_empty()),
-        maps_dir: maps.is_dir().then(|| maps.clone()),
         maps_watch: (maps_watch_s > 0.0).then(|| std::time::Duration::from_secs_f64(maps_watch_s)),
         ..Default::default()
     };
@@ -318,7 +279,7 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
         tracing::info!(id = %m.id, checksum = %m.checksum, "strategy map loaded");
         m
     };
-    let state = impactometer::api::AppState::with_strategy(loaded, Some(strategy), config);
+    let state = impactometer::api::AppState::with_store(loaded, Some(strategy), config, store);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
