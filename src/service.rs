@@ -436,7 +436,7 @@ impl Service {
         map_rig: &Rig,
         identification: &mut Identification,
     ) -> Option<Recommendation> {
-        let rec = self.recommend_for_fit(map_rig, identification)?;
+        let rec = self.recommend_from_strategy_map(map_rig, identification)?;
         match identification.fit {
             Some(f) if f.verdict == FitVerdict::Mismatch => {
                 identification.warnings.push(format!(
@@ -458,7 +458,8 @@ impl Service {
         }
     }
 
-    fn recommend_for_fit(
+    /// The strategy map's recommendation when it was made for this rig (any charge).
+    fn recommend_from_strategy_map(
         &self,
         map_rig: &Rig,
         identification: &mut Identification,
@@ -529,6 +530,13 @@ impl Service {
         Ok(simulate::simulate(s)?)
     }
 
+    /// The strategy map, or what to send instead when there is none.
+    fn loaded_strategy_map(&self) -> Result<&StrategyMap, InvalidField> {
+        self.strategy.as_deref().ok_or_else(|| {
+            InvalidField::new("simulate", "no strategy map is loaded: send simulate: true")
+        })
+    }
+
     /// The impact, rig and options of a strategy request, validated.
     pub fn check_strategy(
         &self,
@@ -547,9 +555,7 @@ impl Service {
         rig.validate()
             .map_err(|e| InvalidField::new(format!("rig.{}", e.field), e.message))?;
         if !req.simulate {
-            let sm = self.strategy.as_ref().ok_or_else(|| {
-                InvalidField::new("simulate", "no strategy map is loaded: send simulate: true")
-            })?;
+            let sm = self.loaded_strategy_map()?;
             if req.options.is_some_and(|o| o != sm.options) {
                 return Err(InvalidField::new("options", "the strategy map was made with other options: send simulate: true to optimise with these").into());
             }
@@ -565,9 +571,7 @@ impl Service {
     pub fn strategy(&self, req: &StrategyRequest) -> Result<StrategyResponse, ServiceError> {
         let (rig, m, v, opts) = self.check_strategy(req)?;
         if !req.simulate {
-            let sm = self.strategy.as_ref().ok_or_else(|| {
-                InvalidField::new("simulate", "no strategy map is loaded: send simulate: true")
-            })?;
+            let sm = self.loaded_strategy_map()?;
             return Ok(StrategyResponse {
                 recommendation: sm.recommend(rig.initial_gauge_pressure_pa, m, v),
                 histories: None,
