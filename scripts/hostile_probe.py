@@ -8,8 +8,8 @@
 
   python3 scripts/hostile_probe.py rss --url ... --pid PID
       resident memory (VmRSS of PID) before, at peak and after: 32 streams at the highest
-      accepted rate (2 channels, 2 s of samples each, binary blocks), then 16 concurrent 32 MB
-      JSON bodies.
+      accepted rate (2 channels, 2 s of samples each, binary blocks), 16 concurrent 32 MB
+      JSON bodies, then a 5 x 5 x 5 map build at 200 kHz over 2 s (POST /v1/maps).
 
 Every loop is bounded in count and time and talks to loopback only.
 """
@@ -159,35 +159,56 @@ def ws_stream(host, port, rate, seconds, out):
     out.append("ok")
 
 
+def during(pid, work):
+    """Runs work(), returns (its result, peak RSS in KiB while it ran, RSS 1 s after)."""
+    p = Peak(pid)
+    result = work()
+    peak = p.stop()
+    time.sleep(1)
+    return result, peak, rss_kb(pid)
+
+
+def in_threads(n, fn):
+    out = []
+    threads = [threading.Thread(target=lambda: out.append(fn())) for _ in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return out
+
+
 def rss(args):
     host, port = args.url.split("//")[1].split(":")
     port = int(port)
     pid = args.pid
-    print(f"RSS at start: {rss_kb(pid) / 1024:.1f} MiB")
-    p = Peak(pid)
-    out = []
-    threads = [threading.Thread(target=ws_stream, args=(host, port, args.stream_rate, 2.0, out)) for _ in range(32)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    peak = p.stop()
-    time.sleep(1)
-    print(f"32 streams at {args.stream_rate:.0f} Hz x 2 channels: {out.count('ok')} ran; RSS peak {peak / 1024:.1f} MiB, "
-          f"after {rss_kb(pid) / 1024:.1f} MiB")
+    mib = lambda kb: f"{kb / 1024:.1f} MiB"
+    print(f"RSS at start: {mib(rss_kb(pid))}")
+
+    def streams():
+        out = []
+        in_threads(32, lambda: ws_stream(host, port, args.stream_rate, 2.0, out))
+        return out
+
+    out, peak, after = during(pid, streams)
+    print(f"32 streams at {args.stream_rate:.0f} Hz x 2 channels: {out.count('ok')} ran; "
+          f"RSS peak {mib(peak)}, after {mib(after)}")
+
     big = b'{"sample_rate_hz": 50000, "force_n": [' + b",".join([b"1.2345678"] * 3_300_000) + b"]}"
-    big = big[:32 * 1024 * 1024 - 10] if len(big) > 32 * 1024 * 1024 else big
-    p = Peak(pid)
-    codes = []
-    threads = [threading.Thread(target=lambda: codes.append(post(args.url + "/v1/identify", big)[0])) for _ in range(16)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    peak = p.stop()
-    time.sleep(1)
-    print(f"16 concurrent {len(big) / 2**20:.0f} MiB JSON bodies: statuses {sorted(codes)}; RSS peak {peak / 1024:.1f} MiB, "
-          f"after {rss_kb(pid) / 1024:.1f} MiB")
+    codes, peak, after = during(pid, lambda: in_threads(16, lambda: post(args.url + "/v1/identify", big)[0]))
+    print(f"16 concurrent {len(big) / 2**20:.0f} MiB JSON bodies: statuses {sorted(codes)}; "
+          f"RSS peak {mib(peak)}, after {mib(after)}")
+
+    # The map build of issue 14's table: 5 x 5 x 5 nodes at 200 kHz, 2 s (needs a server
+    # without an API key, or pass it in --api-key).
+    build = json.dumps({"id": "probe-%d" % os.getpid(), "source": {"source": "simulation", "settings": {
+        "pressure_nodes_pa": [20000.0, 60000.0, 100000.0, 140000.0, 180000.0],
+        "mass_kg": {"min": 10.0, "max": 50.0, "count": 5}, "velocity_m_s": {"min": 1.0, "max": 3.0, "count": 5},
+        "sample_rate_hz": 200000.0, "duration_s": 2.0, "pretrigger_s": 0.002,
+        "tolerances": {"rtol": 1e-6, "atol": 1e-6, "max_step_s": 0.001, "max_steps": 2000000}}}}).encode()
+    (code, secs), peak, after = during(pid, lambda: post(args.url + "/v1/maps", build, timeout=120))
+    print(f"POST /v1/maps 5x5x5 nodes at 200 kHz, 2 s: {code} in {secs:.1f} s; "
+          f"RSS peak {mib(peak)}, after {mib(after)}")
 
 
 def main():

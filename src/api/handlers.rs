@@ -357,11 +357,7 @@ pub async fn get_map(
     State(state): State<Arc<AppState>>,
     Path(id): Path<String>,
 ) -> Result<Json<MapInfo>, ApiError> {
-    state
-        .service
-        .map(Some(&id))
-        .map(|m| Json(crate::service::map_info(&m)))
-        .map_err(|_| ApiError::not_found(format!("no map {id:?} is loaded")))
+    loaded(&state, &id).map(|m| Json(crate::service::map_info(&m)))
 }
 
 /// Build a map (by simulation or from labelled traces) and load it. Needs the API key when the
@@ -416,9 +412,20 @@ pub async fn post_map(
         built
     };
     let body = state.service.insert_map(built)?;
+    // The build's traces are gone: give their memory back, as after a large body.
+    super::memory::release_freed();
     state.metrics.set_maps_loaded(state.service.map_count());
     tracing::info!(id = %id, checksum = %checksum, "map built and loaded");
     Ok((StatusCode::CREATED, Json(body)).into_response())
+}
+
+/// The loaded map `id`, or 404 (a path names a resource: a missing one is not found, not an
+/// invalid field).
+fn loaded(state: &AppState, id: &str) -> Result<Arc<crate::maps::MapFile>, ApiError> {
+    state
+        .service
+        .map(Some(id))
+        .map_err(|_| ApiError::not_found(format!("no map {id:?} is loaded")))
 }
 
 /// Download a loaded map's file (what `impactometer map build` writes; its checksum is the one
@@ -435,10 +442,7 @@ pub async fn get_map_file(
     State(state): State<Arc<AppState>>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let map = state
-        .service
-        .map(Some(&id))
-        .map_err(|_| ApiError::not_found(format!("no map {id:?} is loaded")))?;
+    let map = loaded(&state, &id)?;
     let bytes = tokio::task::spawn_blocking(move || map.to_bytes())
         .await
         .map_err(|e| ApiError::internal(format!("serialising the map failed: {e}")))?
@@ -480,9 +484,7 @@ pub async fn delete_map(
             "this server has no API key: start it with --api-key to allow deleting maps over HTTP",
         ));
     }
-    if state.service.map(Some(&id)).is_err() {
-        return Err(ApiError::not_found(format!("no map {id:?} is loaded")));
-    }
+    loaded(&state, &id)?;
     let in_memory = state
         .built_in_memory
         .lock()

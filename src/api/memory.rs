@@ -3,7 +3,8 @@
 //! glibc keeps the memory of large freed allocations (a 32 MB request body, its parsed
 //! samples) in its heaps for reuse, so a burst of large bodies would leave the process
 //! hundreds of megabytes larger than it needs to be. After a large body is done with, the
-//! service asks glibc to return free heap pages ([`release_freed`]). Measured in the README
+//! service asks glibc to return free heap pages ([`release_freed`]); so it does after a map
+//! build and when a stream ends. Measured in the README
 //! ("Hostile and unlucky input"): 16 concurrent 32 MB bodies peak at about 300 MB and the
 //! resident size returns near its start afterwards.
 
