@@ -19,7 +19,7 @@ pub fn release_freed() {
     }
     // SAFETY: malloc_trim takes no pointer and touches only glibc's own free lists; it is
     // thread-safe (it locks each arena). This is the crate's one FFI call: no safe wrapper of
-    // it is maintained on crates.io, and a different allocator (tried: mimalloc) kept more.
+    // it is maintained on crates.io.
     unsafe {
         malloc_trim(0);
     }
