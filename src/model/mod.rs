@@ -141,12 +141,20 @@ impl<'a> Model<'a> {
             valve_lag_s: 0.0,
         };
         if let Ok(y0) = m.initial_state() {
+            // The Coulomb seal's force turns over within a few v_eps of rest (Eq. 5, smoothed):
+            // the piston velocity is then resolved on that scale, not the impact's.
+            let piston_velocity_scale = match rig.friction.model {
+                FrictionModel::Coulomb => velocity_m_s
+                    .max(0.1)
+                    .min(100.0 * rig.friction.smoothing_velocity_m_s),
+                _ => velocity_m_s.max(0.1),
+            };
             // Characteristic magnitudes for the absolute error tolerance of each component.
             m.scale = [
                 1e-3,
                 velocity_m_s.max(0.1),
                 1e-3,
-                velocity_m_s.max(0.1),
+                piston_velocity_scale,
                 rig.ambient_pressure_pa,
                 y0[M1],
                 rig.ambient_pressure_pa,

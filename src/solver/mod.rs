@@ -9,11 +9,18 @@
 //!
 //! # Error norm
 //!
-//! A step is accepted when `sqrt(mean_i (e_i / (atol * s_i + rtol * max(|y0_i|, |y1_i|)))^2) <= 1`,
+//! A step is accepted when `max_i |e_i| / (atol * s_i + rtol * max(|y0_i|, |y1_i|)) <= 1`,
 //! where e is the difference of the 5th and 4th order solutions and s_i the system's
-//! characteristic magnitude of component i ([`OdeSystem::scale`]); the mean runs over the
-//! components with a finite s_i. So `atol` is relative to
-//! those magnitudes, and `rtol` to the current values.
+//! characteristic magnitude of component i ([`OdeSystem::scale`]); the maximum runs over the
+//! components with a finite s_i. So `atol` is relative to those magnitudes, and `rtol` to
+//! the current values. The maximum norm (not the root mean square, which lets one component
+//! carry sqrt(N) times its tolerance) keeps every component, the piston velocity that drives a
+//! Coulomb seal included, within its own tolerance.
+//!
+//! An event found inside a step is not taken from that step's interpolant: the step is
+//! taken again, ending at the event, so the state there comes from a step over which the
+//! right-hand side is smooth (the first step ran on the branch's continuation past the
+//! event, a kink its error estimate does not see).
 //!
 //! # Events
 //!
@@ -60,7 +67,7 @@ impl Default for Tolerances {
     fn default() -> Self {
         Tolerances {
             rtol: 1e-6,
-            atol: 1e-6,
+            atol: 2e-7,
             max_step_s: 1e-3,
             max_steps: 2_000_000,
         }
@@ -222,7 +229,6 @@ where
     F: FnMut(&Dense<N>, f64, f64, &[bool; E]) -> Control,
 {
     let scale = sys.scale();
-    let controlled = scale.iter().filter(|s| s.is_finite()).count().max(1) as f64;
     let mut stats = Stats::default();
     let mut t = t0;
     let mut y = y0;
@@ -240,6 +246,10 @@ where
     let mut stalled_events = 0usize;
     let mut g0 = [0.0; E];
     sys.events(t, &y, &mut g0);
+    // An event located on a step that ran past it: the step is taken again, ending exactly at
+    // the event, so that the state there comes from a step whose right-hand side is smooth
+    // (the located state of the first step carries the kink of the branch continuation).
+    let mut pending: Option<(f64, usize)> = None;
 
     while t < t_end {
         let steps = stats.accepted_steps + stats.rejected_steps;
@@ -252,13 +262,18 @@ where
                 reason: format!("step budget of {} exhausted", tol.max_steps),
             });
         }
-        let limit = stops.get(next_stop).copied().unwrap_or(t_end);
+        let stop_limit = stops.get(next_stop).copied().unwrap_or(t_end);
+        let limit = match pending {
+            Some((t_ev, _)) if t_ev <= stop_limit => t_ev,
+            _ => stop_limit,
+        };
         let mut hit_stop = false;
         h = h.min(tol.max_step_s);
         if t + h >= limit - 1e-15 * limit.abs().max(1.0) {
             h = limit - t;
             hit_stop = true;
         }
+        let reaches_event = hit_stop && pending.is_some_and(|(t_ev, _)| t_ev <= limit);
         if h <= 1e-15 * t.abs().max(1e-3) {
             return Err(SimError::Integration {
                 t_s: t,
@@ -317,9 +332,13 @@ where
                 continue;
             }
             let sc = tol.atol * scale[i] + tol.rtol * y[i].abs().max(y1[i].abs());
-            err += (e / sc) * (e / sc);
+            let r = (e / sc).abs();
+            if !r.is_finite() {
+                err = f64::INFINITY;
+                break;
+            }
+            err = f64::max(err, r);
         }
-        let err = (err / controlled).sqrt();
         if !err.is_finite() || err > 1.0 {
             stats.rejected_steps += 1;
             let fac = if err.is_finite() {
@@ -354,6 +373,9 @@ where
         sys.events(t + h, &y1, &mut g1);
         let mut first: Option<(f64, usize)> = None;
         for i in 0..E {
+            if pending.is_some_and(|(_, j)| j == i) {
+                continue;
+            }
             let flipped = |g: f64| if active[i] { g < 0.0 } else { g > 0.0 };
             let (lo, hi) = if flipped(gm[i]) {
                 (0.0, 0.5)
@@ -370,6 +392,13 @@ where
 
         if let Some((th, i)) = first {
             let t_ev = t + th * h;
+            if pending.is_none() && t_ev - t > 1e-9 * t.abs().max(1e-3) {
+                // Take the step again, to the event.
+                pending = Some((t_ev, i));
+                h = t_ev - t;
+                continue;
+            }
+            pending = None;
             let control = on_segment(&dense, t, t_ev, &active);
             y = dense.eval_theta(th);
             if t_ev - t <= 1e-14 * t.abs().max(1e-3) {
@@ -401,7 +430,22 @@ where
         t = t_new;
         y = y1;
         sys.check(t, &y)?;
-        if hit_stop && next_stop < stops.len() {
+        if reaches_event {
+            let (_, i) = pending.take().expect("pending event");
+            active[i] = !active[i];
+            stats.events += 1;
+            if t >= stop_limit && next_stop < stops.len() {
+                next_stop += 1;
+            }
+            sys.rhs(t, &y, &active, &mut k1);
+            stats.rhs_evaluations += 1;
+            h = h_next;
+            if control == Control::Stop {
+                break;
+            }
+            continue;
+        }
+        if hit_stop && next_stop < stops.len() && t >= stop_limit {
             next_stop += 1;
             // The input may have a kink here: do not reuse the last stage.
             sys.rhs(t, &y, &active, &mut k1);
