@@ -28,6 +28,8 @@
 //! - [`study`]: parameter sweeps (Figs. 4, 7, 12-16) and their plots.
 //! - [`validation`]: held-out simulated impacts recorded as a DAQ would (studies, tests, the
 //!   uncertainty calibration of a map build).
+//! - [`calibrate`]: model updating: the rig parameters that reproduce labelled drops
+//!   (Levenberg-Marquardt over simulations), with uncertainties and a verdict per parameter.
 //! - [`cancel`]: cooperative cancellation of long work.
 //! - [`store`]: atomic file writes, for the adapters (the numerics never touch files).
 //!
@@ -48,6 +50,7 @@
 
 #[cfg(feature = "server")]
 pub mod api;
+pub mod calibrate;
 pub mod cancel;
 pub mod error;
 pub mod identify;

@@ -123,3 +123,66 @@ pub fn measure(
         initial_gauge_pressure_pa: Some(imp.pressure_pa),
     })
 }
+
+/// `n` labelled drops on `rig` for a calibration, as a lab makes them: the initial pressures
+/// cycled through `pressures`, masses and drop heights drawn uniformly (seeded) in the
+/// ranges (scattered, not a grid), each recorded for `meas.duration_s` after contact at
+/// `meas.sample_rate_hz` with a 1-5 ms pre-trigger, a force offset, the noise of `meas`,
+/// and the sampling grid at a random phase to the contact instant (simulated at five times
+/// the rate and sampled from a random one of the five).
+pub fn labelled_drops(
+    rig: &Rig,
+    n: usize,
+    pressures: &[f64],
+    mass: (f64, f64),
+    drop: (f64, f64),
+    meas: &Measurement,
+) -> Result<Vec<crate::calibrate::LabelledDrop>, crate::SimError> {
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(meas.seed);
+    (0..n)
+        .map(|k| {
+            let p = pressures[k % pressures.len().max(1)];
+            let m = rng.random_range(mass.0..=mass.1);
+            let h = rng.random_range(drop.0..=drop.1);
+            let mut r = *rig;
+            r.initial_gauge_pressure_pa = p;
+            let fine = 5.0 * meas.sample_rate_hz;
+            let sim = simulate::run(
+                &r,
+                m,
+                velocity_from_drop_height(h),
+                &ValveSpec::Closed,
+                meas.duration_s,
+                fine,
+                &Tolerances::default(),
+                StopRule::Duration,
+            )?;
+            let mut t = signal::with_pretrigger(&sim.trace, rng.random_range(0.001..0.005));
+            signal::add_noise(
+                &mut t,
+                &Noise {
+                    force_rms_fraction: meas.force_noise,
+                    acceleration_rms_fraction: meas.acceleration_noise,
+                    seed: rng.random(),
+                },
+            );
+            let phase = rng.random_range(0..5usize);
+            let offset = rng.random_range(-20.0..20.0);
+            let pick =
+                |x: &[f64]| -> Vec<f64> { x.iter().skip(phase).step_by(5).copied().collect() };
+            Ok(crate::calibrate::LabelledDrop {
+                name: format!("drop {k}: {m:.1} kg from {h:.3} m at {:.0} kPa", p / 1e3),
+                impact: crate::rig::Impact::with_drop_height(m, h),
+                trace: TraceInput {
+                    sample_rate_hz: meas.sample_rate_hz,
+                    force_n: pick(&t.contact_force_n)
+                        .iter()
+                        .map(|f| f + offset)
+                        .collect(),
+                    piston_acceleration_m_s2: None,
+                    initial_gauge_pressure_pa: Some(p),
+                },
+            })
+        })
+        .collect()
+}
