@@ -307,11 +307,13 @@ fn safe_closed(mut rec: Recommendation) -> Recommendation {
     rec
 }
 
-/// The loaded maps, the strategy map and the limits: the library's door.
+/// The loaded maps, the strategy maps and the limits: the library's door.
 pub struct Service {
     maps: RwLock<BTreeMap<String, Arc<MapFile>>>,
     default_map: String,
-    strategy: Option<Arc<StrategyMap>>,
+    /// One per rig (a strategy map spans pressures): an identification's recommendation comes
+    /// from the one made for its response map's rig.
+    strategies: RwLock<Vec<Arc<StrategyMap>>>,
     limits: Limits,
 }
 
@@ -319,6 +321,16 @@ impl Service {
     /// A service over `maps` (the default is the one named `reference`, else the first) and an
     /// optional strategy map.
     pub fn new(maps: Vec<MapFile>, strategy: Option<StrategyMap>, limits: Limits) -> Service {
+        Service::with_strategy_maps(maps, strategy.into_iter().collect(), limits)
+    }
+
+    /// A service over `maps` and several strategy maps (one per rig, e.g. the reference rig's
+    /// and a calibrated lab rig's; for two of the same rig the first is used).
+    pub fn with_strategy_maps(
+        maps: Vec<MapFile>,
+        strategies: Vec<StrategyMap>,
+        limits: Limits,
+    ) -> Service {
         let default_map = maps
             .iter()
             .find(|m| m.id == "reference")
@@ -332,9 +344,34 @@ impl Service {
                     .collect(),
             ),
             default_map,
-            strategy: strategy.map(Arc::new),
+            strategies: RwLock::new(strategies.into_iter().map(Arc::new).collect()),
             limits,
         }
+    }
+
+    /// Adds a strategy map (or replaces the one with the same id).
+    pub fn upsert_strategy_map(&self, sm: StrategyMap) {
+        let mut v = self.strategies.write().unwrap_or_else(|e| e.into_inner());
+        v.retain(|m| m.id != sm.id);
+        v.push(Arc::new(sm));
+    }
+
+    /// Every loaded strategy map.
+    pub fn strategy_maps(&self) -> Vec<Arc<StrategyMap>> {
+        self.strategies
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+
+    /// The strategy map made for `rig` (any charge), when one is loaded.
+    pub fn strategy_map_for(&self, rig: &Rig) -> Option<Arc<StrategyMap>> {
+        self.strategies
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+            .find(|m| same_rig_but_charge(&m.rig, rig))
+            .cloned()
     }
 
     /// The limits in force.
@@ -342,9 +379,9 @@ impl Service {
         &self.limits
     }
 
-    /// The strategy map, when one is loaded.
-    pub fn strategy_map(&self) -> Option<&StrategyMap> {
-        self.strategy.as_deref()
+    /// The reference rig's strategy map (what `/v1/strategy` interpolates), when one is loaded.
+    pub fn strategy_map(&self) -> Option<Arc<StrategyMap>> {
+        self.strategy_map_for(&Rig::default())
     }
 
     /// Number of loaded maps.
@@ -464,8 +501,8 @@ impl Service {
         map_rig: &Rig,
         identification: &mut Identification,
     ) -> Option<Recommendation> {
-        match &self.strategy {
-            Some(sm) if same_rig_but_charge(&sm.rig, map_rig) => {
+        match self.strategy_map_for(map_rig) {
+            Some(sm) => {
                 let mut rec = sm.recommend(
                     identification.initial_gauge_pressure_pa,
                     identification.mass_kg,
@@ -481,17 +518,18 @@ impl Service {
                 }
                 Some(rec)
             }
-            Some(_) => {
-                identification.warnings.push(
-                    "the strategy map was made for another rig than this map's: no valve recommendation"
-                        .into(),
-                );
-                None
-            }
             None => {
-                identification
-                    .warnings
-                    .push("no strategy map is loaded: no valve recommendation".into());
+                let loaded: Vec<String> = self.strategy_maps().iter().map(|m| m.id.clone()).collect();
+                identification.warnings.push(if loaded.is_empty() {
+                    "no strategy map is loaded: no valve recommendation".into()
+                } else {
+                    format!(
+                        "no strategy map was made for the rig of map '{}' (loaded: {}): no valve recommendation; build one with `impactometer strategy-map build --rig RIG.json --id {}` into the maps folder's strategies/",
+                        identification.map_id,
+                        loaded.join(", "),
+                        identification.map_id
+                    )
+                });
                 None
             }
         }
@@ -530,10 +568,13 @@ impl Service {
         Ok(simulate::simulate(s)?)
     }
 
-    /// The strategy map, or what to send instead when there is none.
-    fn loaded_strategy_map(&self) -> Result<&StrategyMap, InvalidField> {
-        self.strategy.as_deref().ok_or_else(|| {
-            InvalidField::new("simulate", "no strategy map is loaded: send simulate: true")
+    /// The reference rig's strategy map, or what to send instead when there is none.
+    fn loaded_strategy_map(&self) -> Result<Arc<StrategyMap>, InvalidField> {
+        self.strategy_map().ok_or_else(|| {
+            InvalidField::new(
+                "simulate",
+                "no strategy map of the reference rig is loaded: send simulate: true",
+            )
         })
     }
 

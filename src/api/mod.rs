@@ -148,21 +148,21 @@ impl AppState {
         strategy: Option<crate::strategy::map::StrategyMap>,
         config: Config,
     ) -> Arc<AppState> {
-        Self::with_store(maps, strategy, config, None)
+        Self::with_store(maps, strategy.into_iter().collect(), config, None)
     }
 
-    /// State over the given maps and strategy map, with the maps folder they came from (see
-    /// [`maps_dir::MapsDir::open`]): maps built over HTTP are written into it, and it is
-    /// watched for maps other processes add, change or remove.
+    /// State over the given maps and strategy maps (one per rig), with the maps folder they
+    /// came from (see [`maps_dir::MapsDir::open`]): maps built over HTTP are written into it,
+    /// and it is watched for maps other processes add, change or remove.
     pub fn with_store(
         maps: Vec<MapFile>,
-        strategy: Option<crate::strategy::map::StrategyMap>,
+        strategies: Vec<crate::strategy::map::StrategyMap>,
         config: Config,
         store: Option<maps_dir::MapsDir>,
     ) -> Arc<AppState> {
         let metrics = Metrics::default();
         metrics.set_maps_loaded(maps.len());
-        let service = Service::new(maps, strategy, config.limits);
+        let service = Service::with_strategy_maps(maps, strategies, config.limits);
         let build_pool = rayon::ThreadPoolBuilder::new()
             .num_threads(config.limits.build_threads.max(1))
             .thread_name(|i| format!("map-build-{i}"))

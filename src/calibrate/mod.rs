@@ -254,6 +254,100 @@ impl CalibrationRequest {
     }
 }
 
+/// One drop of a manifest: a trace file and what is known of the impact.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ManifestDrop {
+    /// The trace file (JSON, CSV or UFF 58/58b, by extension), relative to the manifest.
+    pub file: String,
+    /// Striking mass (kg).
+    pub mass_kg: f64,
+    /// Velocity at contact (m/s); give this or `drop_height_m`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub velocity_m_s: Option<f64>,
+    /// Free-fall drop height (m).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drop_height_m: Option<f64>,
+    /// Initial gauge pressure (Pa); default: the file's, if it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial_gauge_pressure_pa: Option<f64>,
+    /// Sampling rate (Hz), for a CSV file without a time_s column.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sample_rate_hz: Option<f64>,
+    /// Name in the report (default: the file name).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+}
+
+/// A lab's description of its labelled drops: which file holds each, with its mass, velocity
+/// or height and pressure; optionally the starting rig and the options.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    /// Starting rig (partial JSON takes the reference rig's defaults).
+    #[serde(default)]
+    pub rig: Option<Rig>,
+    /// The drops.
+    pub drops: Vec<ManifestDrop>,
+    /// Parameters to fit.
+    #[serde(default)]
+    pub fit: Vec<Parameter>,
+    /// Compared window after contact (s).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub window_s: Option<f64>,
+    /// Starts of the optimisation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub starts: Option<usize>,
+}
+
+impl Manifest {
+    /// Parses a manifest (JSON); errors name the field.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Manifest, InvalidField> {
+        serde_json::from_slice(bytes).map_err(|e| InvalidField::new("manifest", e.to_string()))
+    }
+
+    /// The calibration request, with each drop's trace from `read` (the adapter opens the
+    /// files: the library never does).
+    pub fn into_request(
+        self,
+        mut read: impl FnMut(&ManifestDrop) -> Result<TraceInput, InvalidField>,
+    ) -> Result<CalibrationRequest, InvalidField> {
+        if self.drops.len() > MAX_DROPS {
+            return Err(InvalidField::new(
+                "drops",
+                format!("got {} drops, accepted: 2 to {MAX_DROPS}", self.drops.len()),
+            ));
+        }
+        let mut drops = Vec::with_capacity(self.drops.len());
+        for (i, d) in self.drops.iter().enumerate() {
+            let mut trace = read(d).map_err(|e| {
+                InvalidField::new(format!("drops[{i}].file"), format!("{}: {e}", d.file))
+            })?;
+            if let Some(p) = d.initial_gauge_pressure_pa {
+                trace.initial_gauge_pressure_pa = Some(p);
+            }
+            drops.push(LabelledDrop {
+                name: d.name.clone().unwrap_or_else(|| d.file.clone()),
+                impact: Impact {
+                    mass_kg: d.mass_kg,
+                    velocity_m_s: d.velocity_m_s,
+                    drop_height_m: d.drop_height_m,
+                },
+                trace,
+            });
+        }
+        let mut req = CalibrationRequest::new(self.rig.unwrap_or_default(), drops);
+        req.fit = self.fit;
+        if let Some(w) = self.window_s {
+            req.window_s = w;
+        }
+        if let Some(n) = self.starts {
+            req.starts = n;
+        }
+        Ok(req)
+    }
+}
+
 /// Whether the drops pin a parameter down.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]

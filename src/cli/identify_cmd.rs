@@ -41,6 +41,13 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         units,
     } = args;
 
+    // The strategy maps beside the response map (its folder's strategies/), so a lab map
+    // gets its own rig's recommendation.
+    let maps_dir = map
+        .as_ref()
+        .and_then(|p| p.parent().map(|d| d.to_path_buf()))
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or_else(|| PathBuf::from("maps"));
     let map = load_map(&map)?;
     let (input, input_warnings) =
         read_trace_file_with(&trace, sample_rate_hz, pressure_pa, &units)?;
@@ -56,9 +63,9 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
             FeatureSetArg::Waveform => FeatureSet::Waveform,
         },
     };
-    let service = impactometer::service::Service::new(
+    let service = impactometer::service::Service::with_strategy_maps(
         vec![map],
-        Some(load_strategy_map()?),
+        load_strategy_maps(&maps_dir)?,
         impactometer::service::Limits::local(),
     );
     let r = service

@@ -3,6 +3,7 @@
 //! file per command group; flags shared by several commands are one flattened struct
 //! ([`ImpactArgs`]).
 
+mod calibrate_cmd;
 mod identify_cmd;
 mod maps_cmd;
 mod serve_cmd;
@@ -74,6 +75,10 @@ pub enum Command {
     /// Identify the impact in a trace file and print the result (what `/v1/identify` answers,
     /// valve recommendation included): JSON, CSV (.csv) or UFF dataset 58/58b (.uff, .unv).
     Identify(identify_cmd::IdentifyArgs),
+    /// Fit the rig's parameters to a lab's labelled drops (model updating), write the fitted
+    /// rig and the report, plot measured against simulated force, and optionally build the
+    /// fitted rig's response map and strategy map (--build-maps ID).
+    Calibrate(calibrate_cmd::CalibrateArgs),
     /// Sensitivity studies of the identification (the seed's Figs. 12-16): CSV + SVG each.
     Study(study_cmd::StudyArgs),
     /// The ratio of stage-B to stage-A peak forces over a mass x drop-height grid (Figs. 4, 7).
@@ -142,6 +147,7 @@ pub fn run(cli: Cli) -> Result<(), String> {
         Command::Simulate(a) => simulate_cmd::simulate_command(a),
         Command::Map { command } => maps_cmd::run(command),
         Command::Identify(a) => identify_cmd::run(a),
+        Command::Calibrate(a) => calibrate_cmd::run(a),
         Command::Study(a) => study_cmd::run(a),
         Command::RatioMap(a) => simulate_cmd::ratio_map_command(a),
     }
@@ -276,6 +282,44 @@ pub fn read_trace_file_with(
 
 pub fn suffixed(prefix: &std::path::Path, ext: &str) -> PathBuf {
     PathBuf::from(format!("{}.{ext}", prefix.display()))
+}
+
+/// The strategy maps of a maps folder (`DIR/strategies/*.json`, sorted by name), with the
+/// embedded reference one when none of them was made for the reference rig.
+pub fn load_strategy_maps(
+    maps_dir: &std::path::Path,
+) -> Result<Vec<impactometer::strategy::map::StrategyMap>, String> {
+    use impactometer::strategy::map::StrategyMap;
+    let dir = maps_dir.join("strategies");
+    let mut files: Vec<PathBuf> = match std::fs::read_dir(&dir) {
+        Ok(rd) => rd
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.extension().is_some_and(|e| e == "json")
+                    && !p.to_string_lossy().ends_with(".part.json")
+            })
+            .collect(),
+        Err(_) => Vec::new(),
+    };
+    files.sort();
+    let mut out = Vec::new();
+    for f in files {
+        let bytes = std::fs::read(&f).map_err(|e| format!("{}: {e}", f.display()))?;
+        out.push(
+            StrategyMap::from_bytes(&bytes, &f.display().to_string()).map_err(|e| e.to_string())?,
+        );
+    }
+    let reference = Rig::default();
+    if !out
+        .iter()
+        .any(|m| impactometer::service::same_rig_but_charge(&m.rig, &reference))
+    {
+        out.push(
+            StrategyMap::from_bytes(EMBEDDED_STRATEGY_MAP, "embedded strategy map")
+                .map_err(|e| e.to_string())?,
+        );
+    }
+    Ok(out)
 }
 
 pub fn load_strategy_map() -> Result<impactometer::strategy::map::StrategyMap, String> {

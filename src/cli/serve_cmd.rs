@@ -268,18 +268,11 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
     if let Some(n) = identify_slots {
         config.identify_slots = n.max(1);
     }
-    let strategy = {
-        use impactometer::strategy::map::StrategyMap;
-        let path = maps.join("strategies").join("reference.json");
-        let m = match std::fs::read(&path) {
-            Ok(b) => StrategyMap::from_bytes(&b, &path.display().to_string()),
-            Err(_) => StrategyMap::from_bytes(EMBEDDED_STRATEGY_MAP, "embedded strategy map"),
-        }
-        .map_err(|e| e.to_string())?;
+    let strategies = load_strategy_maps(&maps)?;
+    for m in &strategies {
         tracing::info!(id = %m.id, checksum = %m.checksum, "strategy map loaded");
-        m
-    };
-    let state = impactometer::api::AppState::with_store(loaded, Some(strategy), config, store);
+    }
+    let state = impactometer::api::AppState::with_store(loaded, strategies, config, store);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

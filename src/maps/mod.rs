@@ -1035,7 +1035,7 @@ pub fn build_from_measurements(
             node % vs.len(),
         );
         return Err(BuildError(format!(
-            "the traces do not cover a full grid: none at {} Pa, {} kg, {} m/s",
+            "the traces do not cover a full grid: none at {} Pa, {} kg, {} m/s. Scattered drops are for calibration: `impactometer calibrate MANIFEST -o lab-rig.json` fits the rig to them (POST /v1/calibrations over HTTP), then `impactometer map build --rig lab-rig.json` builds the map by simulation",
             ps[ip], ms[im], vs[iv]
         )));
     }

@@ -1,0 +1,212 @@
+//! `calibrate`: fit the rig to a lab's labelled drops, then (optionally) build its maps.
+
+use super::*;
+use impactometer::calibrate::{self, Manifest, Parameter};
+use impactometer::study::plot::{line_plot, Series};
+
+/// Fit the rig's parameters to labelled drops (model updating) and write the fitted rig.
+///
+/// The manifest (JSON) lists the drops: {"drops": [{"file": "drop01.csv", "mass_kg": 30,
+/// "drop_height_m": 0.2 (or "velocity_m_s"), "initial_gauge_pressure_pa": 200000}, ...],
+/// "rig": {...} (optional starting rig), "fit": [{"path": "contact.stiffness_n_m"}, ...]
+/// (optional)}. Files (JSON, CSV, UFF 58/58b) are relative to the manifest.
+#[derive(Args)]
+pub struct CalibrateArgs {
+    /// The manifest.
+    pub manifest: PathBuf,
+    /// Starting rig (JSON, partial); overrides the manifest's.
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
+    /// A parameter to fit, PATH or PATH:LOWER:UPPER; repeat for several (default: the
+    /// bumper's stiffness and damping, the piston mass and the seal friction).
+    #[arg(long = "fit")]
+    pub fit: Vec<String>,
+    /// Compared window after contact (s, default 0.04).
+    #[arg(long)]
+    pub window_s: Option<f64>,
+    /// Starts of the optimisation (default 3).
+    #[arg(long)]
+    pub starts: Option<usize>,
+    /// Where to write the fitted rig (JSON; the starting rig with the fitted fields replaced).
+    #[arg(long, short)]
+    pub output: Option<PathBuf>,
+    /// Where to write the report (JSON; default: standard output).
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Folder for the overlay plots: measured, fitted and starting-rig force, one SVG per drop.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Then build the fitted rig's response map and strategy map under this id:
+    /// MAPS_DIR/ID.json and MAPS_DIR/strategies/ID.json, which `serve` and `identify` pick up.
+    #[arg(long)]
+    pub build_maps: Option<String>,
+    /// The maps folder for --build-maps.
+    #[arg(long, default_value = "maps")]
+    pub maps_dir: PathBuf,
+    /// Units of unlabelled UFF records.
+    #[command(flatten)]
+    pub units: UnitArgs,
+}
+
+pub fn run(a: CalibrateArgs) -> Result<(), String> {
+    let text = std::fs::read(&a.manifest).map_err(|e| format!("{}: {e}", a.manifest.display()))?;
+    let manifest =
+        Manifest::from_bytes(&text).map_err(|e| format!("{}: {e}", a.manifest.display()))?;
+    let base = a
+        .manifest
+        .parent()
+        .map(|p| p.to_path_buf())
+        .unwrap_or_default();
+    let mut req = manifest
+        .into_request(|d| {
+            let path = base.join(&d.file);
+            read_trace_file_with(&path, d.sample_rate_hz, d.initial_gauge_pressure_pa, &a.units)
+                .map(|(t, _)| t)
+                .map_err(|e| impactometer::InvalidField::new("file", e))
+        })
+        .map_err(|e| format!("{}: {e}", a.manifest.display()))?;
+    if a.rig.is_some() {
+        req.rig = read_rig(&a.rig)?;
+    }
+    if !a.fit.is_empty() {
+        req.fit = a
+            .fit
+            .iter()
+            .map(|s| Parameter::parse(s))
+            .collect::<Result<_, _>>()
+            .map_err(|e| format!("--fit: {e}"))?;
+    }
+    if let Some(w) = a.window_s {
+        req.window_s = w;
+    }
+    if let Some(n) = a.starts {
+        req.starts = n;
+    }
+    let t0 = std::time::Instant::now();
+    let rep = calibrate::calibrate(&req).map_err(|e| e.to_string())?;
+    eprintln!(
+        "calibrated {} parameters on {} drops in {:.1} s ({} simulations): reduced chi-square {:.3}",
+        rep.parameters.len(),
+        rep.drops.len(),
+        t0.elapsed().as_secs_f64(),
+        rep.simulations,
+        rep.reduced_chi_square
+    );
+    for p in &rep.parameters {
+        eprintln!(
+            "  {:<44} {:>12.5e} -> {:>12.5e}  +- {:<10} {}",
+            p.path,
+            p.initial,
+            p.value,
+            p.sigma.map_or("n/a".into(), |s| format!("{s:.2e}")),
+            match &p.reason {
+                None => "determined".to_string(),
+                Some(r) => format!("poorly determined: {r}"),
+            }
+        );
+    }
+    for w in &rep.warnings {
+        eprintln!("warning: {w}");
+    }
+    if let Some(o) = &a.output {
+        let mut s = serde_json::to_string_pretty(&rep.rig).map_err(|e| e.to_string())?;
+        s.push('\n');
+        write_atomically(o, s.as_bytes())?;
+        eprintln!("wrote the fitted rig to {}", o.display());
+    }
+    let mut s = serde_json::to_string_pretty(&rep).map_err(|e| e.to_string())?;
+    s.push('\n');
+    write_out(&a.report, &s)?;
+    if let Some(dir) = &a.plot {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        let fitted = calibrate::overlays(&req, &rep.rig).map_err(|e| e.to_string())?;
+        let start = calibrate::overlays(&req, &req.rig).ok();
+        for (k, o) in fitted.iter().enumerate() {
+            let pts = |y: &[f64]| -> Vec<(f64, f64)> {
+                o.time_ms.iter().copied().zip(y.iter().copied()).collect()
+            };
+            let mut series = vec![
+                Series {
+                    name: "measured".into(),
+                    points: pts(&o.measured_n),
+                },
+                Series {
+                    name: "simulated, fitted rig".into(),
+                    points: pts(&o.simulated_n),
+                },
+            ];
+            if let Some(s) = start.as_ref().and_then(|v| v.get(k)) {
+                series.push(Series {
+                    name: "simulated, starting rig".into(),
+                    points: pts(&s.simulated_n),
+                });
+            }
+            let svg = line_plot(
+                &format!("{} (residual {:.2} x noise)", o.name, rep.drops[k].residual_to_noise),
+                "time after t_ref (ms)",
+                "contact force (N)",
+                &series,
+            )?;
+            let f = dir.join(format!("drop-{k:02}.svg"));
+            std::fs::write(&f, svg).map_err(|e| format!("{}: {e}", f.display()))?;
+        }
+        eprintln!("wrote {} overlay plots to {}", fitted.len(), dir.display());
+    }
+    if let Some(id) = &a.build_maps {
+        build_maps(id, &rep.rig, &a.maps_dir)?;
+    }
+    Ok(())
+}
+
+/// The response map and the strategy map of `rig`, written into the maps folder.
+fn build_maps(id: &str, rig: &Rig, dir: &std::path::Path) -> Result<(), String> {
+    use impactometer::strategy::{
+        map::{StrategyGrid, StrategyMap},
+        StrategyOptions,
+    };
+    if !impactometer::service::valid_map_id(id) {
+        return Err(format!(
+            "--build-maps: got '{id}', accepted: 1 to 64 characters of a-z, 0-9, '-', '_'"
+        ));
+    }
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let cfg = identify::features::FeatureConfig::default();
+    let spec = SimulationSpec::reference(rig);
+    let t0 = std::time::Instant::now();
+    let bar = progress_bar(spec.scenarios(), "scenarios simulated")?;
+    let map = maps::build_from_simulation(
+        id,
+        "built by simulation of a calibrated rig (impactometer calibrate --build-maps)",
+        rig,
+        &cfg,
+        &spec,
+        || bar.inc(1),
+    )
+    .map_err(|e| e.to_string())?;
+    bar.finish();
+    let out = dir.join(format!("{id}.json"));
+    write_atomically(&out, &map.to_bytes().map_err(|e| e.to_string())?)?;
+    eprintln!(
+        "wrote {} ({}) in {:.1} s",
+        out.display(),
+        map.checksum,
+        t0.elapsed().as_secs_f64()
+    );
+    let grid = StrategyGrid::reference();
+    let n = grid.pressure_nodes_pa.len() * grid.mass_kg.count * grid.velocity_m_s.count;
+    let bar = progress_bar(n, "impacts optimised")?;
+    let t0 = std::time::Instant::now();
+    let sm = StrategyMap::build(id, rig, &StrategyOptions::default(), &grid, || bar.inc(1))?;
+    bar.finish();
+    let sdir = dir.join("strategies");
+    std::fs::create_dir_all(&sdir).map_err(|e| format!("{}: {e}", sdir.display()))?;
+    let out = sdir.join(format!("{id}.json"));
+    write_atomically(&out, &sm.to_bytes().map_err(|e| e.to_string())?)?;
+    eprintln!(
+        "wrote {} ({}) in {:.1} s",
+        out.display(),
+        sm.checksum,
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
