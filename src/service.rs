@@ -18,6 +18,7 @@ use std::sync::{Arc, RwLock};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use crate::calibrate::{CalibrateError, CalibrationReport, CalibrationRequest};
 use crate::error::{InvalidField, SimError};
 use crate::identify::features::FeatureConfig;
 use crate::identify::{self, FitVerdict, Identification, IdentifyError, Options, TraceInput};
@@ -49,6 +50,11 @@ pub struct Limits {
     pub map_pretrigger_s: (f64, f64),
     /// Highest sampling rate of a stream (Hz).
     pub max_stream_sample_rate_hz: f64,
+    /// Most labelled drops of one calibration.
+    pub max_calibration_drops: usize,
+    /// Most compared samples of one calibration, over all its drops (each drop's window,
+    /// baseline included): the memory and time a calibration holds grow with it.
+    pub max_calibration_samples: usize,
 }
 
 impl Default for Limits {
@@ -63,6 +69,8 @@ impl Default for Limits {
             map_sample_rate_hz: (1.0e3, 2.0e5),
             map_pretrigger_s: (0.0, 0.05),
             max_stream_sample_rate_hz: 2.0e5,
+            max_calibration_drops: 32,
+            max_calibration_samples: 300_000,
         }
     }
 }
@@ -77,6 +85,8 @@ impl Limits {
             max_maps: usize::MAX,
             max_build_memory_bytes: u64::MAX,
             max_stream_sample_rate_hz: identify::TRACE_RATE_RANGE_HZ.1,
+            max_calibration_drops: crate::calibrate::MAX_DROPS,
+            max_calibration_samples: usize::MAX,
             ..Limits::default()
         }
     }
@@ -255,6 +265,32 @@ pub struct BuildMapRequest {
     pub rig: Rig,
     /// Where the map comes from.
     pub source: MapSource,
+}
+
+/// A calibration's answer at the door: the report, and the maps built from the fitted rig
+/// when they were asked for.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct CalibrationOutcome {
+    /// The fitted rig and the report.
+    #[serde(flatten)]
+    pub report: CalibrationReport,
+    /// The maps built from the fitted rig (`build_maps`), loaded and ready for
+    /// `/v1/identify?map_id=...`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub maps: Option<BuiltMaps>,
+}
+
+/// The response map and strategy map built from a fitted rig.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct BuiltMaps {
+    /// The response map.
+    pub map: MapInfo,
+    /// The strategy map's id (the map's).
+    pub strategy_map_id: String,
+    /// The strategy map's checksum.
+    pub strategy_map_checksum: String,
 }
 
 /// The summary of a loaded map.
@@ -519,7 +555,8 @@ impl Service {
                 Some(rec)
             }
             None => {
-                let loaded: Vec<String> = self.strategy_maps().iter().map(|m| m.id.clone()).collect();
+                let loaded: Vec<String> =
+                    self.strategy_maps().iter().map(|m| m.id.clone()).collect();
                 identification.warnings.push(if loaded.is_empty() {
                     "no strategy map is loaded: no valve recommendation".into()
                 } else {
@@ -738,6 +775,117 @@ impl Service {
             }
         }
         .map_err(|e| ServiceError::Build(e.0))
+    }
+
+    /// Checks a calibration request against the caps before any work: the drops, their
+    /// compared samples, the id of the maps to build.
+    pub fn check_calibration(
+        &self,
+        req: &CalibrationRequest,
+        build_maps: Option<&str>,
+    ) -> Result<(), ServiceError> {
+        let l = &self.limits;
+        if req.drops.len() < 2 || req.drops.len() > l.max_calibration_drops {
+            return Err(InvalidField::new(
+                "drops",
+                format!(
+                    "got {} drops, accepted: 2 to {} here",
+                    req.drops.len(),
+                    l.max_calibration_drops
+                ),
+            )
+            .into());
+        }
+        // Each drop compares about (5 ms of baseline + window_s) of its samples.
+        let samples: f64 = req
+            .drops
+            .iter()
+            .map(|d| (req.window_s + 0.005) * d.trace.sample_rate_hz)
+            .sum();
+        if samples.is_finite() && samples > l.max_calibration_samples as f64 {
+            return Err(InvalidField::new(
+                "window_s",
+                format!(
+                    "(window_s + 5 ms) x sample_rate_hz over the drops gives {samples:.0} samples, accepted: at most {} here (fewer drops, a shorter window or a lower rate)",
+                    l.max_calibration_samples
+                ),
+            )
+            .into());
+        }
+        if let Some(id) = build_maps {
+            if !valid_map_id(id) {
+                return Err(InvalidField::new(
+                    "build_maps",
+                    "accepted: 1 to 64 characters of a-z, 0-9, '-', '_'",
+                )
+                .into());
+            }
+            let maps = self.maps.read().unwrap_or_else(|p| p.into_inner());
+            if maps.contains_key(id) {
+                return Err(ServiceError::Conflict(format!(
+                    "a map {id:?} is already loaded: choose another build_maps id"
+                )));
+            }
+            if maps.len() >= l.max_maps {
+                return Err(ServiceError::Conflict(format!(
+                    "the server holds its maximum of {} maps",
+                    l.max_maps
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Fits the rig to labelled drops ([`crate::calibrate`]); with `build_maps`, then builds
+    /// the fitted rig's response map (the reference map's grid, by simulation) and its
+    /// strategy map (the reference strategy grid), both under that id. Neither is loaded:
+    /// see [`Service::insert_map`] and [`Service::upsert_strategy_map`].
+    pub fn calibrate(
+        &self,
+        req: &CalibrationRequest,
+        build_maps: Option<&str>,
+    ) -> Result<(CalibrationReport, Option<(MapFile, StrategyMap)>), ServiceError> {
+        self.check_calibration(req, build_maps)?;
+        let report = crate::calibrate::calibrate(req).map_err(|e| match e {
+            CalibrateError::Invalid(f) => ServiceError::Invalid(f),
+            CalibrateError::Simulation(s) => ServiceError::Simulation(s),
+        })?;
+        let Some(id) = build_maps else {
+            return Ok((report, None));
+        };
+        let rig = report.rig;
+        let spec = SimulationSpec::reference(&rig);
+        let need =
+            spec.memory_budget_bytes(self.limits.build_threads, FeatureConfig::default().len());
+        if need > self.limits.max_build_memory_bytes {
+            return Err(ServiceError::Build(format!(
+                "the maps of the fitted rig would need about {} MiB, more than the {} MiB allowed here: build them with `impactometer map build --rig` and `strategy-map build --rig`",
+                need >> 20,
+                self.limits.max_build_memory_bytes >> 20
+            )));
+        }
+        let map = maps::build_from_simulation(
+            id,
+            &format!(
+                "built by simulation of a rig calibrated on {} labelled drops (reduced chi-square {:.3})",
+                report.drops.len(),
+                report.reduced_chi_square
+            ),
+            &rig,
+            &FeatureConfig::default(),
+            &spec,
+            || {},
+        )
+        .map_err(|e| ServiceError::Build(e.0))?;
+        let sm = StrategyMap::build(
+            id,
+            &rig,
+            &StrategyOptions::default(),
+            &crate::strategy::map::StrategyGrid::reference(),
+            || {},
+        )
+        .map_err(ServiceError::Build)?;
+        Ok((report, Some((map, sm))))
     }
 
     /// Loads `map`, replacing a loaded map of the same id (a map file that changed); refuses a

@@ -30,15 +30,9 @@ fn calibrate_builds_the_lab_maps_and_identify_then_recommends_from_them() {
         duration_s: 0.06,
         ..Measurement::default()
     };
-    let drops = validation::labelled_drops(
-        &truth,
-        8,
-        &[100e3, 300e3],
-        (15.0, 50.0),
-        (0.08, 0.4),
-        &meas,
-    )
-    .unwrap();
+    let drops =
+        validation::labelled_drops(&truth, 8, &[100e3, 300e3], (15.0, 50.0), (0.08, 0.4), &meas)
+            .unwrap();
     let mut entries = Vec::new();
     for (k, d) in drops.iter().enumerate() {
         // Half as CSV (no time column: the manifest gives the rate), half as JSON.
@@ -74,7 +68,12 @@ fn calibrate_builds_the_lab_maps_and_identify_then_recommends_from_them() {
     let out = bin()
         .arg("calibrate")
         .arg(dir.join("labelled.json"))
-        .args(["--fit", "contact.stiffness_n_m", "--fit", "contact.damping_n_s_m"])
+        .args([
+            "--fit",
+            "contact.stiffness_n_m",
+            "--fit",
+            "contact.damping_n_s_m",
+        ])
         .args(["--fit", "piston_mass_kg:0.5:10"])
         .arg("-o")
         .arg(dir.join("lab-rig.json"))
@@ -91,15 +90,27 @@ fn calibrate_builds_the_lab_maps_and_identify_then_recommends_from_them() {
     let fitted: Rig =
         serde_json::from_slice(&std::fs::read(dir.join("lab-rig.json")).unwrap()).unwrap();
     let rel = |a: f64, b: f64| ((a - b) / b).abs();
-    assert!(rel(fitted.contact.stiffness_n_m, truth.contact.stiffness_n_m) < 0.02, "{stderr}");
-    assert!(rel(fitted.contact.damping_n_s_m, truth.contact.damping_n_s_m) < 0.10, "{stderr}");
-    assert!(rel(fitted.piston_mass_kg, truth.piston_mass_kg) < 0.03, "{stderr}");
+    assert!(
+        rel(fitted.contact.stiffness_n_m, truth.contact.stiffness_n_m) < 0.02,
+        "{stderr}"
+    );
+    assert!(
+        rel(fitted.contact.damping_n_s_m, truth.contact.damping_n_s_m) < 0.10,
+        "{stderr}"
+    );
+    assert!(
+        rel(fitted.piston_mass_kg, truth.piston_mass_kg) < 0.03,
+        "{stderr}"
+    );
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["parameters"].as_array().unwrap().len(), 3);
     assert_eq!(report["parameters"][2]["lower"], 0.5);
     assert_eq!(report["drops"].as_array().unwrap().len(), 8);
-    assert!(report["drops"][0]["name"].as_str().unwrap().ends_with("drop-0.csv"));
+    assert!(report["drops"][0]["name"]
+        .as_str()
+        .unwrap()
+        .ends_with("drop-0.csv"));
     // One overlay per drop, with the three curves.
     for k in 0..8 {
         let svg = std::fs::read_to_string(dir.join(format!("plots/drop-{k:02}.svg"))).unwrap();
@@ -124,7 +135,11 @@ fn calibrate_builds_the_lab_maps_and_identify_then_recommends_from_them() {
         .arg(maps.join("lab.json"))
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(rel(v["mass_kg"].as_f64().unwrap(), 33.0) < 0.05, "{v}");
     assert_eq!(v["fit"]["verdict"], "good", "{v}");
@@ -177,6 +192,9 @@ fn map_build_from_scattered_traces_points_to_calibration() {
         .unwrap();
     assert!(!out.status.success());
     let e = String::from_utf8_lossy(&out.stderr);
-    assert!(e.contains("do not cover a full grid") && e.contains("impactometer calibrate"), "{e}");
+    assert!(
+        e.contains("do not cover a full grid") && e.contains("impactometer calibrate"),
+        "{e}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -419,6 +419,117 @@ pub async fn post_map(
     Ok((StatusCode::CREATED, Json(body)).into_response())
 }
 
+/// Query parameters of `POST /v1/calibrations`.
+#[derive(Debug, Clone, Default, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationQuery {
+    /// Then build the fitted rig's response map and strategy map under this id (1-64 of
+    /// a-z, 0-9, `-`, `_`), store them in the maps folder and load them: `/v1/identify` with
+    /// `map_id` then recommends from the lab rig's own strategy map.
+    pub build_maps: Option<String>,
+}
+
+/// Fit the rig's parameters to labelled drops (model updating): the fitted rig, 1-sigma
+/// uncertainties, correlations, a verdict per parameter and per-drop residuals. A bounded
+/// synchronous call on the simulation slots: at most `max_calibration_drops` drops and
+/// `max_calibration_samples` compared samples (README), within the request timeout; with
+/// `build_maps` the response map and the strategy map of the fitted rig are built as well
+/// (about ten seconds more on two cores). Needs the API key when the server has one.
+#[utoipa::path(
+    post, path = "/v1/calibrations", tag = "maps",
+    request_body(content = crate::calibrate::CalibrationRequest, description = "The starting rig, the labelled drops (impact and trace, with its initial_gauge_pressure_pa), the parameters to fit"),
+    params(CalibrationQuery, ("X-Api-Key" = Option<String>, Header, description = "The server's API key, when it has one")),
+    responses(
+        (status = 200, description = "The fitted rig and the report (and the maps built)", body = crate::service::CalibrationOutcome),
+        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "API key missing or wrong", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "A map with the build_maps id exists, or the server holds its maximum", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid request, or no drop could be simulated", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Overloaded or timed out", body = Problem, content_type = "application/problem+json"),
+        (status = 507, description = "The maps were built but could not be stored", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn post_calibration(
+    State(state): State<Arc<AppState>>,
+    uri: axum::http::Uri,
+    ApiJson(req): ApiJson<crate::calibrate::CalibrationRequest>,
+) -> Result<Json<crate::service::CalibrationOutcome>, ApiError> {
+    use crate::service::ServiceError;
+    let q = axum::extract::Query::<CalibrationQuery>::try_from_uri(&uri)
+        .map_err(|e| {
+            let text = e.body_text();
+            let what = text
+                .split_once("query string: ")
+                .map_or(text.as_str(), |(_, w)| w);
+            ApiError::invalid(
+                "build_maps",
+                format!("{what}; accepted parameters: build_maps"),
+            )
+        })?
+        .0;
+    let build = q.build_maps.clone();
+    state.service.check_calibration(&req, build.as_deref())?;
+    let st = state.clone();
+    let (report, built) = state
+        .compute(Work::Heavy, move || {
+            st.run_calibration(&req, build.as_deref())
+        })
+        .await?
+        .map_err(|e| match e {
+            ServiceError::Build(d) if !d.starts_with("cancelled") => {
+                ApiError::invalid("build_maps", d)
+            }
+            e => e.into(),
+        })?;
+    let maps = match built {
+        None => None,
+        Some((map, sm)) => {
+            let (id, checksum) = (map.id.clone(), map.checksum.clone());
+            // Stored (atomically) before they are served, as a built map is.
+            let (map, sm) = if state.maps_dir.is_some() {
+                let st = state.clone();
+                tokio::task::spawn_blocking(move || {
+                    let r = st
+                        .maps_dir
+                        .as_ref()
+                        .map(|d| d.write(&map).and_then(|_| d.write_strategy(&sm)));
+                    (map, sm, r)
+                })
+                .await
+                .map_err(|e| ApiError::internal(format!("writing the maps failed: {e}")))
+                .and_then(|(map, sm, r)| match r {
+                    Some(Err(e)) => Err(ApiError::storage(format!(
+                        "the maps were built but could not be written to the maps folder: {e}"
+                    ))),
+                    _ => Ok((map, sm)),
+                })?
+            } else {
+                state
+                    .built_in_memory
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .insert(id.clone());
+                (map, sm)
+            };
+            let info = state.service.insert_map(map)?;
+            let built = crate::service::BuiltMaps {
+                map: info,
+                strategy_map_id: sm.id.clone(),
+                strategy_map_checksum: sm.checksum.clone(),
+            };
+            state.service.upsert_strategy_map(sm);
+            state.metrics.set_maps_loaded(state.service.map_count());
+            tracing::info!(id = %id, checksum = %checksum, "calibrated rig's maps built and loaded");
+            Some(built)
+        }
+    };
+    super::memory::release_freed();
+    Ok(Json(crate::service::CalibrationOutcome { report, maps }))
+}
+
 /// The loaded map `id`, or 404 (a path names a resource: a missing one is not found, not an
 /// invalid field).
 fn loaded(state: &AppState, id: &str) -> Result<Arc<crate::maps::MapFile>, ApiError> {
@@ -599,7 +710,7 @@ pub async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {
         description = "On-line impact load identification for an instrumented pneumatic absorber: the striking mass and velocity from the first milliseconds of contact force, simulations of the rig, response maps. Errors are RFC 9457 problem+json.",
         license(name = "MIT OR Apache-2.0")
     ),
-    paths(identify, super::stream::stream, simulate, strategy, list_maps, get_map, get_map_file, post_map, delete_map, get_rig, healthz, readyz, metrics, openapi_json),
+    paths(identify, super::stream::stream, simulate, strategy, list_maps, get_map, get_map_file, post_map, delete_map, post_calibration, get_rig, healthz, readyz, metrics, openapi_json),
     components(schemas(Problem, super::stream::StreamStart)),
     tags(
         (name = "identification", description = "Mass and velocity from a measured trace"),

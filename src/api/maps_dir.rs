@@ -147,6 +147,19 @@ impl MapsDir {
         Ok(path)
     }
 
+    /// Writes a strategy map into the folder's `strategies/` atomically (where `serve` loads
+    /// strategy maps from at startup).
+    pub fn write_strategy(
+        &self,
+        sm: &crate::strategy::map::StrategyMap,
+    ) -> Result<PathBuf, String> {
+        let dir = self.dir.join("strategies");
+        std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        let path = dir.join(format!("{}.json", sm.id));
+        crate::store::write_atomically(&path, &sm.to_bytes().map_err(|e| e.to_string())?)?;
+        Ok(path)
+    }
+
     /// Removes the file of map `id`, if the folder holds one.
     pub fn remove(&self, id: &str) -> Result<bool, String> {
         let mut seen = self.seen.lock().unwrap_or_else(|p| p.into_inner());

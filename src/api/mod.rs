@@ -312,6 +312,28 @@ impl AppState {
 
     /// Runs a map build on the build pool (its own threads, so a build never takes the cores
     /// of the rayon pool other work uses), in the caller's cancellation scope.
+    /// A calibration (and its maps) on the map-build pool, in the request's cancellation
+    /// scope.
+    pub fn run_calibration(
+        &self,
+        req: &crate::calibrate::CalibrationRequest,
+        build_maps: Option<&str>,
+    ) -> Result<
+        (
+            crate::calibrate::CalibrationReport,
+            Option<(MapFile, crate::strategy::map::StrategyMap)>,
+        ),
+        crate::service::ServiceError,
+    > {
+        let token = cancel::current();
+        match &self.build_pool {
+            Some(pool) => pool.install(|| {
+                cancel::scope(token.as_ref(), || self.service.calibrate(req, build_maps))
+            }),
+            None => self.service.calibrate(req, build_maps),
+        }
+    }
+
     pub fn run_build(
         &self,
         req: crate::service::BuildMapRequest,
@@ -462,6 +484,11 @@ pub fn app(state: Arc<AppState>) -> Router {
                 .route_layer(middleware::from_fn_with_state(state.clone(), require_key)),
         )
         .route("/v1/maps/{id}/file", get(handlers::get_map_file))
+        .route(
+            "/v1/calibrations",
+            post(handlers::post_calibration)
+                .route_layer(middleware::from_fn_with_state(state.clone(), require_key)),
+        )
         .route("/v1/rig", get(handlers::get_rig))
         .route("/openapi.json", get(handlers::openapi_json))
         .route("/", get(web::index))

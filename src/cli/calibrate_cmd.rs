@@ -60,9 +60,14 @@ pub fn run(a: CalibrateArgs) -> Result<(), String> {
     let mut req = manifest
         .into_request(|d| {
             let path = base.join(&d.file);
-            read_trace_file_with(&path, d.sample_rate_hz, d.initial_gauge_pressure_pa, &a.units)
-                .map(|(t, _)| t)
-                .map_err(|e| impactometer::InvalidField::new("file", e))
+            read_trace_file_with(
+                &path,
+                d.sample_rate_hz,
+                d.initial_gauge_pressure_pa,
+                &a.units,
+            )
+            .map(|(t, _)| t)
+            .map_err(|e| impactometer::InvalidField::new("file", e))
         })
         .map_err(|e| format!("{}: {e}", a.manifest.display()))?;
     if a.rig.is_some() {
@@ -82,8 +87,24 @@ pub fn run(a: CalibrateArgs) -> Result<(), String> {
     if let Some(n) = a.starts {
         req.starts = n;
     }
+    if let Some(id) = &a.build_maps {
+        if !impactometer::service::valid_map_id(id) {
+            return Err(format!(
+                "--build-maps: got '{id}', accepted: 1 to 64 characters of a-z, 0-9, '-', '_'"
+            ));
+        }
+        eprintln!("calibrating, then building the response map and the strategy map '{id}' of the fitted rig (a minute or so on 2 cores)...");
+    }
     let t0 = std::time::Instant::now();
-    let rep = calibrate::calibrate(&req).map_err(|e| e.to_string())?;
+    // Through the library's door, as POST /v1/calibrations.
+    let service = impactometer::service::Service::new(
+        Vec::new(),
+        None,
+        impactometer::service::Limits::local(),
+    );
+    let (rep, built) = service
+        .calibrate(&req, a.build_maps.as_deref())
+        .map_err(|e| e.to_string())?;
     eprintln!(
         "calibrated {} parameters on {} drops in {:.1} s ({} simulations): reduced chi-square {:.3}",
         rep.parameters.len(),
@@ -142,7 +163,10 @@ pub fn run(a: CalibrateArgs) -> Result<(), String> {
                 });
             }
             let svg = line_plot(
-                &format!("{} (residual {:.2} x noise)", o.name, rep.drops[k].residual_to_noise),
+                &format!(
+                    "{} (residual {:.2} x noise)",
+                    o.name, rep.drops[k].residual_to_noise
+                ),
                 "time after t_ref (ms)",
                 "contact force (N)",
                 &series,
@@ -152,61 +176,26 @@ pub fn run(a: CalibrateArgs) -> Result<(), String> {
         }
         eprintln!("wrote {} overlay plots to {}", fitted.len(), dir.display());
     }
-    if let Some(id) = &a.build_maps {
-        build_maps(id, &rep.rig, &a.maps_dir)?;
+    if let Some((map, sm)) = built {
+        write_maps(&map, &sm, &a.maps_dir)?;
     }
     Ok(())
 }
 
-/// The response map and the strategy map of `rig`, written into the maps folder.
-fn build_maps(id: &str, rig: &Rig, dir: &std::path::Path) -> Result<(), String> {
-    use impactometer::strategy::{
-        map::{StrategyGrid, StrategyMap},
-        StrategyOptions,
-    };
-    if !impactometer::service::valid_map_id(id) {
-        return Err(format!(
-            "--build-maps: got '{id}', accepted: 1 to 64 characters of a-z, 0-9, '-', '_'"
-        ));
-    }
-    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let cfg = identify::features::FeatureConfig::default();
-    let spec = SimulationSpec::reference(rig);
-    let t0 = std::time::Instant::now();
-    let bar = progress_bar(spec.scenarios(), "scenarios simulated")?;
-    let map = maps::build_from_simulation(
-        id,
-        "built by simulation of a calibrated rig (impactometer calibrate --build-maps)",
-        rig,
-        &cfg,
-        &spec,
-        || bar.inc(1),
-    )
-    .map_err(|e| e.to_string())?;
-    bar.finish();
-    let out = dir.join(format!("{id}.json"));
-    write_atomically(&out, &map.to_bytes().map_err(|e| e.to_string())?)?;
-    eprintln!(
-        "wrote {} ({}) in {:.1} s",
-        out.display(),
-        map.checksum,
-        t0.elapsed().as_secs_f64()
-    );
-    let grid = StrategyGrid::reference();
-    let n = grid.pressure_nodes_pa.len() * grid.mass_kg.count * grid.velocity_m_s.count;
-    let bar = progress_bar(n, "impacts optimised")?;
-    let t0 = std::time::Instant::now();
-    let sm = StrategyMap::build(id, rig, &StrategyOptions::default(), &grid, || bar.inc(1))?;
-    bar.finish();
+/// The response map and the strategy map of the fitted rig, written into the maps folder
+/// (MAPS_DIR/ID.json and MAPS_DIR/strategies/ID.json).
+fn write_maps(
+    map: &MapFile,
+    sm: &impactometer::strategy::map::StrategyMap,
+    dir: &std::path::Path,
+) -> Result<(), String> {
     let sdir = dir.join("strategies");
     std::fs::create_dir_all(&sdir).map_err(|e| format!("{}: {e}", sdir.display()))?;
-    let out = sdir.join(format!("{id}.json"));
+    let out = dir.join(format!("{}.json", map.id));
+    write_atomically(&out, &map.to_bytes().map_err(|e| e.to_string())?)?;
+    eprintln!("wrote {} ({})", out.display(), map.checksum);
+    let out = sdir.join(format!("{}.json", sm.id));
     write_atomically(&out, &sm.to_bytes().map_err(|e| e.to_string())?)?;
-    eprintln!(
-        "wrote {} ({}) in {:.1} s",
-        out.display(),
-        sm.checksum,
-        t0.elapsed().as_secs_f64()
-    );
+    eprintln!("wrote {} ({})", out.display(), sm.checksum);
     Ok(())
 }
