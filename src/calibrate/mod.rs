@@ -48,8 +48,9 @@ use crate::solver::Tolerances;
 
 /// Above this relative 1-sigma a parameter is poorly determined.
 pub const POOR_RELATIVE_SIGMA: f64 = 0.1;
-/// Above this correlation (in magnitude) with another parameter, poorly determined.
-pub const POOR_CORRELATION: f64 = 0.95;
+/// Above this correlation (in magnitude) with another parameter, poorly determined: the drops
+/// then pin down a combination of the two, not each.
+pub const POOR_CORRELATION: f64 = 0.99;
 /// Most labelled drops in one calibration.
 pub const MAX_DROPS: usize = 64;
 /// Most fitted parameters.
