@@ -52,8 +52,10 @@ fn bench(c: &mut Criterion) {
         b.iter(|| {
             for d in &req.drops {
                 let (m, h) = (d.impact.mass_kg, d.impact.drop_height_m.unwrap_or(0.1));
-                let mut r = Rig::default();
-                r.initial_gauge_pressure_pa = d.trace.initial_gauge_pressure_pa.unwrap_or(0.0);
+                let r = Rig {
+                    initial_gauge_pressure_pa: d.trace.initial_gauge_pressure_pa.unwrap_or(0.0),
+                    ..Rig::default()
+                };
                 black_box(
                     simulate::run(
                         &r,
