@@ -544,6 +544,39 @@ fn read_range(force: &[f64], fs: f64, cfg: &FeatureConfig) -> (usize, usize) {
 
 /// Extracts the features from a force trace sampled at `fs` Hz.
 pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, IdentifyError> {
+    extract_with(force, fs, cfg, false)
+}
+
+/// The features a trace that ends inside the feature window already holds (the anytime
+/// identification's view of a stream so far): the first peak, t_ref and the bins complete
+/// before the trace ends; the other bins, the maximum, the integral and the second peak are
+/// NaN. An error until the first peak is confirmed. [`Features::complete_bins`] says how
+/// many bins are there.
+pub fn extract_partial(
+    force: &[f64],
+    fs: f64,
+    cfg: &FeatureConfig,
+) -> Result<Features, IdentifyError> {
+    extract_with(force, fs, cfg, true)
+}
+
+impl Features {
+    /// How many of the window's bins are complete (all of them for a full extraction).
+    pub fn complete_bins(&self) -> usize {
+        self.values
+            .iter()
+            .skip(F_BINS)
+            .take_while(|v| v.is_finite())
+            .count()
+    }
+}
+
+fn extract_with(
+    force: &[f64],
+    fs: f64,
+    cfg: &FeatureConfig,
+    partial: bool,
+) -> Result<Features, IdentifyError> {
     let n = force.len();
     let dt = 1.0 / fs;
     if n < 32 {
@@ -646,6 +679,12 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
     }
     let start_idx = t_ref_idx - cfg.lead_s * fs;
     let end_idx = start_idx + cfg.window_s * fs;
+    if partial && end_idx > (n - 1) as f64 {
+        return Ok(partial_features(
+            force, fs, cfg, t0, o, t_ref_idx, start_idx, p1_pos, p1, offset, sigma, baseline, pad,
+            fit_half,
+        ));
+    }
     if end_idx > (n - 1) as f64 {
         return Err(IdentifyError::TooShort(format!(
             "the trace ends {:.2} ms after the impact onset; the features need {:.2} ms",
@@ -714,6 +753,71 @@ pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, 
         noise_rms_n: sigma,
         baseline_samples: if baseline >= 8 { pad + baseline } else { 0 },
     })
+}
+
+/// The features of a trace that ends inside the window (see [`extract_partial`]).
+#[allow(clippy::too_many_arguments)]
+fn partial_features(
+    force: &[f64],
+    fs: f64,
+    cfg: &FeatureConfig,
+    t0: f64,
+    onset_idx: usize,
+    t_ref_idx: f64,
+    start_idx: f64,
+    p1_pos: f64,
+    p1: f64,
+    offset: f64,
+    sigma: f64,
+    baseline: usize,
+    pad: usize,
+    fit_half: usize,
+) -> Features {
+    let n = force.len();
+    let dt = 1.0 / fs;
+    let end_idx = start_idx + cfg.window_s * fs;
+    let bin_len = (end_idx - start_idx) / cfg.bins as f64;
+    // A bin is complete when the trace holds the sample after its end (the integral's
+    // linear interpolation reads it).
+    let last = (n - 1) as f64 - 1.0;
+    let cum = Cumulative::new(force, offset);
+    let bins: Vec<f64> = (0..cfg.bins)
+        .map(|b| {
+            let a = start_idx + b as f64 * bin_len;
+            if a + bin_len <= last && a >= 0.0 {
+                cum.integral(a, a + bin_len) / bin_len
+            } else {
+                f64::NAN
+            }
+        })
+        .collect();
+    // Complete bins form a prefix: a NaN bin ends the prefix.
+    let k = bins.iter().take_while(|v| v.is_finite()).count();
+    let bins: Vec<f64> = bins
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| if i < k { v } else { f64::NAN })
+        .collect();
+    let bin_samples = bin_len.max(1.0);
+    let fit_n = (2 * fit_half + 1) as f64;
+    let mut values = vec![p1, f64::NAN, f64::NAN, f64::NAN];
+    let mut sigmas = vec![sigma * (2.25 / fit_n).sqrt(), f64::NAN, f64::NAN, f64::NAN];
+    values.extend_from_slice(&bins);
+    sigmas.extend(std::iter::repeat_n(sigma / bin_samples.sqrt(), cfg.bins));
+    Features {
+        values,
+        sigmas,
+        onset_s: t0 + onset_idx as f64 * dt,
+        reference_s: t0 + t_ref_idx * dt,
+        window_start_s: t0 + start_idx * dt,
+        window_end_s: t0 + (start_idx + k as f64 * bin_len) * dt,
+        first_peak_s: t0 + p1_pos * dt,
+        second_peak_s: None,
+        second_peak_confirmed_s: None,
+        offset_n: offset,
+        noise_rms_n: sigma,
+        baseline_samples: if baseline >= 8 { pad + baseline } else { 0 },
+    }
 }
 
 #[cfg(test)]

@@ -9,6 +9,7 @@
 //! an identification needs of a map (a map file holds one, see `crate::maps`; this room does
 //! not depend on that one).
 
+pub mod anytime;
 pub mod features;
 pub mod peak_to_peak;
 pub mod response_map;
@@ -22,7 +23,7 @@ use crate::error::InvalidField;
 use crate::rig::Rig;
 use crate::rig::{drop_height_from_velocity, GRAVITY_M_S2};
 use features::{FeatureSet, Features};
-use response_map::Target;
+use response_map::{ResponseMap, Solution, Target};
 
 /// Why a trace could not be identified.
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -309,6 +310,10 @@ pub struct Identification {
     pub fit: Option<Fit>,
     /// Anything the user should know about this answer.
     pub warnings: Vec<String>,
+    /// The anytime decision (which rule fired, when, and the estimates on the way), when the
+    /// identification was asked to decide as early as the answer is good enough.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decision: Option<anytime::Decision>,
 }
 
 /// What a client can branch on: does the map's rig explain the trace?
@@ -456,7 +461,7 @@ pub struct Reference<'a> {
 /// map was built (`maps::uncertainty`), so that the one-sigma values mean what they say (the
 /// 2-sigma interval holds the truth in about 95% of impacts). The noise alone misses the map's
 /// interpolation error and, for peak-to-peak, how the noise moves the instants t01 and t11.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct UncertaintyCalibration {
     /// Factors on the response map's noise-derived one-sigma (mass, velocity), per feature set
     /// (waveform, peaks, max_integral).
@@ -469,6 +474,10 @@ pub struct UncertaintyCalibration {
     pub peak_to_peak_correlation: f64,
     /// Held-out impacts it was measured on.
     pub impacts: usize,
+    /// Factors (mass, velocity) on the noise-derived one-sigma of an anytime estimate over
+    /// k bins, at index k - 1 ([`anytime`]); empty in maps made before it existed.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub anytime: Vec<[f64; 2]>,
 }
 
 impl UncertaintyCalibration {
@@ -491,6 +500,48 @@ impl HasReference for Reference<'_> {
     fn reference(&self) -> Reference<'_> {
         *self
     }
+}
+
+/// The response map's answer for the features `idx` (measured values `measured`) of `feat`:
+/// the solution, the map's features there, and the covariance of (mass, velocity):
+/// (J^T Sigma^-1 J)^-1, scaled by the reduced chi-square when the residual exceeds what the
+/// noise explains, then by the map's calibration factors (mass, velocity) when given.
+pub(crate) fn response_map_solution(
+    rm: &ResponseMap,
+    pressure: f64,
+    idx: &[usize],
+    measured: &[f64],
+    feat: &Features,
+    common_scale: bool,
+    factor: Option<[f64; 2]>,
+) -> Result<(Solution, Vec<f64>, Matrix2<f64>), IdentifyError> {
+    let target = Target::new(idx, measured, common_scale);
+    let (sol, sens) = rm
+        .solve_with_sensitivity(pressure, &target)
+        .ok_or_else(|| {
+            IdentifyError::NotApplicable("the map has no valid node for these features".into())
+        })?;
+    let k = idx.len();
+    let (y, dm, dv) = (&sens.features, &sens.d_mass, &sens.d_velocity);
+    let mut fisher = Matrix2::zeros();
+    let mut chi2 = 0.0;
+    for j in 0..k {
+        let sigma = feat.sigmas[idx[j]].max(1e-4 * measured[j].abs()).max(1e-12);
+        let g = nalgebra::Vector2::new(dm[j], dv[j]) / sigma;
+        fisher += g * g.transpose();
+        let r = (measured[j] - y[j]) / sigma;
+        chi2 += r * r;
+    }
+    let dof = (k as f64 - 2.0).max(1.0);
+    let mut cov = fisher
+        .try_inverse()
+        .unwrap_or(Matrix2::from_diagonal_element(f64::INFINITY))
+        * (chi2 / dof).max(1.0);
+    if let Some([fm, fv]) = factor {
+        let d = Matrix2::new(fm, 0.0, 0.0, fv);
+        cov = d * cov * d;
+    }
+    Ok((sol, y.clone(), cov))
 }
 
 /// Identifies the impact in `input` with the reference data of `map`.
@@ -568,37 +619,19 @@ pub fn identify<M: HasReference + ?Sized>(
                     cfg.names()[idx[j]]
                 )));
             }
-            let target = Target::new(&idx, &measured, opts.feature_set.common_scale());
-            let (sol, sens) = rm
-                .solve_with_sensitivity(pressure, &target)
-                .ok_or_else(|| {
-                    IdentifyError::NotApplicable(
-                        "the map has no valid node for these features".into(),
-                    )
-                })?;
-            // Uncertainty: (J^T Sigma^-1 J)^-1, scaled by the reduced chi-square when the
-            // residual exceeds what the noise explains.
-            let k = idx.len();
-            let (y, dm, dv) = (&sens.features, &sens.d_mass, &sens.d_velocity);
-            let mut fisher = Matrix2::zeros();
-            let mut chi2 = 0.0;
-            for j in 0..k {
-                let sigma = feat.sigmas[idx[j]].max(1e-4 * measured[j].abs()).max(1e-12);
-                let g = nalgebra::Vector2::new(dm[j], dv[j]) / sigma;
-                fisher += g * g.transpose();
-                let r = (measured[j] - y[j]) / sigma;
-                chi2 += r * r;
-            }
-            let dof = (k as f64 - 2.0).max(1.0);
-            let mut cov = fisher
-                .try_inverse()
-                .unwrap_or(Matrix2::from_diagonal_element(f64::INFINITY))
-                * (chi2 / dof).max(1.0);
-            if let Some(c) = map.uncertainty {
-                let [fm, fv] = c.response_map[UncertaintyCalibration::set_index(opts.feature_set)];
-                let d = Matrix2::new(fm, 0.0, 0.0, fv);
-                cov = d * cov * d;
-            }
+            let factor = map
+                .uncertainty
+                .map(|c| c.response_map[UncertaintyCalibration::set_index(opts.feature_set)]);
+            let (sol, y, cov) = response_map_solution(
+                rm,
+                pressure,
+                &idx,
+                &measured,
+                &feat,
+                opts.feature_set.common_scale(),
+                factor,
+            )?;
+            let y = &y;
             let (energy, unc) = energy_and_uncertainty(sol.mass_kg, sol.velocity_m_s, &cov);
             let rchi2 = if opts.feature_set == FeatureSet::Waveform {
                 Some(reduced_chi_square(&idx, &measured, y, &feat))
@@ -641,6 +674,7 @@ pub fn identify<M: HasReference + ?Sized>(
                 features: feat,
                 fit,
                 warnings,
+                decision: None,
             })
         }
         _ => {
@@ -717,6 +751,7 @@ pub fn identify<M: HasReference + ?Sized>(
                 features: feat,
                 fit,
                 warnings,
+                decision: None,
             })
         }
     }

@@ -428,11 +428,12 @@ impl MapFile {
                 impacts: self.peak_to_peak.impacts,
                 mean_mass_error: round_sig(self.peak_to_peak.mean_mass_error),
             },
-            uncertainty: self.uncertainty.map(|u| UncertaintyCalibration {
+            uncertainty: self.uncertainty.as_ref().map(|u| UncertaintyCalibration {
                 response_map: u.response_map.map(|r| r.map(round_sig)),
                 peak_to_peak: u.peak_to_peak.map(|r| r.map(round_sig)),
                 peak_to_peak_correlation: round_sig(u.peak_to_peak_correlation),
                 impacts: u.impacts,
+                anytime: u.anytime.iter().map(|r| r.map(round_sig)).collect(),
             }),
             generation: self.generation.clone(),
             checksum: String::new(),

@@ -47,6 +47,8 @@ const SETS: [FeatureSet; 3] = [
 struct Sample {
     z: [Option<[f64; 2]>; 3],
     p2p: Option<([f64; 2], f64)>,
+    /// Anytime estimates: (bins, [mass z, velocity z]).
+    any: Vec<(usize, [f64; 2])>,
 }
 
 fn quantile(mut x: Vec<f64>, q: f64) -> Option<f64> {
@@ -123,7 +125,28 @@ pub fn calibrate(map: &MapFile) -> Option<UncertaintyCalibration> {
                         n,
                     )
                 });
-                Some(Sample { z, p2p })
+                let any = identify::anytime::path(
+                    &t,
+                    &identify::HasReference::reference(map),
+                    imp.pressure_pa,
+                )
+                .map(|es| {
+                    es.iter()
+                        .filter(|e| e.mass_sigma_kg > 0.0 && e.velocity_sigma_m_s > 0.0)
+                        .map(|e| {
+                            (
+                                e.bins,
+                                [
+                                    (e.mass_kg - imp.mass_kg).abs() / e.mass_sigma_kg,
+                                    (e.velocity_m_s - imp.velocity_m_s).abs()
+                                        / e.velocity_sigma_m_s,
+                                ],
+                            )
+                        })
+                        .collect()
+                })
+                .unwrap_or_default();
+                Some(Sample { z, p2p, any })
             })
         })
         .collect();
@@ -196,10 +219,30 @@ pub fn calibrate(map: &MapFile) -> Option<UncertaintyCalibration> {
     } else {
         0.0
     };
+    // Anytime: per number of bins, the factor that puts the 95th percentile of |z| at 2 (the
+    // waveform set's where too few estimates had that many bins).
+    let anytime: Vec<[f64; 2]> = (1..=map.features.bins)
+        .map(|k| {
+            let mut f = response_map[0];
+            for (q, fq) in f.iter_mut().enumerate() {
+                let zs: Vec<f64> = samples
+                    .iter()
+                    .flat_map(|s| s.any.iter().filter(|(b, _)| *b == k).map(|(_, z)| z[q]))
+                    .collect();
+                if zs.len() >= 40 {
+                    if let Some(p95) = quantile(zs, 0.95) {
+                        *fq = (p95 / 2.0).clamp(0.25, 50.0);
+                    }
+                }
+            }
+            f
+        })
+        .collect();
     Some(UncertaintyCalibration {
         response_map,
         peak_to_peak,
         peak_to_peak_correlation: corr,
         impacts: samples.len(),
+        anytime,
     })
 }

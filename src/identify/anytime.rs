@@ -1,0 +1,519 @@
+//! Anytime identification: an estimate with its uncertainty at every completed bin of the
+//! feature window, and a decision the moment a stopping rule holds.
+//!
+//! The waveform features make this natural: a prefix of the bins is a shorter window, and the
+//! response map holds every bin at every node, so the estimate after k bins solves Eq. 21 over
+//! the first peak and bins 0..k. Estimates are made on the trace as it stood at fixed
+//! instants after the causal trigger (every bin length; [`instants`]), with the extractor's
+//! view of that prefix ([`features::extract_partial`]): so the batch identifier and a stream
+//! that has delivered those samples make exactly the same estimates and the same decision.
+//!
+//! The stopping rule: decide at the first estimate whose 2-sigma relative uncertainty of the
+//! mass is at most `mass_tolerance` and of the velocity at most `velocity_tolerance`, or at
+//! the first one at or after `deadline_s` (time after contact), or when the window is
+//! complete, whichever comes first. The uncertainties are the map's calibrated ones for that
+//! number of bins ([`super::UncertaintyCalibration::anytime`]).
+
+use serde::{Deserialize, Serialize};
+
+use super::features::{self, FeatureConfig, Features, F_BINS, F_FIRST_PEAK};
+use super::{
+    energy_and_uncertainty, reduced_chi_square, response_map_solution, Fit, IdentifyError,
+    Reference, UncertaintyCalibration,
+};
+use crate::error::InvalidField;
+
+/// Fewest bins an estimate uses (with the first peak: three features for two unknowns).
+pub const MIN_BINS: usize = 2;
+
+fn default_mass_tolerance() -> f64 {
+    0.04
+}
+
+fn default_velocity_tolerance() -> f64 {
+    0.005
+}
+
+/// The stopping rule's settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct AnytimeOptions {
+    /// Decide once the 2-sigma relative uncertainty of the mass is at most this.
+    #[serde(default = "default_mass_tolerance")]
+    pub mass_tolerance: f64,
+    /// ... and that of the velocity at most this.
+    #[serde(default = "default_velocity_tolerance")]
+    pub velocity_tolerance: f64,
+    /// Decide at the first estimate at or after this time after contact (s), whatever the
+    /// uncertainty; default: when the window is complete.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deadline_s: Option<f64>,
+}
+
+impl Default for AnytimeOptions {
+    fn default() -> Self {
+        AnytimeOptions {
+            mass_tolerance: default_mass_tolerance(),
+            velocity_tolerance: default_velocity_tolerance(),
+            deadline_s: None,
+        }
+    }
+}
+
+impl AnytimeOptions {
+    /// Validates the settings; names the field.
+    pub fn validate(&self) -> Result<(), InvalidField> {
+        for (f, v) in [
+            ("mass_tolerance", self.mass_tolerance),
+            ("velocity_tolerance", self.velocity_tolerance),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= 1.0) {
+                return Err(InvalidField::new(
+                    f,
+                    format!("got {v}, accepted: (0, 1] (a relative 2-sigma uncertainty)"),
+                ));
+            }
+        }
+        if let Some(d) = self.deadline_s {
+            if !(d.is_finite() && d > 0.0 && d <= 1.0) {
+                return Err(InvalidField::new(
+                    "deadline_s",
+                    format!("got {d}, accepted: (0, 1] s after contact"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Which rule made the decision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum StopRule {
+    /// Both uncertainties within their tolerances.
+    Tolerance,
+    /// The deadline came first.
+    Deadline,
+    /// The window completed before either.
+    WindowComplete,
+}
+
+/// One estimate on the way.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Estimate {
+    /// When the data it uses were complete (s after contact).
+    pub time_s: f64,
+    /// Samples of the trace it saw (from the trace's first sample).
+    pub samples: usize,
+    /// Bins of the window it used.
+    pub bins: usize,
+    /// M1 (kg).
+    pub mass_kg: f64,
+    /// V0 (m/s).
+    pub velocity_m_s: f64,
+    /// One-sigma of the mass (kg), calibrated.
+    pub mass_sigma_kg: f64,
+    /// One-sigma of the velocity (m/s), calibrated.
+    pub velocity_sigma_m_s: f64,
+}
+
+impl Estimate {
+    /// Whether the tolerances of `o` hold.
+    pub fn within(&self, o: &AnytimeOptions) -> bool {
+        2.0 * self.mass_sigma_kg <= o.mass_tolerance * self.mass_kg
+            && 2.0 * self.velocity_sigma_m_s <= o.velocity_tolerance * self.velocity_m_s
+    }
+}
+
+/// The decision and the path that led to it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Decision {
+    /// Which rule fired.
+    pub rule: StopRule,
+    /// The decision instant (s after contact).
+    pub time_s: f64,
+    /// Bins the decision used.
+    pub bins: usize,
+    /// The settings it applied.
+    pub options: AnytimeOptions,
+    /// Every estimate up to and including the decision's.
+    pub estimates: Vec<Estimate>,
+}
+
+/// The sample counts (from the trace's first sample) at which estimates are made for a
+/// trigger at `trigger`: one bin length apart after the trigger, up to the samples the full
+/// window needs ([`features::samples_needed`]), which is the last.
+pub fn instants(trigger: usize, fs: f64, cfg: &FeatureConfig) -> Vec<usize> {
+    let bin = cfg.window_s / cfg.bins as f64 * fs;
+    let last = features::samples_needed(trigger, fs, cfg);
+    let mut out: Vec<usize> = (1..)
+        .map(|j| trigger + (j as f64 * bin).ceil() as usize)
+        .take_while(|&n| n < last)
+        .collect();
+    out.push(last);
+    out
+}
+
+/// One estimate on the first `prefix.len()` samples, if they hold more bins than `after`.
+pub fn estimate(
+    map: &Reference,
+    prefix: &[f64],
+    fs: f64,
+    pressure: f64,
+    after: usize,
+) -> Result<Option<(Estimate, Features)>, IdentifyError> {
+    let cfg = map.features;
+    let feat = match features::extract_partial(prefix, fs, cfg) {
+        Ok(f) => f,
+        // Not yet: the first peak is not confirmed, or the prefix is too early to tell an
+        // impact from the noise (the full trace's extraction judges those).
+        Err(
+            IdentifyError::TooShort(_) | IdentifyError::NoImpact(_) | IdentifyError::OnsetMissed(_),
+        ) => return Ok(None),
+        Err(e) => return Err(e),
+    };
+    let k = feat.complete_bins();
+    if k < MIN_BINS || k <= after {
+        return Ok(None);
+    }
+    let idx: Vec<usize> = std::iter::once(F_FIRST_PEAK)
+        .chain(F_BINS..F_BINS + k)
+        .collect();
+    let measured: Vec<f64> = idx.iter().map(|&i| feat.values[i]).collect();
+    let factor = map.uncertainty.map(|c| c.anytime_factor(k));
+    let (sol, _, cov) =
+        response_map_solution(map.map, pressure, &idx, &measured, &feat, false, factor)?;
+    let time_s = (prefix.len() - 1) as f64 / fs - feat.onset_s;
+    Ok(Some((
+        Estimate {
+            time_s,
+            samples: prefix.len(),
+            bins: k,
+            mass_kg: sol.mass_kg,
+            velocity_m_s: sol.velocity_m_s,
+            mass_sigma_kg: cov[(0, 0)].max(0.0).sqrt(),
+            velocity_sigma_m_s: cov[(1, 1)].max(0.0).sqrt(),
+        },
+        feat,
+    )))
+}
+
+/// The stopping rule over the estimates as they come: batch and stream feed it the same
+/// estimates and it makes the same decision.
+#[derive(Debug, Clone)]
+pub struct Anytime {
+    options: AnytimeOptions,
+    estimates: Vec<Estimate>,
+}
+
+impl Anytime {
+    /// A new rule with these settings.
+    pub fn new(options: AnytimeOptions) -> Anytime {
+        Anytime {
+            options,
+            estimates: Vec::new(),
+        }
+    }
+
+    /// The settings.
+    pub fn options(&self) -> &AnytimeOptions {
+        &self.options
+    }
+
+    /// Bins of the last estimate (0 before the first).
+    pub fn bins(&self) -> usize {
+        self.estimates.last().map_or(0, |e| e.bins)
+    }
+
+    /// Takes one estimate; the rule that fires on it, if one does (`last` when this is the
+    /// last instant, at which the window is complete).
+    pub fn offer(&mut self, e: Estimate, window_bins: usize, last: bool) -> Option<StopRule> {
+        self.estimates.push(e);
+        if e.within(&self.options) {
+            Some(StopRule::Tolerance)
+        } else if self.options.deadline_s.is_some_and(|d| e.time_s >= d) {
+            Some(StopRule::Deadline)
+        } else if last || e.bins >= window_bins {
+            Some(StopRule::WindowComplete)
+        } else {
+            None
+        }
+    }
+
+    /// The decision, once a rule fired.
+    pub fn decision(self, rule: StopRule) -> Decision {
+        let last = self.estimates.last().copied();
+        Decision {
+            rule,
+            time_s: last.map_or(f64::NAN, |e| e.time_s),
+            bins: last.map_or(0, |e| e.bins),
+            options: self.options,
+            estimates: self.estimates,
+        }
+    }
+}
+
+/// The decided estimate's identification fields: energy, uncertainty (with the calibrated
+/// covariance), fit of the features it used.
+pub(crate) fn finish(
+    map: &Reference,
+    pressure: f64,
+    feat: &Features,
+) -> Result<(super::response_map::Solution, f64, super::Uncertainty, Fit), IdentifyError> {
+    let k = feat.complete_bins();
+    let idx: Vec<usize> = std::iter::once(F_FIRST_PEAK)
+        .chain(F_BINS..F_BINS + k)
+        .collect();
+    let measured: Vec<f64> = idx.iter().map(|&i| feat.values[i]).collect();
+    let factor = map.uncertainty.map(|c| c.anytime_factor(k));
+    let (sol, y, cov) =
+        response_map_solution(map.map, pressure, &idx, &measured, feat, false, factor)?;
+    let (energy, unc) = energy_and_uncertainty(sol.mass_kg, sol.velocity_m_s, &cov);
+    let fit = Fit::of(reduced_chi_square(&idx, &measured, &y, feat));
+    Ok((sol, energy, unc, fit))
+}
+
+impl UncertaintyCalibration {
+    /// The factors (mass, velocity) on the noise-derived sigma of an estimate over `bins`
+    /// bins; the waveform set's when the map has no anytime calibration.
+    pub fn anytime_factor(&self, bins: usize) -> [f64; 2] {
+        bins.checked_sub(1)
+            .and_then(|i| self.anytime.get(i))
+            .copied()
+            .filter(|f| f[0].is_finite() && f[1].is_finite())
+            .unwrap_or(self.response_map[0])
+    }
+}
+
+/// Every estimate of `input` from the first to the full window (no stopping rule): what the
+/// uncertainty calibration of a map build measures.
+pub fn path(
+    input: &super::TraceInput,
+    map: &Reference,
+    pressure: f64,
+) -> Result<Vec<Estimate>, IdentifyError> {
+    let fs = input.sample_rate_hz;
+    let force = &input.force_n;
+    let Some(trigger) = features::trigger_index(force) else {
+        return Err(IdentifyError::NoImpact(
+            "the force never rises clearly above its noise".into(),
+        ));
+    };
+    let mut out: Vec<Estimate> = Vec::new();
+    for n in instants(trigger, fs, map.features) {
+        let n = n.min(force.len());
+        if let Some((e, _)) = estimate(
+            map,
+            &force[..n],
+            fs,
+            pressure,
+            out.last().map_or(0, |e| e.bins),
+        )? {
+            out.push(e);
+        }
+        if n == force.len() {
+            break;
+        }
+    }
+    Ok(out)
+}
+
+/// One impact's anytime identification as the samples come: the instants reached so far are
+/// estimated and offered to the stopping rule. The batch identifier advances it once over the
+/// whole trace, a stream at each [`super::stream::Event::Estimate`]; both make the same
+/// estimates and the same decision.
+#[derive(Debug, Clone)]
+pub struct Run {
+    rule: Anytime,
+    instants: Option<Vec<usize>>,
+    next: usize,
+    decided: Option<(StopRule, Features)>,
+}
+
+impl Run {
+    /// A run with these settings.
+    pub fn new(options: AnytimeOptions) -> Run {
+        Run {
+            rule: Anytime::new(options),
+            instants: None,
+            next: 0,
+            decided: None,
+        }
+    }
+
+    /// The rule that fired, once one has.
+    pub fn decided(&self) -> Option<StopRule> {
+        self.decided.as_ref().map(|d| d.0)
+    }
+
+    /// Estimates every instant the prefix `force` reaches (and not yet estimated), until the
+    /// rule fires; returns the new estimates.
+    pub fn advance(
+        &mut self,
+        map: &Reference,
+        force: &[f64],
+        fs: f64,
+        pressure: f64,
+    ) -> Result<Vec<Estimate>, IdentifyError> {
+        let mut out = Vec::new();
+        if self.decided.is_some() {
+            return Ok(out);
+        }
+        if self.instants.is_none() {
+            let Some(trigger) = features::trigger_index(force) else {
+                return Ok(out);
+            };
+            self.instants = Some(instants(trigger, fs, map.features));
+        }
+        let ns = self.instants.as_deref().unwrap_or_default();
+        while self.next < ns.len() && ns[self.next] <= force.len() {
+            let n = ns[self.next];
+            let last = self.next + 1 == ns.len();
+            self.next += 1;
+            if let Some((e, feat)) = estimate(map, &force[..n], fs, pressure, self.rule.bins())? {
+                out.push(e);
+                if let Some(r) = self.rule.offer(e, map.features.bins, last) {
+                    self.decided = Some((r, feat));
+                    break;
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// For a trace that ends before the window completes: decides on what the whole of
+    /// `force` holds (an estimate over every complete bin), when the rule has not fired.
+    pub fn conclude(
+        &mut self,
+        map: &Reference,
+        force: &[f64],
+        fs: f64,
+        pressure: f64,
+    ) -> Result<(), IdentifyError> {
+        if self.decided.is_some() {
+            return Ok(());
+        }
+        if let Some((e, feat)) = estimate(map, force, fs, pressure, self.rule.bins())? {
+            let r = self
+                .rule
+                .offer(e, map.features.bins, true)
+                .unwrap_or(StopRule::WindowComplete);
+            self.decided = Some((r, feat));
+        }
+        Ok(())
+    }
+
+    /// The identification at the decision (its estimate is the answer).
+    pub fn identification(
+        self,
+        map: &Reference,
+        pressure: f64,
+        pressure_source: &str,
+    ) -> Result<super::Identification, IdentifyError> {
+        let Some((stop, feat)) = self.decided else {
+            return Err(IdentifyError::TooShort(format!(
+                "the trace ends before {MIN_BINS} bins of the window are complete"
+            )));
+        };
+        let decision = self.rule.decision(stop);
+        let rm = map.map;
+        let (sol, energy, unc, fit) = finish(map, pressure, &feat)?;
+        let mut warnings = Vec::new();
+        if pressure_source == "map_default" {
+            warnings.push(format!(
+                "initial_gauge_pressure_pa not given: assumed the map rig's {} Pa",
+                map.rig.initial_gauge_pressure_pa
+            ));
+        }
+        if feat.baseline_samples == 0 {
+            warnings.push("no pre-trigger baseline: the force offset is assumed to be 0".into());
+        }
+        let eps_m = 1e-6 * (rm.mass.max() - rm.mass.min());
+        let eps_v = 1e-6 * (rm.velocity.max() - rm.velocity.min());
+        let boundary = super::Boundary {
+            mass_low: sol.mass_kg <= rm.mass.min() + eps_m,
+            mass_high: sol.mass_kg >= rm.mass.max() - eps_m,
+            velocity_low: sol.velocity_m_s <= rm.velocity.min() + eps_v,
+            velocity_high: sol.velocity_m_s >= rm.velocity.max() - eps_v,
+        };
+        if boundary.any() {
+            warnings.push(
+                "the answer sits on the map's boundary: the impact may lie outside the map".into(),
+            );
+        }
+        Ok(super::Identification {
+            method: super::Method::ResponseMap,
+            map_id: map.id.to_string(),
+            mass_kg: sol.mass_kg,
+            velocity_m_s: sol.velocity_m_s,
+            drop_height_m: crate::rig::drop_height_from_velocity(sol.velocity_m_s),
+            energy_j: energy,
+            uncertainty: unc,
+            residual: sol.residual,
+            boundary,
+            decision_time_s: decision.time_s,
+            onset_s: feat.onset_s,
+            initial_gauge_pressure_pa: pressure,
+            pressure_source: pressure_source.into(),
+            feature_set: Some(features::FeatureSet::Waveform),
+            features: feat,
+            fit: Some(fit),
+            warnings,
+            decision: Some(decision),
+        })
+    }
+}
+
+/// The pressure an anytime identification assumes and where it comes from; an error when it
+/// is outside the map (the anytime decision needs the response map).
+pub fn pressure_of(
+    input_pressure: Option<f64>,
+    map: &Reference,
+) -> Result<(f64, &'static str), IdentifyError> {
+    let rm = map.map;
+    let (pressure, source) = match input_pressure {
+        Some(p) => (p, "request"),
+        None => (map.rig.initial_gauge_pressure_pa, "map_default"),
+    };
+    let p_tol = 1e-6 * (1.0 + pressure.abs());
+    if !(pressure >= rm.pressure.min() - p_tol && pressure <= rm.pressure.max() + p_tol) {
+        return Err(IdentifyError::NotApplicable(format!(
+            "initial_gauge_pressure_pa {pressure} is outside map '{}' ({} to {} Pa): the anytime decision needs the response map",
+            map.id,
+            rm.pressure.min(),
+            rm.pressure.max()
+        )));
+    }
+    Ok((pressure, source))
+}
+
+/// The anytime identification of `input`: estimates at the instants of [`instants`] until
+/// the stopping rule of `any` holds; the answer is the decided estimate's, with the decision
+/// (rule, instant, path) attached. The response map's waveform features only.
+pub fn identify<M: super::HasReference + ?Sized>(
+    input: &super::TraceInput,
+    map: &M,
+    any: &AnytimeOptions,
+) -> Result<super::Identification, IdentifyError> {
+    let map = map.reference();
+    input.validate()?;
+    any.validate()?;
+    let fs = input.sample_rate_hz;
+    let (pressure, source) = pressure_of(input.initial_gauge_pressure_pa, &map)?;
+    let force = &input.force_n;
+    // The full extraction first: its verdicts on the trace (no impact, onset missed) are the
+    // batch identifier's; a trace too short for the window still decides on what it has.
+    if let Err(e @ (IdentifyError::NoImpact(_) | IdentifyError::OnsetMissed(_))) =
+        features::extract(force, fs, map.features)
+    {
+        return Err(e);
+    }
+    let mut run = Run::new(*any);
+    run.advance(&map, force, fs, pressure)?;
+    run.conclude(&map, force, fs, pressure)?;
+    run.identification(&map, pressure, source)
+}

@@ -1,0 +1,128 @@
+//! Anytime identification on held-out impacts over the map's range (random mass, height,
+//! pressure, pre-trigger and offset; seeded): when it decides, how right it is then, and
+//! whether its stated 2-sigma intervals hold the truth.
+
+use impactometer::identify::anytime::{self, AnytimeOptions, StopRule};
+use impactometer::maps::MapFile;
+use impactometer::validation::{default_impacts, measure, Measurement};
+
+fn map() -> MapFile {
+    MapFile::from_bytes(
+        &std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/maps/reference.json")).unwrap(),
+        "reference",
+    )
+    .unwrap()
+}
+
+struct Run {
+    time_ms: Vec<f64>,
+    mass_err: Vec<f64>,
+    vel_err: Vec<f64>,
+    mass_in: usize,
+    vel_in: usize,
+    rules: [usize; 3],
+    refused: usize,
+}
+
+fn run(m: &MapFile, n: usize, noise: f64, seed: u64) -> Run {
+    let mut r = Run {
+        time_ms: vec![],
+        mass_err: vec![],
+        vel_err: vec![],
+        mass_in: 0,
+        vel_in: 0,
+        rules: [0; 3],
+        refused: 0,
+    };
+    for (k, imp) in default_impacts(n, seed).iter().enumerate() {
+        let meas = Measurement {
+            force_noise: noise,
+            acceleration_noise: noise,
+            seed: seed * 1000 + k as u64,
+            ..Measurement::default()
+        };
+        let t = measure(&m.rig, imp, &meas, k).unwrap();
+        // A trace the batch identifier refuses too (3% noise can hide the onset) is counted.
+        let Ok(id) = anytime::identify(&t, m, &AnytimeOptions::default()) else {
+            assert!(impactometer::identify::identify(&t, m, &Default::default()).is_err());
+            r.refused += 1;
+            continue;
+        };
+        let d = id.decision.as_ref().unwrap();
+        r.time_ms.push(d.time_s * 1e3);
+        r.rules[match d.rule {
+            StopRule::Tolerance => 0,
+            StopRule::Deadline => 1,
+            StopRule::WindowComplete => 2,
+        }] += 1;
+        let em = (id.mass_kg - imp.mass_kg) / imp.mass_kg;
+        let ev = (id.velocity_m_s - imp.velocity_m_s) / imp.velocity_m_s;
+        r.mass_err.push(em.abs());
+        r.vel_err.push(ev.abs());
+        if (id.mass_kg - imp.mass_kg).abs() <= 2.0 * id.uncertainty.mass_kg {
+            r.mass_in += 1;
+        }
+        if (id.velocity_m_s - imp.velocity_m_s).abs() <= 2.0 * id.uncertainty.velocity_m_s {
+            r.vel_in += 1;
+        }
+        // The decision's estimate is the answer, and the path ends there.
+        let last = d.estimates.last().unwrap();
+        assert_eq!(last.mass_kg, id.mass_kg);
+        assert!(d.estimates.windows(2).all(|w| w[1].bins > w[0].bins));
+    }
+    r
+}
+
+fn median(x: &[f64]) -> f64 {
+    let mut v = x.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn mean(x: &[f64]) -> f64 {
+    x.iter().sum::<f64>() / x.len() as f64
+}
+
+fn worst(x: &[f64]) -> f64 {
+    x.iter().copied().fold(0.0, f64::max)
+}
+
+#[test]
+fn decides_early_and_its_intervals_hold_the_truth() {
+    let m = map();
+    let n = 150;
+    for (noise, seed) in [(0.01, 31u64), (0.03, 32)] {
+        let r = run(&m, n, noise, seed);
+        let done = r.mass_err.len();
+        assert!(r.refused * 100 <= n, "{} refused", r.refused);
+        let cm = r.mass_in as f64 / done as f64;
+        let cv = r.vel_in as f64 / done as f64;
+        eprintln!(
+            "noise {noise}: decision median {:.1} ms (max {:.1}); rules tolerance/deadline/window {:?}; mass error mean {:.2}%, worst {:.2}%; velocity mean {:.3}%, worst {:.3}%; 2-sigma coverage mass {:.1}%, velocity {:.1}%; refused {}",
+            median(&r.time_ms),
+            worst(&r.time_ms),
+            r.rules,
+            100.0 * mean(&r.mass_err),
+            100.0 * worst(&r.mass_err),
+            100.0 * mean(&r.vel_err),
+            100.0 * worst(&r.vel_err),
+            100.0 * cm,
+            100.0 * cv,
+            r.refused
+        );
+        assert!(
+            (0.90..=0.98).contains(&cm),
+            "mass coverage {cm} at noise {noise}"
+        );
+        assert!(
+            (0.90..=0.98).contains(&cv),
+            "velocity coverage {cv} at noise {noise}"
+        );
+        if noise == 0.01 {
+            assert!(median(&r.time_ms) <= 10.0, "decision median");
+            assert!(mean(&r.mass_err) <= 0.025, "mass mean");
+            assert!(worst(&r.mass_err) <= 0.08, "mass worst");
+            assert!(mean(&r.vel_err) <= 0.003, "velocity mean");
+        }
+    }
+}
