@@ -20,6 +20,7 @@ use thiserror::Error;
 
 use crate::calibrate::{CalibrateError, CalibrationReport, CalibrationRequest};
 use crate::error::{InvalidField, SimError};
+use crate::identify::anytime::AnytimeOptions;
 use crate::identify::features::FeatureConfig;
 use crate::identify::{self, FitVerdict, Identification, IdentifyError, Options, TraceInput};
 use crate::maps::{self, Generation, LabelledTrace, MapFile, SimulationSpec};
@@ -130,6 +131,9 @@ pub struct IdentifyOptions {
     /// What reading the trace's file gave to know (for example a record read in SI units
     /// because it had no unit label); they lead the identification's warnings.
     pub input_warnings: Vec<String>,
+    /// Decide as early as the answer is good enough ([`identify::anytime`]); `None`: at the
+    /// end of the feature window.
+    pub anytime: Option<AnytimeOptions>,
 }
 
 /// The identification with its valve recommendation.
@@ -450,7 +454,10 @@ impl Service {
         opts: &IdentifyOptions,
     ) -> Result<IdentifyOutcome, ServiceError> {
         let map = self.map(opts.map_id.as_deref())?;
-        let mut out = self.identify_with(&map, input, &opts.options)?;
+        let mut out = match &opts.anytime {
+            Some(any) => self.decide_with(&map, input, &opts.options, any)?,
+            None => self.identify_with(&map, input, &opts.options)?,
+        };
         if out
             .identification
             .fit
@@ -483,6 +490,37 @@ impl Service {
             w.extend(rest);
         }
         Ok(out)
+    }
+
+    /// Checks that the options allow an anytime decision (the response map's waveform
+    /// features) and its settings.
+    pub fn check_anytime(opts: &Options, any: &AnytimeOptions) -> Result<(), InvalidField> {
+        if opts.method == identify::Method::PeakToPeak
+            || opts.feature_set != identify::features::FeatureSet::Waveform
+        {
+            return Err(InvalidField::new(
+                "decide",
+                "anytime decides on the response map's waveform features: send method auto or response_map with feature_set waveform, or decide window",
+            ));
+        }
+        any.validate()
+    }
+
+    /// The anytime decision with a map already looked up, and its valve recommendation.
+    pub fn decide_with(
+        &self,
+        map: &MapFile,
+        input: &TraceInput,
+        opts: &Options,
+        any: &AnytimeOptions,
+    ) -> Result<IdentifyOutcome, IdentifyError> {
+        Service::check_anytime(opts, any)?;
+        let mut identification = identify::anytime::identify(input, map, any)?;
+        let valve_strategy = self.recommend(&map.rig, &mut identification);
+        Ok(IdentifyOutcome {
+            identification,
+            valve_strategy,
+        })
     }
 
     /// [`Service::identify`] with a map already looked up (a stream looks it up once).

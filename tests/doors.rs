@@ -29,16 +29,25 @@ fn cli(args: &[&str]) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-async fn over_the_stream(addr: std::net::SocketAddr, trace: &Value, method: &str) -> Value {
+async fn over_the_stream(
+    addr: std::net::SocketAddr,
+    trace: &Value,
+    method: &str,
+    decide: Option<&str>,
+) -> Value {
     let url = format!("ws://{addr}/v1/stream");
     let (mut ws, _) = tokio_tungstenite::connect_async(url.as_str())
         .await
         .unwrap();
     ws.send(Message::Text(
-        json!({"sample_rate_hz": trace["sample_rate_hz"], "channels": ["force_n", "piston_acceleration_m_s2"],
-               "initial_gauge_pressure_pa": trace["initial_gauge_pressure_pa"], "method": method})
-            .to_string()
-            .into(),
+        {
+            let mut start = json!({"sample_rate_hz": trace["sample_rate_hz"], "channels": ["force_n", "piston_acceleration_m_s2"],
+               "initial_gauge_pressure_pa": trace["initial_gauge_pressure_pa"], "method": method});
+            if let Some(d) = decide {
+                start["decide"] = json!(d);
+            }
+            start.to_string().into()
+        },
     ))
     .await
     .unwrap();
@@ -77,15 +86,19 @@ async fn over_the_stream(addr: std::net::SocketAddr, trace: &Value, method: &str
 async fn one_trace_gets_one_answer_through_every_door() {
     let srv = start(Config::default()).await;
     let trace: Value = serde_json::from_slice(&std::fs::read(FIXTURE).unwrap()).unwrap();
-    for (method, flag) in [
-        ("response_map", "response-map"),
-        ("peak_to_peak", "peak-to-peak"),
+    // The stream decides anytime by default with the response map (window with
+    // peak-to-peak); the CLI and HTTP are asked for the same, and for the window decision.
+    for (method, flag, decide) in [
+        ("response_map", "response-map", "anytime"),
+        ("response_map", "response-map", "window"),
+        ("peak_to_peak", "peak-to-peak", "window"),
     ] {
         // CLI.
-        let from_cli = cli(&["identify", "--method", flag, FIXTURE]);
+        let from_cli = cli(&["identify", "--method", flag, "--decide", decide, FIXTURE]);
         // HTTP.
         let mut body = trace.clone();
         body["method"] = json!(method);
+        body["decide"] = json!(decide);
         let r = send(
             srv.addr,
             "POST",
@@ -97,8 +110,14 @@ async fn one_trace_gets_one_answer_through_every_door() {
         assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
         let mut from_http = r.json();
         from_http.as_object_mut().unwrap().remove("compute_time_us");
-        // WebSocket.
-        let streamed = over_the_stream(srv.addr, &trace, method).await;
+        // WebSocket: the default for the method, or the window when asked.
+        let streamed = over_the_stream(
+            srv.addr,
+            &trace,
+            method,
+            (method == "response_map" && decide == "window").then_some("window"),
+        )
+        .await;
         let mut from_ws = streamed["identification"].clone();
         from_ws["valve_strategy"] = streamed["valve_strategy"].clone();
 
@@ -106,8 +125,92 @@ async fn one_trace_gets_one_answer_through_every_door() {
             from_http["valve_strategy"].is_object(),
             "a recommendation is expected: {from_http}"
         );
-        assert_eq!(from_cli, from_http, "CLI and HTTP differ ({method})");
-        assert_eq!(from_http, from_ws, "HTTP and WebSocket differ ({method})");
+        assert_eq!(
+            from_http["decision"].is_object(),
+            decide == "anytime",
+            "{from_http}"
+        );
+        assert_eq!(
+            from_cli, from_http,
+            "CLI and HTTP differ ({method}, {decide})"
+        );
+        assert_eq!(
+            from_http, from_ws,
+            "HTTP and WebSocket differ ({method}, {decide})"
+        );
     }
+    drop(srv.stop);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn anytime_settings_are_checked_at_every_door() {
+    let srv = start(Config::default()).await;
+    let trace: Value = serde_json::from_slice(&std::fs::read(FIXTURE).unwrap()).unwrap();
+    for (extra, field) in [
+        (
+            json!({"decide": "window", "mass_tolerance": 0.02}),
+            "decide",
+        ),
+        (json!({"mass_tolerance": 0.0}), "mass_tolerance"),
+        (json!({"deadline_s": -1.0}), "deadline_s"),
+        (
+            json!({"decide": "anytime", "method": "peak_to_peak"}),
+            "decide",
+        ),
+        (
+            json!({"decide": "anytime", "feature_set": "peaks"}),
+            "decide",
+        ),
+    ] {
+        let mut body = trace.clone();
+        for (k, v) in extra.as_object().unwrap() {
+            body[k] = v.clone();
+        }
+        let r = send(
+            srv.addr,
+            "POST",
+            "/v1/identify",
+            &[("Content-Type", "application/json")],
+            &serde_json::to_vec(&body).unwrap(),
+        )
+        .await;
+        let p = r.problem(422, "/problems/invalid-field");
+        assert_eq!(p["field"], field, "{extra}: {p}");
+    }
+    // A tolerance alone asks for the anytime decision; a deadline fires its own rule.
+    let mut body = trace.clone();
+    body["deadline_s"] = json!(0.0035);
+    body["mass_tolerance"] = json!(0.001);
+    let r = send(
+        srv.addr,
+        "POST",
+        "/v1/identify",
+        &[("Content-Type", "application/json")],
+        &serde_json::to_vec(&body).unwrap(),
+    )
+    .await;
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let v = r.json();
+    assert_eq!(v["decision"]["rule"], "deadline", "{v}");
+    assert!(v["decision"]["time_s"].as_f64().unwrap() >= 0.0035);
+    // The CLI names the flag.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_impactometer"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args([
+            "identify",
+            "--decide",
+            "window",
+            "--mass-tolerance",
+            "0.02",
+            FIXTURE,
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("--decide"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     drop(srv.stop);
 }

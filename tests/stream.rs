@@ -146,3 +146,66 @@ fn the_stream_reports_the_rest_of_the_impact_and_re_arms() {
         ids[1].1.mass_kg
     );
 }
+
+#[test]
+fn the_stream_makes_the_batch_anytime_estimates_and_decision() {
+    use identify::anytime::{self, AnytimeOptions, Run};
+    use identify::HasReference;
+    let m = map();
+    let reference = m.reference();
+    let mut decided_early = 0;
+    for (k, imp) in default_impacts(24, 17).iter().enumerate() {
+        let t = measure(&m.rig, imp, &Measurement::default(), k).unwrap();
+        let any = AnytimeOptions::default();
+        let batch = anytime::identify(&t, &m, &any).unwrap();
+        let bd = batch.decision.clone().unwrap();
+        let mut s = StreamIdentifier::new(t.sample_rate_hz, m.features, false, 1.0);
+        let mut run = Run::new(any);
+        let mut path = Vec::new();
+        let mut at = None;
+        for (i, &f) in t.force_n.iter().enumerate() {
+            match s.push(f, 0.0) {
+                Event::Estimate { .. } | Event::Ready { .. } => {
+                    path.extend(
+                        run.advance(
+                            &reference,
+                            s.force_buffer(),
+                            t.sample_rate_hz,
+                            imp.pressure_pa,
+                        )
+                        .unwrap(),
+                    );
+                    if run.decided().is_some() {
+                        s.decide_now();
+                        at = Some(i + 1);
+                        break;
+                    }
+                }
+                _ => {}
+            }
+        }
+        assert_eq!(path, bd.estimates, "impact {k}");
+        assert_eq!(run.decided(), Some(bd.rule));
+        // Deciding needs no sample after the decision's estimate.
+        assert_eq!(at, Some(bd.estimates.last().unwrap().samples), "impact {k}");
+        // The batch answer on the samples the stream had is the same decision.
+        let prefix = TraceInput {
+            force_n: t.force_n[..at.unwrap()].to_vec(),
+            piston_acceleration_m_s2: None,
+            ..t.clone()
+        };
+        let again = anytime::identify(&prefix, &m, &any).unwrap();
+        // (As JSON: the features not yet known are NaN, which is unequal to itself.)
+        assert_eq!(
+            serde_json::to_value(&again).unwrap(),
+            serde_json::to_value(&batch).unwrap()
+        );
+        if bd.rule == anytime::StopRule::Tolerance {
+            decided_early += 1;
+        }
+    }
+    assert!(
+        decided_early >= 12,
+        "{decided_early} of 24 decided before the window"
+    );
+}

@@ -11,6 +11,7 @@ use utoipa::{OpenApi, ToSchema};
 
 use super::error::{ApiError, ApiJson, Problem};
 use super::{AppState, Work};
+use crate::identify::anytime::Decide;
 use crate::identify::features::FeatureSet;
 use crate::identify::{Identification, Method as IdMethod, Options, TraceInput};
 use crate::rig::Rig;
@@ -48,6 +49,19 @@ pub struct IdentifyRequest {
     /// Map to use (default: the server's default map, `reference`).
     #[serde(default)]
     pub map_id: Option<String>,
+    /// `window` (default): decide at the end of the feature window; `anytime`: as early as
+    /// the stopping rule allows (the answer carries `decision`).
+    #[serde(default)]
+    pub decide: Option<Decide>,
+    /// Anytime: decide once the mass's 2-sigma relative uncertainty is at most this (0.04).
+    #[serde(default)]
+    pub mass_tolerance: Option<f64>,
+    /// Anytime: ... and the velocity's at most this (0.005).
+    #[serde(default)]
+    pub velocity_tolerance: Option<f64>,
+    /// Anytime: decide at the first estimate at or after this time after contact (s).
+    #[serde(default)]
+    pub deadline_s: Option<f64>,
 }
 
 /// The identification, with the server's compute time and the valve recommendation.
@@ -108,10 +122,18 @@ pub struct IdentifyQuery {
     /// Unit of UFF acceleration records without a unit label: `m/s^2` or `g` (default: m/s^2,
     /// with a warning).
     pub acceleration_units: Option<String>,
+    /// `window` (default) or `anytime`.
+    pub decide: Option<Decide>,
+    /// Anytime: the mass's 2-sigma relative tolerance (0.04).
+    pub mass_tolerance: Option<f64>,
+    /// Anytime: the velocity's (0.005).
+    pub velocity_tolerance: Option<f64>,
+    /// Anytime: the deadline after contact (s).
+    pub deadline_s: Option<f64>,
 }
 
 /// The query parameters [`IdentifyQuery`] accepts.
-const QUERY_PARAMS: [&str; 7] = [
+const QUERY_PARAMS: [&str; 11] = [
     "sample_rate_hz",
     "initial_gauge_pressure_pa",
     "method",
@@ -119,6 +141,10 @@ const QUERY_PARAMS: [&str; 7] = [
     "map_id",
     "force_units",
     "acceleration_units",
+    "decide",
+    "mass_tolerance",
+    "velocity_tolerance",
+    "deadline_s",
 ];
 
 /// The identify body in any accepted format: the trace, the options for the door, and the room
@@ -132,20 +158,41 @@ pub struct TraceBody {
     pub room: Option<super::memory::BodyRoom>,
 }
 
+/// When to decide, as the body or the query asks.
+struct DecideFields {
+    decide: Option<Decide>,
+    mass_tolerance: Option<f64>,
+    velocity_tolerance: Option<f64>,
+    deadline_s: Option<f64>,
+}
+
 fn options(
     map_id: Option<String>,
     method: Option<IdMethod>,
     feature_set: Option<FeatureSet>,
     input_warnings: Vec<String>,
-) -> IdentifyOptions {
-    IdentifyOptions {
-        map_id,
-        options: Options {
-            method: method.unwrap_or_default(),
-            feature_set: feature_set.unwrap_or_default(),
-        },
-        input_warnings,
+    d: DecideFields,
+) -> Result<IdentifyOptions, ApiError> {
+    let options = Options {
+        method: method.unwrap_or_default(),
+        feature_set: feature_set.unwrap_or_default(),
+    };
+    let anytime = crate::identify::anytime::resolve(
+        d.decide,
+        d.mass_tolerance,
+        d.velocity_tolerance,
+        d.deadline_s,
+        false,
+    )?;
+    if let Some(a) = &anytime {
+        crate::service::Service::check_anytime(&options, a)?;
     }
+    Ok(IdentifyOptions {
+        map_id,
+        options,
+        input_warnings,
+        anytime,
+    })
 }
 
 impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
@@ -171,7 +218,18 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
                     piston_acceleration_m_s2: r.piston_acceleration_m_s2,
                     initial_gauge_pressure_pa: r.initial_gauge_pressure_pa,
                 },
-                options: options(r.map_id, r.method, r.feature_set, Vec::new()),
+                options: options(
+                    r.map_id,
+                    r.method,
+                    r.feature_set,
+                    Vec::new(),
+                    DecideFields {
+                        decide: r.decide,
+                        mass_tolerance: r.mass_tolerance,
+                        velocity_tolerance: r.velocity_tolerance,
+                        deadline_s: r.deadline_s,
+                    },
+                )?,
                 room: None,
             });
         }
@@ -212,7 +270,18 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
         drop(bytes);
         Ok(TraceBody {
             input,
-            options: options(q.map_id, q.method, q.feature_set, warnings),
+            options: options(
+                q.map_id,
+                q.method,
+                q.feature_set,
+                warnings,
+                DecideFields {
+                    decide: q.decide,
+                    mass_tolerance: q.mass_tolerance,
+                    velocity_tolerance: q.velocity_tolerance,
+                    deadline_s: q.deadline_s,
+                },
+            )?,
             room,
         })
     }

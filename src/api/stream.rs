@@ -71,6 +71,20 @@ pub struct StreamStart {
     /// Feature set.
     #[serde(default)]
     pub feature_set: Option<FeatureSet>,
+    /// `anytime` (default with the response map's waveform features): `estimate` messages as
+    /// the bins complete and the decision the moment the stopping rule holds; `window`: one
+    /// decision when the feature window is complete.
+    #[serde(default)]
+    pub decide: Option<crate::identify::anytime::Decide>,
+    /// Anytime: decide once the mass's 2-sigma relative uncertainty is at most this (0.04).
+    #[serde(default)]
+    pub mass_tolerance: Option<f64>,
+    /// Anytime: ... and the velocity's at most this (0.005).
+    #[serde(default)]
+    pub velocity_tolerance: Option<f64>,
+    /// Anytime: decide at the first estimate at or after this time after contact (s).
+    #[serde(default)]
+    pub deadline_s: Option<f64>,
 }
 
 async fn close(mut socket: WebSocket, code: u16, reason: String) {
@@ -209,6 +223,43 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
         method: start.method.unwrap_or_default(),
         feature_set: start.feature_set.unwrap_or_default(),
     };
+    // Anytime by default where it applies (the response map's waveform features, a pressure
+    // inside the map); asked for explicitly, it must apply.
+    let applies = opts.method != Method::PeakToPeak
+        && opts.feature_set == FeatureSet::Waveform
+        && crate::identify::anytime::pressure_of(
+            start.initial_gauge_pressure_pa,
+            &crate::identify::HasReference::reference(map.as_ref()),
+        )
+        .is_ok();
+    let anytime = match crate::identify::anytime::resolve(
+        start.decide,
+        start.mass_tolerance,
+        start.velocity_tolerance,
+        start.deadline_s,
+        applies,
+    ) {
+        Ok(a) => a,
+        Err(e) => return close(socket, 1007, e.to_string()).await,
+    };
+    if let Some(a) = &anytime {
+        if let Err(e) = crate::service::Service::check_anytime(&opts, a) {
+            return close(socket, 1007, e.to_string()).await;
+        }
+        if let Err(e) = crate::identify::anytime::pressure_of(
+            start.initial_gauge_pressure_pa,
+            &crate::identify::HasReference::reference(map.as_ref()),
+        ) {
+            return close(socket, 1007, e.to_string()).await;
+        }
+    }
+    let pressure = crate::identify::anytime::pressure_of(
+        start.initial_gauge_pressure_pa,
+        &crate::identify::HasReference::reference(map.as_ref()),
+    )
+    .map(|p| p.0)
+    .unwrap_or(f64::NAN);
+    let mut run = anytime.map(crate::identify::anytime::Run::new);
     let fs = start.sample_rate_hz;
     let cfg = identify::extraction_config(&map.features, opts.method, opts.feature_set);
     let mut ident = StreamIdentifier::new(fs, cfg, with_accel, 0.1);
@@ -216,6 +267,7 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
     let ready = serde_json::json!({
         "type": "ready", "map_id": map.id, "sample_rate_hz": fs, "channels": start.channels,
         "samples_to_decide_after_trigger": crate::identify::features::samples_needed(0, fs, &cfg),
+        "decide": if anytime.is_some() { "anytime" } else { "window" }, "anytime": anytime,
     });
     if socket
         .send(Message::Text(ready.to_string().into()))
@@ -251,32 +303,67 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
             let event = ident.push(s[0], if ch == 2 { s[1] } else { 0.0 });
             let msg = match event {
                 Event::None => continue,
-                Event::Ready { sample_index } => {
-                    let onset_index = ident.buffer_start();
-                    let trace = ident.trace(start.initial_gauge_pressure_pa);
-                    let (st, m) = (state.clone(), map.clone());
-                    let result = state
-                        .compute(Work::Identify, move || {
-                            st.service.identify_with(&m, &trace, &opts)
-                        })
-                        .await
-                        .and_then(|r| r.map_err(ApiError::from));
-                    match result {
-                        Ok(out) => {
-                            let id = out.identification;
-                            state.metrics.identified(id.method);
-                            let onset = onset_index as f64 / fs + id.onset_s;
-                            serde_json::json!({
-                                "type": "identification", "sample_index": sample_index,
-                                "time_into_impact_s": sample_index as f64 / fs - onset,
-                                "identification": id, "valve_strategy": out.valve_strategy,
-                            })
-                        }
+                Event::Estimate { sample_index } => {
+                    let Some(r) = run.as_mut() else { continue };
+                    let reference = crate::identify::HasReference::reference(map.as_ref());
+                    let new = match r.advance(&reference, ident.force_buffer(), fs, pressure) {
+                        Ok(v) => v,
                         Err(e) => {
-                            let p = e.problem();
-                            serde_json::json!({"type": "not_identified", "sample_index": sample_index, "problem": p})
+                            let p = ApiError::from(e).problem();
+                            let msg = serde_json::json!({"type": "not_identified", "sample_index": sample_index, "problem": p});
+                            ident.decide_now();
+                            run = None;
+                            if socket
+                                .send(Message::Text(msg.to_string().into()))
+                                .await
+                                .is_err()
+                            {
+                                return;
+                            }
+                            continue;
+                        }
+                    };
+                    for e in &new {
+                        let msg = serde_json::json!({
+                            "type": "estimate", "sample_index": sample_index,
+                            "estimate": e,
+                        });
+                        if socket
+                            .send(Message::Text(msg.to_string().into()))
+                            .await
+                            .is_err()
+                        {
+                            return;
                         }
                     }
+                    if r.decided().is_none() {
+                        continue;
+                    }
+                    ident.decide_now();
+                    decide(
+                        &state,
+                        &map,
+                        &ident,
+                        &start,
+                        &opts,
+                        anytime.as_ref(),
+                        sample_index,
+                        fs,
+                    )
+                    .await
+                }
+                Event::Ready { sample_index } => {
+                    decide(
+                        &state,
+                        &map,
+                        &ident,
+                        &start,
+                        &opts,
+                        anytime.as_ref(),
+                        sample_index,
+                        fs,
+                    )
+                    .await
                 }
                 Event::ContactLost { sample_index } => {
                     serde_json::json!({"type": "contact_lost", "sample_index": sample_index, "time_s": sample_index as f64 / fs})
@@ -288,9 +375,13 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
                     sample_index,
                     peak_force_n,
                     peak_index,
-                } => serde_json::json!({
-                    "type": "impact_ended", "sample_index": sample_index, "peak_force_n": peak_force_n, "peak_time_s": peak_index as f64 / fs,
-                }),
+                } => {
+                    // The next impact decides afresh.
+                    run = anytime.map(crate::identify::anytime::Run::new);
+                    serde_json::json!({
+                        "type": "impact_ended", "sample_index": sample_index, "peak_force_n": peak_force_n, "peak_time_s": peak_index as f64 / fs,
+                    })
+                }
             };
             if socket
                 .send(Message::Text(msg.to_string().into()))
@@ -299,6 +390,47 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
             {
                 return;
             }
+        }
+    }
+}
+
+/// The decision message of one impact: the anytime decision (the batch identifier's on the
+/// buffered prefix, which makes the same estimates and the same decision) or the window's.
+#[allow(clippy::too_many_arguments)]
+async fn decide(
+    state: &Arc<AppState>,
+    map: &Arc<crate::maps::MapFile>,
+    ident: &StreamIdentifier,
+    start: &StreamStart,
+    opts: &Options,
+    anytime: Option<&crate::identify::anytime::AnytimeOptions>,
+    sample_index: u64,
+    fs: f64,
+) -> serde_json::Value {
+    let onset_index = ident.buffer_start();
+    let trace = ident.trace(start.initial_gauge_pressure_pa);
+    let (st, m, opts, any) = (state.clone(), map.clone(), *opts, anytime.copied());
+    let result = state
+        .compute(Work::Identify, move || match any {
+            Some(a) => st.service.decide_with(&m, &trace, &opts, &a),
+            None => st.service.identify_with(&m, &trace, &opts),
+        })
+        .await
+        .and_then(|r| r.map_err(ApiError::from));
+    match result {
+        Ok(out) => {
+            let id = out.identification;
+            state.metrics.identified(id.method);
+            let onset = onset_index as f64 / fs + id.onset_s;
+            serde_json::json!({
+                "type": "identification", "sample_index": sample_index,
+                "time_into_impact_s": sample_index as f64 / fs - onset,
+                "identification": id, "valve_strategy": out.valve_strategy,
+            })
+        }
+        Err(e) => {
+            let p = e.problem();
+            serde_json::json!({"type": "not_identified", "sample_index": sample_index, "problem": p})
         }
     }
 }

@@ -28,6 +28,25 @@ pub struct IdentifyArgs {
     /// Units of unlabelled UFF records.
     #[command(flatten)]
     pub units: UnitArgs,
+    /// When to decide: window (default, at the end of the feature window) or anytime (as
+    /// early as the stopping rule allows; the answer carries the decision and the estimates).
+    #[arg(long, value_enum)]
+    pub decide: Option<DecideArg>,
+    /// Anytime: decide once the mass's 2-sigma relative uncertainty is at most this (0.04).
+    #[arg(long)]
+    pub mass_tolerance: Option<f64>,
+    /// Anytime: ... and the velocity's at most this (0.005).
+    #[arg(long)]
+    pub velocity_tolerance: Option<f64>,
+    /// Anytime: decide at the first estimate at or after this time after contact (s).
+    #[arg(long)]
+    pub deadline_s: Option<f64>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum DecideArg {
+    Window,
+    Anytime,
 }
 
 pub fn run(args: IdentifyArgs) -> Result<(), String> {
@@ -39,7 +58,23 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         method,
         feature_set,
         units,
+        decide,
+        mass_tolerance,
+        velocity_tolerance,
+        deadline_s,
     } = args;
+    use impactometer::identify::anytime::{self, Decide};
+    let anytime = anytime::resolve(
+        decide.map(|d| match d {
+            DecideArg::Window => Decide::Window,
+            DecideArg::Anytime => Decide::Anytime,
+        }),
+        mass_tolerance,
+        velocity_tolerance,
+        deadline_s,
+        false,
+    )
+    .map_err(|e| format!("--{}", e.to_string().replace('_', "-")))?;
 
     // The strategy maps beside the response map (its folder's strategies/), so a lab map
     // gets its own rig's recommendation.
@@ -75,6 +110,7 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
                 map_id: None,
                 options: opts,
                 input_warnings,
+                anytime,
             },
         )
         .map_err(|e| e.to_string())?;

@@ -517,3 +517,49 @@ pub fn identify<M: super::HasReference + ?Sized>(
     run.conclude(&map, force, fs, pressure)?;
     run.identification(&map, pressure, source)
 }
+
+/// When to decide, as an entrance asks for it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum Decide {
+    /// At the end of the feature window (the batch default).
+    Window,
+    /// As early as the stopping rule allows (the stream's default).
+    Anytime,
+}
+
+/// The anytime settings an entrance's fields ask for: `decide` and the rule's three settings
+/// (any of which asks for `anytime`); `default_anytime` when neither says.
+pub fn resolve(
+    decide: Option<Decide>,
+    mass_tolerance: Option<f64>,
+    velocity_tolerance: Option<f64>,
+    deadline_s: Option<f64>,
+    default_anytime: bool,
+) -> Result<Option<AnytimeOptions>, InvalidField> {
+    let any_setting =
+        mass_tolerance.is_some() || velocity_tolerance.is_some() || deadline_s.is_some();
+    let on = match decide {
+        Some(Decide::Window) if any_setting => {
+            return Err(InvalidField::new(
+                "decide",
+                "window takes no mass_tolerance, velocity_tolerance or deadline_s: send decide anytime, or leave them out",
+            ))
+        }
+        Some(Decide::Window) => false,
+        Some(Decide::Anytime) => true,
+        None => any_setting || default_anytime,
+    };
+    if !on {
+        return Ok(None);
+    }
+    let d = AnytimeOptions::default();
+    let o = AnytimeOptions {
+        mass_tolerance: mass_tolerance.unwrap_or(d.mass_tolerance),
+        velocity_tolerance: velocity_tolerance.unwrap_or(d.velocity_tolerance),
+        deadline_s,
+    };
+    o.validate()?;
+    Ok(Some(o))
+}

@@ -25,6 +25,12 @@ pub enum Event {
         /// Index (since the stream started) of the sample that completed the features.
         sample_index: u64,
     },
+    /// An anytime instant ([`super::anytime::instants`]) was reached before the window
+    /// completed: advance an [`super::anytime::Run`] on [`StreamIdentifier::force_buffer`].
+    Estimate {
+        /// Index (since the stream started) of the sample that reached it.
+        sample_index: u64,
+    },
     /// Contact was lost after the decision (force below 2% of the largest force so far; regained
     /// above 5%).
     ContactLost {
@@ -76,6 +82,9 @@ pub struct StreamIdentifier {
     seen: u64,
     /// Stream index of `force[0]`.
     start: u64,
+    /// The anytime instants of the current impact (buffered sample counts), and the next.
+    instants: Vec<usize>,
+    next_instant: usize,
 }
 
 impl StreamIdentifier {
@@ -106,7 +115,20 @@ impl StreamIdentifier {
             peak: (f64::NEG_INFINITY, 0),
             seen: 0,
             start: 0,
+            instants: Vec::new(),
+            next_instant: 0,
         }
+    }
+
+    /// The buffered force samples of the current impact (from [`Self::buffer_start`]).
+    pub fn force_buffer(&self) -> &[f64] {
+        &self.force
+    }
+
+    /// Ends the current impact's identification now (an anytime decision came before the
+    /// window completed): the stream watches the rest of the impact, as after `Ready`.
+    pub fn decide_now(&mut self) {
+        self.decided = true;
     }
 
     /// Samples buffered for the current impact.
@@ -142,6 +164,8 @@ impl StreamIdentifier {
         self.pending = None;
         self.trigger = None;
         self.needed = usize::MAX;
+        self.instants.clear();
+        self.next_instant = 0;
         self.decided = false;
         self.in_contact = true;
         self.quiet = 0;
@@ -198,6 +222,10 @@ impl StreamIdentifier {
     fn fire(&mut self, i: usize) {
         self.trigger = Some(i);
         self.needed = features::samples_needed(i, self.fs, &self.cfg);
+        self.instants = super::anytime::instants(i, self.fs, &self.cfg);
+        // The last instant is the window's end: `Ready`.
+        self.instants.pop();
+        self.next_instant = 0;
     }
 
     /// Pushes one sample (force, and acceleration when the stream has that channel).
@@ -225,6 +253,9 @@ impl StreamIdentifier {
                     // (capacity >= 2 x what a decision needs).
                     self.trigger = Some(t.saturating_sub(from));
                     self.needed = self.needed.saturating_sub(from);
+                    for n in self.instants.iter_mut() {
+                        *n = n.saturating_sub(from);
+                    }
                 } else {
                     self.level = None;
                     self.base = 0;
@@ -249,6 +280,18 @@ impl StreamIdentifier {
             if n >= self.needed {
                 self.decided = true;
                 return Event::Ready {
+                    sample_index: index,
+                };
+            }
+            if self.next_instant < self.instants.len() && n >= self.instants[self.next_instant] {
+                // Every instant this sample reached (several when the trigger was confirmed
+                // late): one event; the run catches up on all of them.
+                while self.next_instant < self.instants.len()
+                    && n >= self.instants[self.next_instant]
+                {
+                    self.next_instant += 1;
+                }
+                return Event::Estimate {
                     sample_index: index,
                 };
             }
