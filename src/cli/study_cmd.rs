@@ -16,6 +16,9 @@ pub enum StudyName {
     ImpactParameters,
     /// The README's accuracy table (held-out impacts, every method and feature set).
     Accuracy,
+    /// Deciding early vs. deciding well: peak-force reduction against the decision instant,
+    /// and what the anytime identification knows then.
+    Decision,
     /// All of the above.
     All,
 }
@@ -91,6 +94,12 @@ pub fn run(args: StudyArgs) -> Result<(), String> {
     }
     if want(StudyName::Accuracy) {
         tables.push(st::accuracy(&map, impacts.max(200)));
+    }
+    if want(StudyName::Decision) {
+        let times: Vec<f64> = (0..=15).map(|i| 0.005 + 0.001 * i as f64).collect();
+        tables.push(impactometer::study::decision::reduction(&map, &times)?);
+        let fine: Vec<f64> = (0..=36).map(|i| 0.002 + 0.0005 * i as f64).collect();
+        tables.push(impactometer::study::decision::knowledge(&map, &fine, impacts.max(200)));
     }
     if want(StudyName::ImpactParameters) {
         let many = impactometer::study::identification::default_impacts(impacts * 2, 12);

@@ -1,5 +1,6 @@
 //! Parameter sweeps over the simulator and their figures.
 
+pub mod decision;
 pub mod identification;
 pub mod plot;
 pub mod ratio_map;
