@@ -684,7 +684,9 @@ async fn the_stream_identifies_while_samples_arrive_and_rejects_bad_frames() {
         let (mut ws, _) = tokio_tungstenite::connect_async(url.as_str())
             .await
             .unwrap();
-        let start_msg = json!({"sample_rate_hz": 50000.0, "channels": ["contact_force_n", "piston_acceleration_m_s2"], "initial_gauge_pressure_pa": 150000.0});
+        // The window decision (the anytime one, the stream's default, is checked in doors.rs
+        // and stream.rs): one message, the batch answer.
+        let start_msg = json!({"sample_rate_hz": 50000.0, "channels": ["contact_force_n", "piston_acceleration_m_s2"], "initial_gauge_pressure_pa": 150000.0, "decide": "window"});
         ws.send(Message::Text(start_msg.to_string().into()))
             .await
             .unwrap();

@@ -200,3 +200,66 @@ fn corrupt_strategy_maps_are_rejected_with_the_file_name() {
         .problem
         .contains("not a strategy map"));
 }
+
+/// The strategy maps of earlier decision instants shipped in maps/strategies/ are what
+/// `strategy-map build --decision-time-s` makes (byte for byte), and the service recommends
+/// from the one whose valve acts earliest at or after an identification's decision.
+#[test]
+fn the_act_time_strategy_maps_are_rebuilt_exactly_and_chosen_by_the_decision() {
+    use impactometer::service::{Limits, Service};
+    use impactometer::strategy::map::{StrategyGrid, StrategyMap};
+    use impactometer::strategy::StrategyOptions;
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/maps/strategies");
+    let mut loaded = Vec::new();
+    for (file, t) in [
+        ("reference-act-5ms", 0.005),
+        ("reference-act-7_5ms", 0.0075),
+        ("reference-act-10ms", 0.01),
+        ("reference-act-15ms", 0.015),
+    ] {
+        let bytes = std::fs::read(format!("{dir}/{file}.json")).unwrap();
+        let committed = StrategyMap::from_bytes(&bytes, file).unwrap();
+        assert_eq!(committed.options.decision_time_s, t, "{file}");
+        let opts = StrategyOptions {
+            decision_time_s: t,
+            ..StrategyOptions::default()
+        };
+        let built = StrategyMap::build(
+            file,
+            &impactometer::rig::Rig::default(),
+            &opts,
+            &StrategyGrid::reference(),
+            || {},
+        )
+        .unwrap();
+        assert!(
+            built.to_bytes().unwrap() == bytes,
+            "maps/strategies/{file}.json differs from `strategy-map build --id {file} --decision-time-s {t}`"
+        );
+        loaded.push(committed);
+    }
+    let reference = StrategyMap::from_bytes(
+        &std::fs::read(format!("{dir}/reference.json")).unwrap(),
+        "r",
+    )
+    .unwrap();
+    loaded.push(reference);
+    let svc = Service::with_strategy_maps(Vec::new(), loaded, Limits::local());
+    let rig = impactometer::rig::Rig::default();
+    for (decided, want) in [
+        (0.0042, 0.005),
+        (0.0066, 0.0075),
+        (0.0075, 0.0075),
+        (0.012, 0.015),
+        (0.0193, 0.0193),
+        (0.025, 0.0193),
+    ] {
+        let sm = svc.strategy_map_at(&rig, decided).unwrap();
+        assert_eq!(sm.options.decision_time_s, want, "decided at {decided}");
+    }
+    // The default options' map is the one /v1/strategy interpolates.
+    assert_eq!(
+        svc.strategy_map().unwrap().options,
+        StrategyOptions::default()
+    );
+}

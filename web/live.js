@@ -157,6 +157,11 @@ export class LiveReplay {
         this.sendDue();
         break;
       }
+      case "estimate": {
+        const e = m.estimate || {};
+        this.log("estimate", `after ${e.bins} bins, ${fmt(e.time_s * 1000, 2)} ms after contact: mass ${fmt(e.mass_kg, 1)} ± ${fmt(e.mass_sigma_kg, 1)} kg, velocity ${fmt(e.velocity_m_s, 3)} ± ${fmt(e.velocity_sigma_m_s, 3)} m/s`);
+        break;
+      }
       case "identification": {
         this.run.identified += 1;
         const id = m.identification || {};
@@ -165,6 +170,7 @@ export class LiveReplay {
         const dm = decimalsForSigma(u.mass_kg, 2), dv = decimalsForSigma(u.velocity_m_s, 3);
         const text = `mass ${fmt(id.mass_kg, dm)} ± ${fmt(u.mass_kg, dm)} kg, velocity ${fmt(id.velocity_m_s, dv)} ± ${fmt(u.velocity_m_s, dv)} m/s `
           + `(${id.method ? id.method.replace(/_/g, " ") : "?"}), decided at ${at(m.sample_index)}, ${fmt(m.time_into_impact_s * 1000, 2)} ms into the impact`
+          + (id.decision ? ` (rule: ${id.decision.rule.replace(/_/g, " ")}, ${id.decision.bins} bins)` : "")
           + (vs ? `; valve: ${vs.strategy.replace(/_/g, " ")}${vs.strategy !== "closed" ? ` (opening ${fmt(vs.opening, 3)})` : ""}` : "; no valve recommendation");
         const li = this.log("identification", text);
         li.dataset.mass = String(id.mass_kg);

@@ -15,6 +15,12 @@ pub enum StrategyMapCommand {
         /// Rig file (JSON, partial; default: the reference rig), e.g. a calibrated lab rig.
         #[arg(long)]
         rig: Option<PathBuf>,
+        /// When the valve may first act (s after contact): the decision instant the strategies
+        /// are optimised for (default 0.0193, the full feature window). The service picks, per
+        /// identification, the strategy map of its rig made for the earliest instant at or
+        /// after its decision.
+        #[arg(long)]
+        decision_time_s: Option<f64>,
         /// Which share of the grid to build.
         #[command(flatten)]
         shard: ShardArgs,
@@ -172,6 +178,7 @@ pub fn run(command: StrategyMapCommand) -> Result<(), String> {
             output,
             id,
             rig,
+            decision_time_s,
             shard,
         } => {
             use impactometer::strategy::{
@@ -179,6 +186,17 @@ pub fn run(command: StrategyMapCommand) -> Result<(), String> {
                 StrategyOptions,
             };
             let rig = read_rig(&rig)?;
+            let options = StrategyOptions {
+                decision_time_s: decision_time_s
+                    .unwrap_or(StrategyOptions::default().decision_time_s),
+                ..StrategyOptions::default()
+            };
+            options.validate(&rig).map_err(|e| {
+                format!(
+                    "--{}",
+                    e.to_string().replace("options.", "").replace('_', "-")
+                )
+            })?;
             let shard = shard.resolve()?;
             let grid = StrategyGrid::reference();
             let n = grid.pressure_nodes_pa.len() * grid.mass_kg.count * grid.velocity_m_s.count;
@@ -189,14 +207,7 @@ pub fn run(command: StrategyMapCommand) -> Result<(), String> {
                 std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
             }
             if let Some(sh) = shard {
-                let part = StrategyMap::build_shard(
-                    &id,
-                    &rig,
-                    &StrategyOptions::default(),
-                    &grid,
-                    sh,
-                    || bar.inc(1),
-                )?;
+                let part = StrategyMap::build_shard(&id, &rig, &options, &grid, sh, || bar.inc(1))?;
                 bar.finish();
                 write_atomically(&output, &part.to_bytes().map_err(|e| e.to_string())?)?;
                 eprintln!(
@@ -209,8 +220,7 @@ pub fn run(command: StrategyMapCommand) -> Result<(), String> {
                 );
                 return Ok(());
             }
-            let m =
-                StrategyMap::build(&id, &rig, &StrategyOptions::default(), &grid, || bar.inc(1))?;
+            let m = StrategyMap::build(&id, &rig, &options, &grid, || bar.inc(1))?;
             bar.finish();
             write_atomically(&output, &m.to_bytes().map_err(|e| e.to_string())?)?;
             eprintln!(

@@ -99,7 +99,11 @@ pub fn run(args: StudyArgs) -> Result<(), String> {
         let times: Vec<f64> = (0..=15).map(|i| 0.005 + 0.001 * i as f64).collect();
         tables.push(impactometer::study::decision::reduction(&map, &times)?);
         let fine: Vec<f64> = (0..=36).map(|i| 0.002 + 0.0005 * i as f64).collect();
-        tables.push(impactometer::study::decision::knowledge(&map, &fine, impacts.max(200)));
+        tables.push(impactometer::study::decision::knowledge(
+            &map,
+            &fine,
+            impacts.max(200),
+        ));
     }
     if want(StudyName::ImpactParameters) {
         let many = impactometer::study::identification::default_impacts(impacts * 2, 12);

@@ -428,10 +428,10 @@ class Suite:
 
     # 11c
     def test_live_unknown_message_listed(self):
-        """A message type the page does not know (e.g. a future `estimate`) is listed, not fatal.
+        """A message type the page does not know (one a later server may send) is listed, not fatal.
 
         Runs in a page of its own: the WebSocket route cannot be removed afterwards."""
-        future = {"type": "estimate", "sample_index": 42, "mass_kg": 30.0, "note": "from the test"}
+        future = {"type": "a_future_message", "sample_index": 42, "mass_kg": 30.0, "note": "from the test"}
 
         def handler(ws):
             server = ws.connect_to_server()
@@ -452,11 +452,13 @@ class Suite:
             p.set_input_files("#file-input", JSON_FIXTURE)
             wait_identified(p)
             p.click("#live-start")
-            p.wait_for_selector("#live-log li[data-type='estimate']", timeout=60000)
+            p.wait_for_selector("#live-log li[data-type='a_future_message']", timeout=60000)
             p.wait_for_selector("#live-log li[data-type='identification']", timeout=60000)
             p.wait_for_selector("#live-log li[data-type='closed']", timeout=60000)
-            text = p.inner_text("#live-log li[data-type='estimate']")
+            text = p.inner_text("#live-log li[data-type='a_future_message']")
             check("from the test" in text, "unknown message not shown in full: %r" % text)
+            # The anytime estimates before the decision are listed as such.
+            check(p.query_selector("#live-log li[data-type='estimate']") is not None, "no estimate listed")
             check(p.inner_text("#live-problem").strip() == "", "problem shown: %r" % p.inner_text("#live-problem"))
             csp = p.evaluate("window.__cspViolations || []")
             check(not csp, "CSP violations: %r" % csp)

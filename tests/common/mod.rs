@@ -130,8 +130,29 @@ pub fn strategy_map() -> impactometer::strategy::map::StrategyMap {
     impactometer::strategy::map::StrategyMap::from_bytes(&bytes, "strategy").unwrap()
 }
 
+/// Every strategy map shipped in maps/strategies/ (as `serve` loads them).
+pub fn strategy_maps() -> Vec<impactometer::strategy::map::StrategyMap> {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/maps/strategies");
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .collect();
+    files.sort();
+    files
+        .iter()
+        .map(|f| {
+            impactometer::strategy::map::StrategyMap::from_bytes(
+                &std::fs::read(f).unwrap(),
+                &f.display().to_string(),
+            )
+            .unwrap()
+        })
+        .collect()
+}
+
 pub async fn start(config: Config) -> Server {
-    let state = AppState::with_strategy(vec![reference()], Some(strategy_map()), config.clone());
+    let state = AppState::with_store(vec![reference()], strategy_maps(), config.clone(), None);
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
