@@ -51,6 +51,28 @@ fn bench(c: &mut Criterion) {
     g.bench_function("peak_to_peak_50ms_50kHz", |b| {
         b.iter(|| identify::identify(black_box(&trace), &map, &p2p).expect("identifies"))
     });
+    // Anytime (issue target: one estimate <= 20 us median): the estimate after the third bin,
+    // on the samples a stream has then, and the whole decision on the trace.
+    {
+        use impactometer::identify::anytime::{self, AnytimeOptions};
+        use impactometer::identify::HasReference;
+        let reference = map.reference();
+        let path = anytime::path(&trace, &reference, imp.pressure_pa).expect("estimates");
+        let third = path.iter().find(|e| e.bins == 3).expect("a 3-bin estimate");
+        let prefix = &trace.force_n[..third.samples];
+        g.bench_function("anytime_one_estimate_3_bins", |b| {
+            b.iter(|| {
+                anytime::estimate(&reference, black_box(prefix), 50_000.0, imp.pressure_pa, 0)
+                    .expect("estimates")
+            })
+        });
+        g.bench_function("anytime_decision_50ms_50kHz", |b| {
+            b.iter(|| {
+                anytime::identify(black_box(&trace), &map, &AnytimeOptions::default())
+                    .expect("decides")
+            })
+        });
+    }
     g.bench_function("feature_extraction_only", |b| {
         b.iter(|| {
             features::extract(black_box(&trace.force_n), 50_000.0, &map.features).expect("features")
