@@ -455,22 +455,38 @@ pub async fn post_map(
     let built = state
         .compute(Work::Heavy, move || st.run_build(req))
         .await??;
-    let (id, checksum) = (built.id.clone(), built.checksum.clone());
-    // Written into the maps folder (atomically) before it is served, so it survives a restart
-    // and other replicas sharing the folder load it too.
-    let built = if state.maps_dir.is_some() {
+    let body = store_and_load(&state, built, None).await?;
+    Ok((StatusCode::CREATED, Json(body)).into_response())
+}
+
+/// Stores a built map (and the strategy map of its rig, when there is one) in the maps folder,
+/// atomically, before serving them, so they survive a restart and other replicas sharing the
+/// folder load them too (in memory only when the server has no folder); then loads them.
+async fn store_and_load(
+    state: &Arc<AppState>,
+    map: crate::maps::MapFile,
+    strategy: Option<crate::strategy::map::StrategyMap>,
+) -> Result<MapInfo, ApiError> {
+    let (id, checksum) = (map.id.clone(), map.checksum.clone());
+    let (map, strategy) = if state.maps_dir.is_some() {
         let st = state.clone();
         tokio::task::spawn_blocking(move || {
-            let r = st.maps_dir.as_ref().map(|d| d.write(&built));
-            (built, r)
+            let r = st.maps_dir.as_ref().map(|d| {
+                d.write(&map)?;
+                match &strategy {
+                    Some(sm) => d.write_strategy(sm).map(|_| ()),
+                    None => Ok(()),
+                }
+            });
+            (map, strategy, r)
         })
         .await
         .map_err(|e| ApiError::internal(format!("writing the map failed: {e}")))
-        .and_then(|(built, r)| match r {
+        .and_then(|(map, strategy, r)| match r {
             Some(Err(e)) => Err(ApiError::storage(format!(
                 "the map was built but could not be written to the maps folder: {e}"
             ))),
-            _ => Ok(built),
+            _ => Ok((map, strategy)),
         })?
     } else {
         state
@@ -478,14 +494,17 @@ pub async fn post_map(
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .insert(id.clone());
-        built
+        (map, strategy)
     };
-    let body = state.service.insert_map(built)?;
+    let info = state.service.insert_map(map)?;
+    if let Some(sm) = strategy {
+        state.service.upsert_strategy_map(sm);
+    }
     // The build's traces are gone: give their memory back, as after a large body.
     super::memory::release_freed();
     state.metrics.set_maps_loaded(state.service.map_count());
     tracing::info!(id = %id, checksum = %checksum, "map built and loaded");
-    Ok((StatusCode::CREATED, Json(body)).into_response())
+    Ok(info)
 }
 
 /// Query parameters of `POST /v1/calibrations`.
@@ -556,43 +575,13 @@ pub async fn post_calibration(
     let maps = match built {
         None => None,
         Some((map, sm)) => {
-            let (id, checksum) = (map.id.clone(), map.checksum.clone());
-            // Stored (atomically) before they are served, as a built map is.
-            let (map, sm) = if state.maps_dir.is_some() {
-                let st = state.clone();
-                tokio::task::spawn_blocking(move || {
-                    let r = st
-                        .maps_dir
-                        .as_ref()
-                        .map(|d| d.write(&map).and_then(|_| d.write_strategy(&sm)));
-                    (map, sm, r)
-                })
-                .await
-                .map_err(|e| ApiError::internal(format!("writing the maps failed: {e}")))
-                .and_then(|(map, sm, r)| match r {
-                    Some(Err(e)) => Err(ApiError::storage(format!(
-                        "the maps were built but could not be written to the maps folder: {e}"
-                    ))),
-                    _ => Ok((map, sm)),
-                })?
-            } else {
-                state
-                    .built_in_memory
-                    .lock()
-                    .unwrap_or_else(|p| p.into_inner())
-                    .insert(id.clone());
-                (map, sm)
-            };
-            let info = state.service.insert_map(map)?;
-            let built = crate::service::BuiltMaps {
+            let (strategy_map_id, strategy_map_checksum) = (sm.id.clone(), sm.checksum.clone());
+            let info = store_and_load(&state, map, Some(sm)).await?;
+            Some(crate::service::BuiltMaps {
                 map: info,
-                strategy_map_id: sm.id.clone(),
-                strategy_map_checksum: sm.checksum.clone(),
-            };
-            state.service.upsert_strategy_map(sm);
-            state.metrics.set_maps_loaded(state.service.map_count());
-            tracing::info!(id = %id, checksum = %checksum, "calibrated rig's maps built and loaded");
-            Some(built)
+                strategy_map_id,
+                strategy_map_checksum,
+            })
         }
     };
     super::memory::release_freed();

@@ -348,7 +348,6 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
                         &opts,
                         anytime.as_ref(),
                         sample_index,
-                        fs,
                     )
                     .await
                 }
@@ -361,7 +360,6 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
                         &opts,
                         anytime.as_ref(),
                         sample_index,
-                        fs,
                     )
                     .await
                 }
@@ -405,8 +403,8 @@ async fn decide(
     opts: &Options,
     anytime: Option<&crate::identify::anytime::AnytimeOptions>,
     sample_index: u64,
-    fs: f64,
 ) -> serde_json::Value {
+    let fs = start.sample_rate_hz;
     let onset_index = ident.buffer_start();
     let trace = ident.trace(start.initial_gauge_pressure_pa);
     let (st, m, opts, any) = (state.clone(), map.clone(), *opts, anytime.copied());

@@ -857,6 +857,29 @@ impl Problem<'_> {
     }
 }
 
+/// Jacobi scaling of a normal matrix A: D = diag(A)^-1/2 (0 where the diagonal is 0) and
+/// D A D, whose diagonal is 1 (the unknowns span many orders of magnitude).
+fn jacobi(a: &DMatrix<f64>) -> (Vec<f64>, DMatrix<f64>) {
+    let q = a.nrows();
+    let d: Vec<f64> = (0..q)
+        .map(|k| {
+            let v = a[(k, k)];
+            if v > 0.0 {
+                1.0 / v.sqrt()
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let mut scaled = a.clone();
+    for i in 0..q {
+        for k in 0..q {
+            scaled[(i, k)] *= d[i] * d[k];
+        }
+    }
+    (d, scaled)
+}
+
 fn chi2(r: &[f64]) -> f64 {
     r.iter().map(|x| x * x).sum()
 }
@@ -899,22 +922,7 @@ fn levenberg_marquardt(
         // alignments in seconds, offsets in newtons), so the damped normal equations are
         // solved as (D A D + lambda I) z = -D g with D = diag(A)^-1/2, delta = D z
         // (Marquardt's scaling, well conditioned for the Cholesky factorisation).
-        let dscale: Vec<f64> = (0..q)
-            .map(|k| {
-                let v = a[(k, k)];
-                if v > 0.0 {
-                    1.0 / v.sqrt()
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        let mut scaled = a.clone();
-        for i in 0..q {
-            for k in 0..q {
-                scaled[(i, k)] *= dscale[i] * dscale[k];
-            }
-        }
+        let (dscale, scaled) = jacobi(&a);
         let sg = DVector::from_iterator(q, (0..q).map(|k| -g[k] * dscale[k]));
         let mut improved = false;
         let mut converged = false;
@@ -1184,22 +1192,7 @@ pub fn calibrate(req: &CalibrationRequest) -> Result<CalibrationReport, Calibrat
     // magnitude): a direction the traces do not see has no finite variance. The rig block of
     // the inverse marginalises the alignments and offsets.
     let q = p + 2 * nd;
-    let dscale: Vec<f64> = (0..q)
-        .map(|k| {
-            let v = afull[(k, k)];
-            if v > 0.0 {
-                1.0 / v.sqrt()
-            } else {
-                0.0
-            }
-        })
-        .collect();
-    let mut scaled = afull.clone();
-    for i in 0..q {
-        for k in 0..q {
-            scaled[(i, k)] *= dscale[i] * dscale[k];
-        }
-    }
+    let (dscale, scaled) = jacobi(&afull);
     let mut covfull = scaled
         .svd(true, true)
         .pseudo_inverse(1e-12)

@@ -180,13 +180,7 @@ pub fn estimate(
     if k < MIN_BINS || k <= after {
         return Ok(None);
     }
-    let idx: Vec<usize> = std::iter::once(F_FIRST_PEAK)
-        .chain(F_BINS..F_BINS + k)
-        .collect();
-    let measured: Vec<f64> = idx.iter().map(|&i| feat.values[i]).collect();
-    let factor = map.uncertainty.map(|c| c.anytime_factor(k));
-    let (sol, _, cov) =
-        response_map_solution(map.map, pressure, &idx, &measured, &feat, false, factor)?;
+    let (sol, _, cov, _) = solve_prefix(map, pressure, &feat)?;
     let time_s = (prefix.len() - 1) as f64 / fs - feat.onset_s;
     Ok(Some((
         Estimate {
@@ -257,13 +251,23 @@ impl Anytime {
     }
 }
 
-/// The decided estimate's identification fields: energy, uncertainty (with the calibrated
-/// covariance), fit of the features it used.
-pub(crate) fn finish(
+/// The response map's answer over the first peak and the complete bins of `feat`, with the
+/// map's calibrated covariance for that many bins, the map's features there, and the feature
+/// indices and values used.
+#[allow(clippy::type_complexity)]
+fn solve_prefix(
     map: &Reference,
     pressure: f64,
     feat: &Features,
-) -> Result<(super::response_map::Solution, f64, super::Uncertainty, Fit), IdentifyError> {
+) -> Result<
+    (
+        super::response_map::Solution,
+        Vec<f64>,
+        nalgebra::Matrix2<f64>,
+        (Vec<usize>, Vec<f64>),
+    ),
+    IdentifyError,
+> {
     let k = feat.complete_bins();
     let idx: Vec<usize> = std::iter::once(F_FIRST_PEAK)
         .chain(F_BINS..F_BINS + k)
@@ -272,6 +276,17 @@ pub(crate) fn finish(
     let factor = map.uncertainty.map(|c| c.anytime_factor(k));
     let (sol, y, cov) =
         response_map_solution(map.map, pressure, &idx, &measured, feat, false, factor)?;
+    Ok((sol, y, cov, (idx, measured)))
+}
+
+/// The decided estimate's identification fields: energy, uncertainty (with the calibrated
+/// covariance), fit of the features it used.
+pub(crate) fn finish(
+    map: &Reference,
+    pressure: f64,
+    feat: &Features,
+) -> Result<(super::response_map::Solution, f64, super::Uncertainty, Fit), IdentifyError> {
+    let (sol, y, cov, (idx, measured)) = solve_prefix(map, pressure, feat)?;
     let (energy, unc) = energy_and_uncertainty(sol.mass_kg, sol.velocity_m_s, &cov);
     let fit = Fit::of(reduced_chi_square(&idx, &measured, &y, feat));
     Ok((sol, energy, unc, fit))
@@ -432,19 +447,7 @@ impl Run {
         if feat.baseline_samples == 0 {
             warnings.push("no pre-trigger baseline: the force offset is assumed to be 0".into());
         }
-        let eps_m = 1e-6 * (rm.mass.max() - rm.mass.min());
-        let eps_v = 1e-6 * (rm.velocity.max() - rm.velocity.min());
-        let boundary = super::Boundary {
-            mass_low: sol.mass_kg <= rm.mass.min() + eps_m,
-            mass_high: sol.mass_kg >= rm.mass.max() - eps_m,
-            velocity_low: sol.velocity_m_s <= rm.velocity.min() + eps_v,
-            velocity_high: sol.velocity_m_s >= rm.velocity.max() - eps_v,
-        };
-        if boundary.any() {
-            warnings.push(
-                "the answer sits on the map's boundary: the impact may lie outside the map".into(),
-            );
-        }
+        let boundary = super::Boundary::on_map(rm, sol.mass_kg, sol.velocity_m_s, &mut warnings);
         Ok(super::Identification {
             method: super::Method::ResponseMap,
             map_id: map.id.to_string(),

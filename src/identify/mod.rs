@@ -265,6 +265,24 @@ pub struct Boundary {
 }
 
 impl Boundary {
+    /// Where a response-map answer (m, v) sits on `rm`'s ranges; warns when on a side.
+    pub(crate) fn on_map(rm: &ResponseMap, m: f64, v: f64, warnings: &mut Vec<String>) -> Boundary {
+        let eps_m = 1e-6 * (rm.mass.max() - rm.mass.min());
+        let eps_v = 1e-6 * (rm.velocity.max() - rm.velocity.min());
+        let b = Boundary {
+            mass_low: m <= rm.mass.min() + eps_m,
+            mass_high: m >= rm.mass.max() - eps_m,
+            velocity_low: v <= rm.velocity.min() + eps_v,
+            velocity_high: v >= rm.velocity.max() - eps_v,
+        };
+        if b.any() {
+            warnings.push(
+                "the answer sits on the map's boundary: the impact may lie outside the map".into(),
+            );
+        }
+        b
+    }
+
     /// True when any side is touched.
     pub fn any(&self) -> bool {
         self.mass_low || self.mass_high || self.velocity_low || self.velocity_high
@@ -639,20 +657,7 @@ pub fn identify<M: HasReference + ?Sized>(
                 assess_fit(rm, cfg, pressure, &feat)
             };
             let fit = rchi2.map(Fit::of);
-            let eps_m = 1e-6 * (rm.mass.max() - rm.mass.min());
-            let eps_v = 1e-6 * (rm.velocity.max() - rm.velocity.min());
-            let boundary = Boundary {
-                mass_low: sol.mass_kg <= rm.mass.min() + eps_m,
-                mass_high: sol.mass_kg >= rm.mass.max() - eps_m,
-                velocity_low: sol.velocity_m_s <= rm.velocity.min() + eps_v,
-                velocity_high: sol.velocity_m_s >= rm.velocity.max() - eps_v,
-            };
-            if boundary.any() {
-                warnings.push(
-                    "the answer sits on the map's boundary: the impact may lie outside the map"
-                        .into(),
-                );
-            }
+            let boundary = Boundary::on_map(rm, sol.mass_kg, sol.velocity_m_s, &mut warnings);
             let complete = feat
                 .complete_s(opts.feature_set)
                 .unwrap_or(feat.window_end_s);
