@@ -301,8 +301,7 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
         }
         for s in values.chunks_exact(ch) {
             let event = ident.push(s[0], if ch == 2 { s[1] } else { 0.0 });
-            let msg = match event {
-                Event::None => continue,
+            let event = match event {
                 Event::Estimate { sample_index } => {
                     let Some(r) = run.as_mut() else { continue };
                     let reference = crate::identify::HasReference::reference(map.as_ref());
@@ -339,18 +338,14 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
                     if r.decided().is_none() {
                         continue;
                     }
+                    // The rule fired: decide now, as when the window completes.
                     ident.decide_now();
-                    decide(
-                        &state,
-                        &map,
-                        &ident,
-                        &start,
-                        &opts,
-                        anytime.as_ref(),
-                        sample_index,
-                    )
-                    .await
+                    Event::Ready { sample_index }
                 }
+                e => e,
+            };
+            let msg = match event {
+                Event::None | Event::Estimate { .. } => continue,
                 Event::Ready { sample_index } => {
                     decide(
                         &state,
