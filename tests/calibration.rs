@@ -259,3 +259,33 @@ fn bad_requests_name_the_field() {
     let e = calibrate::calibrate(&req).unwrap_err().to_string();
     assert!(e.starts_with("fit[0].upper"), "{e}");
 }
+
+#[test]
+fn a_cancelled_calibration_stops_promptly() {
+    use impactometer::cancel::{self, Cancel};
+    let truth = lab_rig();
+    let mut req =
+        CalibrationRequest::new(Rig::default(), drops(&truth, 12, &[50e3, 200e3, 350e3], 9));
+    req.starts = 8;
+    req.max_iterations = 200;
+    let token = Cancel::new();
+    let t = token.clone();
+    std::thread::spawn(move || {
+        std::thread::sleep(std::time::Duration::from_millis(300));
+        t.cancel();
+    });
+    let t0 = std::time::Instant::now();
+    let r = cancel::scope(Some(&token), || calibrate::calibrate(&req));
+    let took = t0.elapsed().as_secs_f64();
+    assert!(
+        matches!(
+            r,
+            Err(calibrate::CalibrateError::Simulation(
+                impactometer::SimError::Cancelled { .. }
+            ))
+        ),
+        "{r:?}"
+    );
+    // Every simulation, on every worker, checks the token (every 64 steps).
+    assert!(took < 1.5, "stopped after {took} s");
+}

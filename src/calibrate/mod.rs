@@ -754,9 +754,11 @@ impl Problem<'_> {
     fn simulate_all(&self, rig: &Rig) -> Result<Vec<SimTrace>, SimError> {
         self.sims
             .fetch_add(self.drops.len(), std::sync::atomic::Ordering::Relaxed);
+        // Each worker joins the caller's cancellation scope (it is per thread).
+        let token = crate::cancel::current();
         self.drops
             .par_iter()
-            .map(|d| simulate_drop(rig, d))
+            .map(|d| crate::cancel::scope(token.as_ref(), || simulate_drop(rig, d)))
             .collect()
     }
 
@@ -812,19 +814,22 @@ impl Problem<'_> {
     ) -> Result<DMatrix<f64>, SimError> {
         let p = self.p();
         let nd = self.drops.len();
+        let token = crate::cancel::current();
         let cols: Result<Vec<(usize, Vec<f64>, f64)>, SimError> = (0..p)
             .into_par_iter()
             .map(|j| {
-                let mut t = x.to_vec();
-                // Step inward at the upper bound so the probe stays inside.
-                let step = if t[j] + FD_STEP > self.hi[j] {
-                    -FD_STEP
-                } else {
-                    FD_STEP
-                };
-                t[j] += step;
-                let (r, _) = self.residuals(&t)?;
-                Ok((j, r, step))
+                crate::cancel::scope(token.as_ref(), || {
+                    let mut t = x.to_vec();
+                    // Step inward at the upper bound so the probe stays inside.
+                    let step = if t[j] + FD_STEP > self.hi[j] {
+                        -FD_STEP
+                    } else {
+                        FD_STEP
+                    };
+                    t[j] += step;
+                    let (r, _) = self.residuals(&t)?;
+                    Ok((j, r, step))
+                })
             })
             .collect();
         let mut jm = DMatrix::zeros(r0.len(), p + 2 * nd);
