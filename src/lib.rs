@@ -18,8 +18,9 @@
 //! - [`signal`]: traces, noise, resampling, pre-trigger; [`signal::analysis`] is the stage
 //!   A/B analysis of Section 4.
 //! - [`identify`]: the feature extractor, the response-map (Section 6) and peak-to-peak
-//!   (Section 5) methods, the incremental stream identifier; it reads a map through
-//!   [`identify::Reference`] and does not depend on [`maps`].
+//!   (Section 5) methods, the anytime decision ([`identify::anytime`]: an estimate per
+//!   completed bin and a stopping rule), the incremental stream identifier; it reads a map
+//!   through [`identify::Reference`] and does not depend on [`maps`].
 //! - [`maps`]: the response-map file format, building maps from simulations or labelled
 //!   traces, loading them from bytes.
 //! - [`strategy`]: the valve strategies of Section 7 and the strategy map.
@@ -46,7 +47,8 @@
 //! Data flows one way: rig + impact -> `simulate` -> `Trace` -> `analysis` / studies, and
 //! bytes -> `ingest` -> `TraceInput` -> `identify::features` -> (`response_map` |
 //! `peak_to_peak`) -> `identify::Identification` -> [`service`] (+ the strategy map's
-//! recommendation) -> the entrance that asked.
+//! recommendation) -> the entrance that asked. Labelled drops -> [`calibrate`] (simulations
+//! against the measured traces) -> a fitted rig -> `maps` and the strategy map of that rig.
 
 #[cfg(feature = "server")]
 pub mod api;

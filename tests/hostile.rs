@@ -580,3 +580,52 @@ async fn mutated_bodies_of_every_format_always_get_a_4xx_or_an_answer_never_a_5x
     alive(srv.addr).await;
     drop(srv.stop);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_runaway_calibration_is_cancelled_at_the_timeout_and_frees_its_slot() {
+    use impactometer::calibrate::CalibrationRequest;
+    use impactometer::validation::{labelled_drops, Measurement};
+    let srv = start(Config {
+        request_timeout: Duration::from_secs(1),
+        compute_slots: 1,
+        ..Config::default()
+    })
+    .await;
+    let a = srv.addr;
+    // Valid drops, the most starts and iterations: far more work than one second.
+    let drops = labelled_drops(
+        &impactometer::rig::Rig::default(),
+        24,
+        &[50e3, 200e3, 350e3],
+        (12.0, 52.0),
+        (0.06, 0.45),
+        &Measurement {
+            duration_s: 0.06,
+            ..Measurement::default()
+        },
+    )
+    .unwrap();
+    let mut req = CalibrationRequest::new(impactometer::rig::Rig::default(), drops);
+    req.starts = 8;
+    req.max_iterations = 200;
+    let body = serde_json::to_value(&req).unwrap();
+    let t0 = Instant::now();
+    let heavy = tokio::spawn(async move { post_json(a, "/v1/calibrations", &body).await });
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    // Identification has its own budget meanwhile.
+    let r = identify_fixture(a).await;
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let r = heavy.await.unwrap();
+    assert_eq!(r.status, 503, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(r.json()["type"], "/problems/timeout");
+    // The cancelled calibration gave its slot back: a simulation runs at once.
+    let ok = post_json(
+        a,
+        "/v1/simulate",
+        &json!({"impact": {"mass_kg": 30.0, "velocity_m_s": 2.0}, "duration_s": 0.05}),
+    )
+    .await;
+    assert_eq!(ok.status, 200, "{}", String::from_utf8_lossy(&ok.body));
+    assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
+    drop(srv.stop);
+}
