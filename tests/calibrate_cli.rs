@@ -81,7 +81,7 @@ fn calibrate_builds_the_lab_maps_and_identify_then_recommends_from_them() {
         .arg(dir.join("report.json"))
         .arg("--plot")
         .arg(dir.join("plots"))
-        .args(["--build-maps", "lab", "--maps-dir"])
+        .args(["--build-maps", "lab", "--act-times-ms", "7.5", "--maps-dir"])
         .arg(&maps)
         .output()
         .unwrap();
@@ -118,6 +118,7 @@ fn calibrate_builds_the_lab_maps_and_identify_then_recommends_from_them() {
         assert!(svg.contains("simulated, starting rig"));
     }
     assert!(maps.join("lab.json").exists() && maps.join("strategies/lab.json").exists());
+    assert!(maps.join("strategies/lab-act-7_5ms.json").exists());
 
     // An unlabelled drop of the lab's rig, identified with the lab map: mass and velocity
     // close, the fit good, and a valve strategy recommended from the lab's strategy map.
@@ -152,6 +153,26 @@ fn calibrate_builds_the_lab_maps_and_identify_then_recommends_from_them() {
             .any(|w| w.as_str().unwrap().contains("strategy map")),
         "{v}"
     );
+    // Decided anytime (before 7.5 ms), the valve acts from the lab's 7.5 ms strategy map.
+    let out = bin()
+        .arg("identify")
+        .arg(dir.join("unknown.json"))
+        .args(["--decide", "anytime", "--map"])
+        .arg(maps.join("lab.json"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let decided = v["decision"]["time_s"].as_f64().unwrap();
+    let acts = v["valve_strategy"]["act_at_s"].as_f64().unwrap();
+    assert!(acts >= decided - 1e-4, "{v}");
+    if decided <= 0.0075 {
+        assert_eq!(acts, 0.0075, "{v}");
+    }
     // The same drop with the reference map is flagged, and the valve stays closed.
     let out = bin()
         .arg("identify")

@@ -43,6 +43,11 @@ pub struct CalibrateArgs {
     /// The maps folder for --build-maps.
     #[arg(long, default_value = "maps")]
     pub maps_dir: PathBuf,
+    /// With --build-maps: the earlier decision instants (ms after contact) to build the fitted
+    /// rig's strategy maps for as well (ID-act-Tms.json), so an anytime decision's valve acts
+    /// from the earliest one at or after it; empty for none.
+    #[arg(long, value_delimiter = ',', default_value = "5,7.5,10,15")]
+    pub act_times_ms: Vec<f64>,
     /// Units of unlabelled UFF records.
     #[command(flatten)]
     pub units: UnitArgs,
@@ -178,6 +183,42 @@ pub fn run(a: CalibrateArgs) -> Result<(), String> {
     }
     if let Some((map, sm)) = built {
         write_maps(&map, &sm, &a.maps_dir)?;
+        build_act_time_maps(&map.id, &rep.rig, &a.act_times_ms, &a.maps_dir)?;
+    }
+    Ok(())
+}
+
+/// The fitted rig's strategy maps for acting at earlier instants (what the reference rig ships
+/// as maps/strategies/reference-act-*.json).
+fn build_act_time_maps(
+    id: &str,
+    rig: &Rig,
+    times_ms: &[f64],
+    dir: &std::path::Path,
+) -> Result<(), String> {
+    use impactometer::strategy::{
+        map::{StrategyGrid, StrategyMap},
+        StrategyOptions,
+    };
+    for &t in times_ms {
+        let options = StrategyOptions {
+            decision_time_s: t * 1e-3,
+            ..StrategyOptions::default()
+        };
+        options
+            .validate(rig)
+            .map_err(|e| format!("--act-times-ms {t}: {e}"))?;
+        let sid = format!("{id}-act-{}ms", format!("{t}").replace('.', "_"));
+        let t0 = std::time::Instant::now();
+        let sm = StrategyMap::build(&sid, rig, &options, &StrategyGrid::reference(), || {})?;
+        let out = dir.join("strategies").join(format!("{sid}.json"));
+        write_atomically(&out, &sm.to_bytes().map_err(|e| e.to_string())?)?;
+        eprintln!(
+            "wrote {} ({}) in {:.1} s",
+            out.display(),
+            sm.checksum,
+            t0.elapsed().as_secs_f64()
+        );
     }
     Ok(())
 }
