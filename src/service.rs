@@ -347,11 +347,6 @@ fn safe_closed(mut rec: Recommendation) -> Recommendation {
     rec
 }
 
-/// Any strategy map of `rig` (other options than the default's but for the decision time).
-fn self_fallback(v: &[Arc<StrategyMap>], rig: &Rig) -> Option<Arc<StrategyMap>> {
-    v.iter().find(|m| same_rig_but_charge(&m.rig, rig)).cloned()
-}
-
 /// The loaded maps, the strategy maps and the limits: the library's door.
 pub struct Service {
     maps: RwLock<BTreeMap<String, Arc<MapFile>>>,
@@ -413,37 +408,38 @@ impl Service {
     /// for it, when one is loaded.
     pub fn strategy_map_for(&self, rig: &Rig) -> Option<Arc<StrategyMap>> {
         let v = self.strategies.read().unwrap_or_else(|e| e.into_inner());
-        let mut of_rig = v.iter().filter(|m| same_rig_but_charge(&m.rig, rig));
-        v.iter()
-            .filter(|m| same_rig_but_charge(&m.rig, rig))
+        let of_rig = || v.iter().filter(|m| same_rig_but_charge(&m.rig, rig));
+        of_rig()
             .find(|m| m.options == StrategyOptions::default())
-            .or_else(|| of_rig.next())
+            .or_else(|| of_rig().next())
             .cloned()
     }
 
-    /// The strategy map for an identification on `rig` decided `decision_s` after contact:
-    /// of the maps made for the rig, the one whose valve acts earliest at or after the
-    /// decision (the valve cannot act on a decision not yet made), else the latest.
+    /// The strategy map for an identification on `rig` decided `decision_s` after contact: of
+    /// the maps made for the rig with the default options but for the decision instant, the
+    /// one whose valve acts earliest at or after the decision (the valve cannot act on a
+    /// decision not yet made), else the latest; else any map of the rig.
     pub fn strategy_map_at(&self, rig: &Rig, decision_s: f64) -> Option<Arc<StrategyMap>> {
         let v = self.strategies.read().unwrap_or_else(|e| e.into_inner());
-        let of_rig: Vec<&Arc<StrategyMap>> = v
+        let default = StrategyOptions::default();
+        let t = |m: &&Arc<StrategyMap>| m.options.decision_time_s;
+        let timed: Vec<&Arc<StrategyMap>> = v
             .iter()
             .filter(|m| {
                 same_rig_but_charge(&m.rig, rig)
                     && StrategyOptions {
-                        decision_time_s: StrategyOptions::default().decision_time_s,
+                        decision_time_s: default.decision_time_s,
                         ..m.options
-                    } == StrategyOptions::default()
+                    } == default
             })
             .collect();
-        let t = |m: &&Arc<StrategyMap>| m.options.decision_time_s;
-        of_rig
+        timed
             .iter()
             .filter(|m| t(m) >= decision_s - 1e-4)
             .min_by(|a, b| t(a).total_cmp(&t(b)))
-            .or_else(|| of_rig.iter().max_by(|a, b| t(a).total_cmp(&t(b))))
+            .or_else(|| timed.iter().max_by(|a, b| t(a).total_cmp(&t(b))))
             .map(|m| Arc::clone(m))
-            .or_else(|| self_fallback(&v, rig))
+            .or_else(|| v.iter().find(|m| same_rig_but_charge(&m.rig, rig)).cloned())
     }
 
     /// The limits in force.

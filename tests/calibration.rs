@@ -85,6 +85,19 @@ fn calibrated_rig_recovers_the_lab_rig_and_its_map_identifies_unlabelled_drops()
     assert!(err("contact.stiffness_n_m").abs() < 0.02, "stiffness");
     assert!(err("contact.damping_n_s_m").abs() < 0.10, "damping");
     assert!(err("piston_mass_kg").abs() < 0.03, "piston mass");
+    let ratio = |f: fn(&calibrate::DropReport) -> f64| {
+        rep.drops
+            .iter()
+            .map(f)
+            .fold((f64::INFINITY, 0.0f64), |(lo, hi), x| {
+                (lo.min(x), hi.max(x))
+            })
+    };
+    eprintln!(
+        "per drop, RMS residual / noise: fitted {:.2?}, starting rig {:.1?}",
+        ratio(|d| d.residual_to_noise),
+        ratio(|d| d.initial_rms_residual_n / d.noise_rms_n)
+    );
     // The fitted model explains every drop to its noise, and the starting rig did not.
     assert!(
         rep.reduced_chi_square < 1.2,

@@ -225,13 +225,13 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
     };
     // Anytime by default where it applies (the response map's waveform features, a pressure
     // inside the map); asked for explicitly, it must apply.
+    let pressure = crate::identify::anytime::pressure_of(
+        start.initial_gauge_pressure_pa,
+        &crate::identify::HasReference::reference(map.as_ref()),
+    );
     let applies = opts.method != Method::PeakToPeak
         && opts.feature_set == FeatureSet::Waveform
-        && crate::identify::anytime::pressure_of(
-            start.initial_gauge_pressure_pa,
-            &crate::identify::HasReference::reference(map.as_ref()),
-        )
-        .is_ok();
+        && pressure.is_ok();
     let anytime = match crate::identify::anytime::resolve(
         start.decide,
         start.mass_tolerance,
@@ -242,23 +242,19 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
         Ok(a) => a,
         Err(e) => return close(socket, 1007, e.to_string()).await,
     };
-    if let Some(a) = &anytime {
-        if let Err(e) = crate::service::Service::check_anytime(&opts, a) {
-            return close(socket, 1007, e.to_string()).await;
+    let pressure = match (&anytime, pressure) {
+        (Some(a), p) => {
+            if let Err(e) = crate::service::Service::check_anytime(&opts, a) {
+                return close(socket, 1007, e.to_string()).await;
+            }
+            match p {
+                Ok((p, _)) => p,
+                Err(e) => return close(socket, 1007, e.to_string()).await,
+            }
         }
-        if let Err(e) = crate::identify::anytime::pressure_of(
-            start.initial_gauge_pressure_pa,
-            &crate::identify::HasReference::reference(map.as_ref()),
-        ) {
-            return close(socket, 1007, e.to_string()).await;
-        }
-    }
-    let pressure = crate::identify::anytime::pressure_of(
-        start.initial_gauge_pressure_pa,
-        &crate::identify::HasReference::reference(map.as_ref()),
-    )
-    .map(|p| p.0)
-    .unwrap_or(f64::NAN);
+        // Not used without the anytime decision.
+        (None, _) => f64::NAN,
+    };
     let mut run = anytime.map(crate::identify::anytime::Run::new);
     let fs = start.sample_rate_hz;
     let cfg = identify::extraction_config(&map.features, opts.method, opts.feature_set);

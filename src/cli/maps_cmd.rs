@@ -34,14 +34,7 @@ pub enum MapCommand {
     },
     /// Assemble the part files of a sharded build into the map (byte-identical to building it
     /// on one machine): checks that they belong together and that every shard is there once.
-    Merge {
-        /// Part files, or folders whose *.part.json files are all taken.
-        #[arg(required = true)]
-        parts: Vec<PathBuf>,
-        /// Where to write the map (atomically: a temporary file, then a rename).
-        #[arg(long, short)]
-        output: PathBuf,
-    },
+    Merge(MergeArgs),
     /// Load a map file, check it and print its header.
     Check {
         /// The map file.
@@ -62,16 +55,9 @@ pub fn run(command: MapCommand) -> Result<(), String> {
         );
             Ok(())
         }
-        MapCommand::Merge { parts, output } => {
-            let files = part_files(&parts)?;
-            let mut loaded = Vec::new();
-            for f in &files {
-                let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
-                loaded.push(
-                    maps::MapPart::from_bytes(&bytes, &f.display().to_string())
-                        .map_err(|e| e.to_string())?,
-                );
-            }
+        MapCommand::Merge(args) => {
+            let loaded = args.read(maps::MapPart::from_bytes)?;
+            let output = args.output;
             let t0 = std::time::Instant::now();
             let map = maps::merge_parts(&loaded).map_err(|e| e.to_string())?;
             write_atomically(&output, &map.to_bytes().map_err(|e| e.to_string())?)?;

@@ -403,6 +403,33 @@ pub fn resolve_shard(
 }
 
 /// Part files given as files or folders (every `*.part.json` in a folder, sorted).
+/// What `map merge` and `strategy-map merge` take.
+#[derive(Args)]
+pub struct MergeArgs {
+    /// Part files, or folders whose *.part.json files are all taken.
+    #[arg(required = true)]
+    pub parts: Vec<PathBuf>,
+    /// Where to write the merged file (atomically: a temporary file, then a rename).
+    #[arg(long, short)]
+    pub output: PathBuf,
+}
+
+impl MergeArgs {
+    /// Every part file named, parsed by `parse`.
+    pub fn read<T, E: std::fmt::Display>(
+        &self,
+        parse: impl Fn(&[u8], &str) -> Result<T, E>,
+    ) -> Result<Vec<T>, String> {
+        part_files(&self.parts)?
+            .iter()
+            .map(|f| {
+                let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
+                parse(&bytes, &f.display().to_string()).map_err(|e| e.to_string())
+            })
+            .collect()
+    }
+}
+
 pub fn part_files(parts: &[PathBuf]) -> Result<Vec<PathBuf>, String> {
     let mut files = Vec::new();
     for p in parts {

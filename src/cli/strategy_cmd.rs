@@ -26,14 +26,7 @@ pub enum StrategyMapCommand {
         shard: ShardArgs,
     },
     /// Assemble the part files of a sharded strategy-map build (byte-identical to one machine's).
-    Merge {
-        /// Part files, or folders whose *.part.json files are all taken.
-        #[arg(required = true)]
-        parts: Vec<PathBuf>,
-        /// Where to write the strategy map (atomically).
-        #[arg(long, short)]
-        output: PathBuf,
-    },
+    Merge(MergeArgs),
     /// Heat map of the peak-force reduction of the recommended strategy over mass x velocity.
     Reduction {
         /// Initial gauge pressure (Pa).
@@ -154,16 +147,10 @@ pub fn strategy_command(args: StrategyArgs) -> Result<(), String> {
 /// Runs one `StrategyMapCommand`.
 pub fn run(command: StrategyMapCommand) -> Result<(), String> {
     match command {
-        StrategyMapCommand::Merge { parts, output } => {
+        StrategyMapCommand::Merge(args) => {
             use impactometer::strategy::map::{StrategyMap, StrategyPart};
-            let mut loaded = Vec::new();
-            for f in part_files(&parts)? {
-                let bytes = std::fs::read(&f).map_err(|e| format!("{}: {e}", f.display()))?;
-                loaded.push(
-                    StrategyPart::from_bytes(&bytes, &f.display().to_string())
-                        .map_err(|e| e.to_string())?,
-                );
-            }
+            let loaded = args.read(StrategyPart::from_bytes)?;
+            let output = args.output;
             let m = StrategyMap::merge(&loaded)?;
             write_atomically(&output, &m.to_bytes().map_err(|e| e.to_string())?)?;
             eprintln!(

@@ -311,30 +311,19 @@ pub fn path(
     map: &Reference,
     pressure: f64,
 ) -> Result<Vec<Estimate>, IdentifyError> {
-    let fs = input.sample_rate_hz;
     let force = &input.force_n;
-    let Some(trigger) = features::trigger_index(force) else {
+    if features::trigger_index(force).is_none() {
         return Err(IdentifyError::NoImpact(
             "the force never rises clearly above its noise".into(),
         ));
-    };
-    let mut out: Vec<Estimate> = Vec::new();
-    for n in instants(trigger, fs, map.features) {
-        let n = n.min(force.len());
-        if let Some((e, _)) = estimate(
-            map,
-            &force[..n],
-            fs,
-            pressure,
-            out.last().map_or(0, |e| e.bins),
-        )? {
-            out.push(e);
-        }
-        if n == force.len() {
-            break;
-        }
     }
-    Ok(out)
+    let mut run = Run {
+        stops: false,
+        ..Run::new(AnytimeOptions::default())
+    };
+    run.advance(map, force, input.sample_rate_hz, pressure)?;
+    run.conclude(map, force, input.sample_rate_hz, pressure)?;
+    Ok(run.rule.estimates)
 }
 
 /// One impact's anytime identification as the samples come: the instants reached so far are
@@ -347,6 +336,8 @@ pub struct Run {
     instants: Option<Vec<usize>>,
     next: usize,
     decided: Option<(StopRule, Features)>,
+    /// False for [`path`]: every estimate to the window's end, whatever the rule says.
+    stops: bool,
 }
 
 impl Run {
@@ -357,6 +348,7 @@ impl Run {
             instants: None,
             next: 0,
             decided: None,
+            stops: true,
         }
     }
 
@@ -391,9 +383,12 @@ impl Run {
             self.next += 1;
             if let Some((e, feat)) = estimate(map, &force[..n], fs, pressure, self.rule.bins())? {
                 out.push(e);
-                if let Some(r) = self.rule.offer(e, map.features.bins, last) {
-                    self.decided = Some((r, feat));
-                    break;
+                match self.rule.offer(e, map.features.bins, last) {
+                    Some(r) if self.stops || r == StopRule::WindowComplete => {
+                        self.decided = Some((r, feat));
+                        break;
+                    }
+                    _ => {}
                 }
             }
         }
@@ -439,13 +434,10 @@ impl Run {
         let (sol, energy, unc, fit) = finish(map, pressure, &feat)?;
         let mut warnings = Vec::new();
         if pressure_source == "map_default" {
-            warnings.push(format!(
-                "initial_gauge_pressure_pa not given: assumed the map rig's {} Pa",
-                map.rig.initial_gauge_pressure_pa
-            ));
+            warnings.push(super::assumed_pressure(map));
         }
         if feat.baseline_samples == 0 {
-            warnings.push("no pre-trigger baseline: the force offset is assumed to be 0".into());
+            warnings.push(super::NO_BASELINE.into());
         }
         let boundary = super::Boundary::on_map(rm, sol.mass_kg, sol.velocity_m_s, &mut warnings);
         Ok(super::Identification {
@@ -477,13 +469,9 @@ pub fn pressure_of(
     input_pressure: Option<f64>,
     map: &Reference,
 ) -> Result<(f64, &'static str), IdentifyError> {
-    let rm = map.map;
-    let (pressure, source) = match input_pressure {
-        Some(p) => (p, "request"),
-        None => (map.rig.initial_gauge_pressure_pa, "map_default"),
-    };
-    let p_tol = 1e-6 * (1.0 + pressure.abs());
-    if !(pressure >= rm.pressure.min() - p_tol && pressure <= rm.pressure.max() + p_tol) {
+    let (pressure, source, in_range) = super::pressure_for(input_pressure, map);
+    if !in_range {
+        let rm = map.map;
         return Err(IdentifyError::NotApplicable(format!(
             "initial_gauge_pressure_pa {pressure} is outside map '{}' ({} to {} Pa): the anytime decision needs the response map",
             map.id,

@@ -520,6 +520,29 @@ impl HasReference for Reference<'_> {
     }
 }
 
+/// The pressure an identification assumes (the request's, else the map rig's charge), where
+/// it comes from (`request` or `map_default`), and whether the map's pressure range holds it.
+pub(crate) fn pressure_for(input: Option<f64>, map: &Reference) -> (f64, &'static str, bool) {
+    let (p, source) = match input {
+        Some(p) => (p, "request"),
+        None => (map.rig.initial_gauge_pressure_pa, "map_default"),
+    };
+    let tol = 1e-6 * (1.0 + p.abs());
+    let in_range = p >= map.map.pressure.min() - tol && p <= map.map.pressure.max() + tol;
+    (p, source, in_range)
+}
+
+/// The warning of an answer that assumed the map rig's charge.
+pub(crate) fn assumed_pressure(map: &Reference) -> String {
+    format!(
+        "initial_gauge_pressure_pa not given: assumed the map rig's {} Pa",
+        map.rig.initial_gauge_pressure_pa
+    )
+}
+
+/// The warning of an answer read from a trace without a pre-trigger baseline.
+pub(crate) const NO_BASELINE: &str = "no pre-trigger baseline: the force offset is assumed to be 0";
+
 /// The response map's answer for the features `idx` (measured values `measured`) of `feat`:
 /// the solution, the map's features there, and the covariance of (mass, velocity):
 /// (J^T Sigma^-1 J)^-1, scaled by the reduced chi-square when the residual exceeds what the
@@ -572,13 +595,8 @@ pub fn identify<M: HasReference + ?Sized>(
     input.validate()?;
     let fs = input.sample_rate_hz;
     let cfg = map.features;
-    let (pressure, pressure_source) = match input.initial_gauge_pressure_pa {
-        Some(p) => (p, "request"),
-        None => (map.rig.initial_gauge_pressure_pa, "map_default"),
-    };
+    let (pressure, pressure_source, in_range) = pressure_for(input.initial_gauge_pressure_pa, &map);
     let rm = map.map;
-    let p_tol = 1e-6 * (1.0 + pressure.abs());
-    let in_range = pressure >= rm.pressure.min() - p_tol && pressure <= rm.pressure.max() + p_tol;
     let method = match opts.method {
         Method::Auto if in_range => Method::ResponseMap,
         Method::Auto if input.piston_acceleration_m_s2.is_some() => Method::PeakToPeak,
@@ -594,10 +612,7 @@ pub fn identify<M: HasReference + ?Sized>(
     };
     let mut warnings = Vec::new();
     if pressure_source == "map_default" {
-        warnings.push(format!(
-            "initial_gauge_pressure_pa not given: assumed the map rig's {} Pa",
-            map.rig.initial_gauge_pressure_pa
-        ));
+        warnings.push(assumed_pressure(&map));
     }
     let mut feat = match method {
         Method::PeakToPeak => {
@@ -609,7 +624,7 @@ pub fn identify<M: HasReference + ?Sized>(
         features::extend_second_peak(&input.force_n, fs, cfg, &mut feat);
     }
     if feat.baseline_samples == 0 {
-        warnings.push("no pre-trigger baseline: the force offset is assumed to be 0".into());
+        warnings.push(NO_BASELINE.into());
     }
     let read = features::samples_read(&input.force_n, fs, &features::second_peak_config(cfg));
     if let Some(t) = features::second_impact_s(&input.force_n, fs, &feat, read) {
