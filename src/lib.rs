@@ -59,6 +59,7 @@ pub mod identify;
 pub mod ingest;
 pub mod maps;
 pub mod model;
+pub mod record;
 pub mod rig;
 pub mod service;
 pub mod signal;

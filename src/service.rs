@@ -347,6 +347,42 @@ fn safe_closed(mut rec: Recommendation) -> Recommendation {
     rec
 }
 
+/// Where the door hands every identification to be recorded ([`crate::record`]): the
+/// adapters attach one (the record's writer); the door itself never waits for it.
+pub trait RecordSink: Send + Sync {
+    /// Takes a record without waiting; whether it was accepted.
+    fn submit(&self, rec: crate::record::NewRecord) -> bool;
+}
+
+/// The options of an identification as the record keeps them (and a re-identification
+/// reads them back with [`IdentifyOptions::from_record`]).
+pub fn options_json(opts: &IdentifyOptions) -> serde_json::Value {
+    serde_json::json!({
+        "map_id": opts.map_id,
+        "method": opts.options.method,
+        "feature_set": opts.options.feature_set,
+        "decide": if opts.anytime.is_some() { "anytime" } else { "window" },
+        "anytime": opts.anytime,
+        "input_warnings": opts.input_warnings,
+    })
+}
+
+impl IdentifyOptions {
+    /// The options a record kept ([`options_json`]), with another map.
+    pub fn from_record(v: &serde_json::Value, map_id: Option<String>) -> IdentifyOptions {
+        let get = |k: &str| v.get(k).cloned().unwrap_or(serde_json::Value::Null);
+        IdentifyOptions {
+            map_id,
+            options: Options {
+                method: serde_json::from_value(get("method")).unwrap_or_default(),
+                feature_set: serde_json::from_value(get("feature_set")).unwrap_or_default(),
+            },
+            input_warnings: Vec::new(),
+            anytime: serde_json::from_value(get("anytime")).unwrap_or(None),
+        }
+    }
+}
+
 /// The loaded maps, the strategy maps and the limits: the library's door.
 pub struct Service {
     maps: RwLock<BTreeMap<String, Arc<MapFile>>>,
@@ -355,6 +391,7 @@ pub struct Service {
     /// from the one made for its response map's rig.
     strategies: RwLock<Vec<Arc<StrategyMap>>>,
     limits: Limits,
+    sink: RwLock<Option<Arc<dyn RecordSink>>>,
 }
 
 impl Service {
@@ -386,6 +423,7 @@ impl Service {
             default_map,
             strategies: RwLock::new(strategies.into_iter().map(Arc::new).collect()),
             limits,
+            sink: RwLock::new(None),
         }
     }
 
@@ -440,6 +478,69 @@ impl Service {
             .or_else(|| timed.iter().max_by(|a, b| t(a).total_cmp(&t(b))))
             .map(|m| Arc::clone(m))
             .or_else(|| v.iter().find(|m| same_rig_but_charge(&m.rig, rig)).cloned())
+    }
+
+    /// Records every identification from now on into `sink` (`None`: stops recording).
+    pub fn set_record_sink(&self, sink: Option<Arc<dyn RecordSink>>) {
+        *self.sink.write().unwrap_or_else(|e| e.into_inner()) = sink;
+    }
+
+    /// Whether identifications are recorded.
+    pub fn recording(&self) -> bool {
+        self.sink.read().map(|s| s.is_some()).unwrap_or(false)
+    }
+
+    /// Hands one identification to the record, the same for every door: the trace, where it
+    /// came from, the maps used (ids and checksums), the options and the answer. Returns at
+    /// once (whether the record took it; false when none is attached).
+    pub fn record(
+        &self,
+        source: crate::record::Source,
+        opts: &IdentifyOptions,
+        trace: TraceInput,
+        outcome: &IdentifyOutcome,
+        compute_time_us: f64,
+    ) -> bool {
+        let Some(sink) = self.sink.read().ok().and_then(|s| s.clone()) else {
+            return false;
+        };
+        let id = &outcome.identification;
+        let map = self.map(Some(&id.map_id)).ok();
+        let strategy_map = map
+            .as_ref()
+            .filter(|_| outcome.valve_strategy.is_some())
+            .and_then(|m| self.strategy_map_at(&m.rig, id.decision_time_s))
+            .map(|sm| (sm.id.clone(), sm.checksum.clone()));
+        sink.submit(crate::record::NewRecord {
+            recorded_at_ms: 0,
+            source,
+            map_id: id.map_id.clone(),
+            map_checksum: map.map(|m| m.checksum.clone()).unwrap_or_default(),
+            strategy_map,
+            options: options_json(opts),
+            outcome: outcome.clone(),
+            trace,
+            compute_time_us,
+        })
+    }
+
+    /// A recorded impact identified again, with the options it was identified with then and
+    /// `map_id`'s map (default: the default map), beside what was decided then.
+    pub fn reidentify(
+        &self,
+        d: &crate::record::Detail,
+        map_id: Option<String>,
+    ) -> Result<(crate::record::Comparison, IdentifyOutcome), ServiceError> {
+        let Some(trace) = &d.trace else {
+            return Err(ServiceError::Conflict(format!(
+                "impact {} was recorded without its trace ({}): it cannot be identified again",
+                d.summary.id,
+                d.trace_note.as_deref().unwrap_or("not stored")
+            )));
+        };
+        let opts = IdentifyOptions::from_record(&d.options, map_id);
+        let out = self.identify(&trace.input(), &opts)?;
+        Ok((crate::record::Comparison::new(&d.summary, Ok(&out)), out))
     }
 
     /// The limits in force.

@@ -221,6 +221,29 @@ impl ApiError {
         )
     }
 
+    /// 404: the server keeps no impact record.
+    pub fn no_record() -> Self {
+        Self::new(
+            StatusCode::NOT_FOUND,
+            "no-record",
+            "No impact record",
+            "this server keeps no impact record (started with --record off): start it with --record PATH or a postgres:// URL",
+        )
+    }
+
+    /// 503: the impact record's database failed.
+    pub fn record_unavailable(detail: impl Into<String>) -> Self {
+        ApiError {
+            retry_after: Some(1),
+            ..Self::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "record-unavailable",
+                "Impact record unavailable",
+                detail,
+            )
+        }
+    }
+
     /// 500: a bug.
     pub fn internal(detail: impl Into<String>) -> Self {
         Self::new(

@@ -14,6 +14,7 @@ use super::{AppState, Work};
 use crate::identify::anytime::Decide;
 use crate::identify::features::FeatureSet;
 use crate::identify::{Identification, Method as IdMethod, Options, TraceInput};
+use crate::record::{Door, Source, Tags};
 use crate::rig::Rig;
 use crate::service::IdentifyOptions;
 pub use crate::service::{
@@ -24,6 +25,14 @@ use crate::signal::Trace;
 use crate::simulate::{self, Scenario};
 use crate::solver::Stats;
 use crate::strategy::Recommendation;
+
+/// A header's value as text, at most 120 characters (for the impact record).
+pub fn header_text(h: &HeaderMap, name: &str) -> Option<String> {
+    h.get(name)
+        .and_then(|v| v.to_str().ok())
+        .map(|v| v.chars().take(120).collect::<String>())
+        .filter(|v| !v.is_empty())
+}
 
 /// A trace to identify.
 #[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
@@ -62,6 +71,13 @@ pub struct IdentifyRequest {
     /// Anytime: decide at the first estimate at or after this time after contact (s).
     #[serde(default)]
     pub deadline_s: Option<f64>,
+    /// The lab's id of this test, kept in the impact record (1 to 128 printable characters).
+    #[serde(default)]
+    pub test_id: Option<String>,
+    /// Labels kept in the impact record, to filter on later (at most 16, each 1 to 64 of
+    /// `A-Z a-z 0-9 - _ . : / = + @`).
+    #[serde(default)]
+    pub labels: Option<Vec<String>>,
 }
 
 /// The identification, with the server's compute time and the valve recommendation.
@@ -130,10 +146,14 @@ pub struct IdentifyQuery {
     pub velocity_tolerance: Option<f64>,
     /// Anytime: the deadline after contact (s).
     pub deadline_s: Option<f64>,
+    /// Test id for the impact record.
+    pub test_id: Option<String>,
+    /// Labels for the impact record, comma-separated.
+    pub labels: Option<String>,
 }
 
 /// The query parameters [`IdentifyQuery`] accepts.
-const QUERY_PARAMS: [&str; 11] = [
+const QUERY_PARAMS: [&str; 13] = [
     "sample_rate_hz",
     "initial_gauge_pressure_pa",
     "method",
@@ -145,7 +165,34 @@ const QUERY_PARAMS: [&str; 11] = [
     "mass_tolerance",
     "velocity_tolerance",
     "deadline_s",
+    "test_id",
+    "labels",
 ];
+
+/// The query string of `uri` as `T`, an error naming the parameter (of `accepted`) at fault.
+pub fn query_params<T: serde::de::DeserializeOwned>(
+    uri: &axum::http::Uri,
+    accepted: &[&str],
+) -> Result<T, ApiError> {
+    axum::extract::Query::<T>::try_from_uri(uri)
+        .map(|q| q.0)
+        .map_err(|e| {
+            // "Failed to deserialize query string: FIELD: what" -> the field by name.
+            let text = e.body_text();
+            let what = text
+                .split_once("query string: ")
+                .map_or(text.as_str(), |(_, w)| w);
+            let field = what
+                .split_once(':')
+                .map(|(f, _)| f.trim())
+                .filter(|f| accepted.contains(f))
+                .unwrap_or("query");
+            ApiError::invalid(
+                field,
+                format!("{what}; accepted parameters: {}", accepted.join(", ")),
+            )
+        })
+}
 
 /// The identify body in any accepted format: the trace, the options for the door, and the room
 /// the body holds in the server's body budget until the answer is sent.
@@ -156,6 +203,8 @@ pub struct TraceBody {
     pub options: IdentifyOptions,
     /// Room in the body budget.
     pub room: Option<super::memory::BodyRoom>,
+    /// Test id and labels for the impact record.
+    pub tags: Tags,
 }
 
 /// When to decide, as the body or the query asks.
@@ -211,7 +260,9 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
             "text/csv" | "application/x-uff" | "application/octet-stream"
         ) {
             let ApiJson(r) = ApiJson::<IdentifyRequest>::from_request(req, state).await?;
+            let tags = Tags::new(r.test_id, r.labels.unwrap_or_default())?;
             return Ok(TraceBody {
+                tags,
                 input: TraceInput {
                     sample_rate_hz: r.sample_rate_hz,
                     force_n: r.force_n,
@@ -233,24 +284,14 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
                 room: None,
             });
         }
-        let q = axum::extract::Query::<IdentifyQuery>::try_from_uri(req.uri())
-            .map_err(|e| {
-                // "Failed to deserialize query string: FIELD: what" -> the field by name.
-                let text = e.body_text();
-                let what = text
-                    .split_once("query string: ")
-                    .map_or(text.as_str(), |(_, w)| w);
-                let field = what
-                    .split_once(':')
-                    .map(|(f, _)| f.trim())
-                    .filter(|f| QUERY_PARAMS.contains(f))
-                    .unwrap_or("query");
-                ApiError::invalid(
-                    field,
-                    format!("{what}; accepted parameters: {}", QUERY_PARAMS.join(", ")),
-                )
-            })?
-            .0;
+        let q: IdentifyQuery = query_params(req.uri(), &QUERY_PARAMS)?;
+        let tags = Tags::new(
+            q.test_id.clone(),
+            q.labels
+                .as_deref()
+                .map(Tags::split_labels)
+                .unwrap_or_default(),
+        )?;
         let (bytes, room) = super::error::read_body(req, state).await?;
         let (input, warnings) = if mime == "text/csv" {
             (
@@ -283,6 +324,7 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
                 },
             )?,
             room,
+            tags,
         })
     }
 }
@@ -307,19 +349,33 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
 )]
 pub async fn identify(
     State(state): State<Arc<AppState>>,
+    headers: HeaderMap,
     body: TraceBody,
 ) -> Result<Json<IdentifyResponse>, ApiError> {
     let TraceBody {
         input,
         options: opts,
         room: _room,
+        tags,
     } = body;
+    let source = Source {
+        door: Door::Http,
+        route: "POST /v1/identify".into(),
+        request_id: header_text(&headers, "x-request-id"),
+        client: header_text(&headers, "x-client").or_else(|| header_text(&headers, "user-agent")),
+        stream_sample_index: None,
+        tags,
+    };
     let st = state.clone();
     let (result, micros) = state
         .compute(Work::Identify, move || {
             let t0 = std::time::Instant::now();
             let r = st.service.identify(&input, &opts);
-            (r, t0.elapsed().as_secs_f64() * 1e6)
+            let micros = t0.elapsed().as_secs_f64() * 1e6;
+            if let Ok(out) = &r {
+                st.service.record(source, &opts, input, out, micros);
+            }
+            (r, micros)
         })
         .await?;
     let outcome = result?;
@@ -729,7 +785,41 @@ pub async fn readyz(State(state): State<Arc<AppState>>) -> (StatusCode, Json<Hea
 /// Prometheus metrics.
 #[utoipa::path(get, path = "/metrics", tag = "operations", responses((status = 200, description = "Prometheus text format", body = String, content_type = "text/plain")))]
 pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
-    let mut resp = state.metrics.render().into_response();
+    let mut text = state.metrics.render();
+    if let Some(r) = state.records() {
+        let s = r.stats();
+        for (name, help, v) in [
+            (
+                "impactometer_records_written_total",
+                "Impact records committed to the record",
+                s.written,
+            ),
+            (
+                "impactometer_records_dropped_total",
+                "Impact records dropped because the record's queue was full",
+                s.dropped_full,
+            ),
+            (
+                "impactometer_records_failed_total",
+                "Impact records lost to a failed write",
+                s.failed,
+            ),
+            (
+                "impactometer_records_pruned_total",
+                "Impact records deleted by the retention policy",
+                s.pruned,
+            ),
+        ] {
+            text.push_str(&format!(
+                "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}\n"
+            ));
+        }
+        text.push_str(&format!(
+            "# HELP impactometer_records_pending Impact records accepted and not yet committed\n# TYPE impactometer_records_pending gauge\nimpactometer_records_pending {}\n",
+            r.pending()
+        ));
+    }
+    let mut resp = text.into_response();
     resp.headers_mut().insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"),
@@ -768,13 +858,14 @@ pub async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {
         description = "On-line impact load identification for an instrumented pneumatic absorber: the striking mass and velocity from the first milliseconds of contact force, simulations of the rig, response maps. Errors are RFC 9457 problem+json.",
         license(name = "MIT OR Apache-2.0")
     ),
-    paths(identify, super::stream::stream, simulate, strategy, list_maps, get_map, get_map_file, post_map, delete_map, post_calibration, get_rig, healthz, readyz, metrics, openapi_json),
-    components(schemas(Problem, super::stream::StreamStart)),
+    paths(identify, super::stream::stream, simulate, strategy, list_maps, get_map, get_map_file, post_map, delete_map, post_calibration, super::impacts::list, super::impacts::get_one, super::impacts::delete_one, super::impacts::reidentify_one, super::impacts::reidentify_batch, get_rig, healthz, readyz, metrics, openapi_json),
+    components(schemas(Problem, super::stream::StreamStart, super::impacts::ImpactPage, super::impacts::Reidentification, crate::record::Summary, crate::record::Detail, crate::record::StoredTrace, crate::record::Comparison, crate::record::ComparisonSummary, crate::record::Verdict, crate::record::Door)),
     tags(
         (name = "identification", description = "Mass and velocity from a measured trace"),
         (name = "simulation", description = "The rig's simulator"),
         (name = "strategy", description = "Valve strategies for adaptive impact absorption"),
         (name = "maps", description = "Response maps"),
+        (name = "record", description = "The impact record: every identification kept, queryable, identified again with another map"),
         (name = "operations", description = "Health, metrics, this document"),
     )
 )]

@@ -9,6 +9,7 @@
 
 pub mod error;
 pub mod handlers;
+pub mod impacts;
 pub mod maps_dir;
 pub mod memory;
 pub mod metrics;
@@ -131,6 +132,8 @@ pub struct AppState {
     pub built_in_memory: std::sync::Mutex<std::collections::BTreeSet<String>>,
     /// Served again when the folder's map of the same id goes away (the embedded reference).
     fallback_maps: std::sync::Mutex<Vec<Arc<MapFile>>>,
+    /// The impact record, when the server keeps one.
+    records: std::sync::OnceLock<Arc<crate::record::writer::Records>>,
 }
 
 /// Body bytes are budgeted in KiB permits.
@@ -182,8 +185,22 @@ impl AppState {
             maps_dir: store,
             built_in_memory: Default::default(),
             fallback_maps: Default::default(),
+            records: Default::default(),
             config,
         })
+    }
+
+    /// Keeps every identification from now on in `records` (once; a second call is ignored).
+    pub fn attach_records(&self, records: Arc<crate::record::writer::Records>) {
+        let sink: Arc<dyn crate::service::RecordSink> = records.clone();
+        if self.records.set(records).is_ok() {
+            self.service.set_record_sink(Some(sink));
+        }
+    }
+
+    /// The impact record, when the server keeps one.
+    pub fn records(&self) -> Option<&Arc<crate::record::writer::Records>> {
+        self.records.get()
     }
 
     /// The map `id`, or the default one.
@@ -417,27 +434,32 @@ async fn observe(state: axum::extract::State<Arc<AppState>>, req: Request, next:
     resp
 }
 
+/// Whether the request carries the server's API key (or the server has none).
+pub fn has_key(config: &Config, h: &axum::http::HeaderMap) -> bool {
+    let Some(key) = &config.api_key else {
+        return true;
+    };
+    let given = h
+        .get("x-api-key")
+        .and_then(|v| v.to_str().ok())
+        .or_else(|| {
+            h.get(header::AUTHORIZATION)
+                .and_then(|v| v.to_str().ok())
+                .and_then(|s| s.strip_prefix("Bearer "))
+        });
+    given == Some(key.as_str())
+}
+
 /// The API key, checked before the body of a mutating request is read.
 async fn require_key(
     state: axum::extract::State<Arc<AppState>>,
     req: Request,
     next: Next,
 ) -> Response {
-    if req.method() == Method::POST || req.method() == Method::DELETE {
-        if let Some(key) = &state.config.api_key {
-            let h = req.headers();
-            let given = h
-                .get("x-api-key")
-                .and_then(|v| v.to_str().ok())
-                .or_else(|| {
-                    h.get(header::AUTHORIZATION)
-                        .and_then(|v| v.to_str().ok())
-                        .and_then(|s| s.strip_prefix("Bearer "))
-                });
-            if given != Some(key.as_str()) {
-                return ApiError::unauthorized().into_response();
-            }
-        }
+    if (req.method() == Method::POST || req.method() == Method::DELETE)
+        && !has_key(&state.config, req.headers())
+    {
+        return ApiError::unauthorized().into_response();
     }
     next.run(req).await
 }
@@ -487,6 +509,27 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route(
             "/v1/calibrations",
             post(handlers::post_calibration)
+                .route_layer(middleware::from_fn_with_state(state.clone(), require_key)),
+        )
+        .route(
+            "/v1/impacts",
+            get(impacts::list)
+                .route_layer(middleware::from_fn_with_state(state.clone(), require_key)),
+        )
+        .route(
+            "/v1/impacts/reidentify",
+            post(impacts::reidentify_batch)
+                .route_layer(middleware::from_fn_with_state(state.clone(), require_key)),
+        )
+        .route(
+            "/v1/impacts/{id}",
+            get(impacts::get_one)
+                .delete(impacts::delete_one)
+                .route_layer(middleware::from_fn_with_state(state.clone(), require_key)),
+        )
+        .route(
+            "/v1/impacts/{id}/reidentify",
+            post(impacts::reidentify_one)
                 .route_layer(middleware::from_fn_with_state(state.clone(), require_key)),
         )
         .route("/v1/rig", get(handlers::get_rig))

@@ -85,6 +85,12 @@ pub struct StreamStart {
     /// Anytime: decide at the first estimate at or after this time after contact (s).
     #[serde(default)]
     pub deadline_s: Option<f64>,
+    /// The lab's test id, kept with every impact of this stream in the impact record.
+    #[serde(default)]
+    pub test_id: Option<String>,
+    /// Labels kept with every impact of this stream.
+    #[serde(default)]
+    pub labels: Option<Vec<String>>,
 }
 
 async fn close(mut socket: WebSocket, code: u16, reason: String) {
@@ -107,8 +113,14 @@ async fn close(mut socket: WebSocket, code: u16, reason: String) {
 )]
 pub async fn stream(
     State(state): State<Arc<AppState>>,
+    headers: axum::http::HeaderMap,
     ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> Response {
+    let who = Who {
+        request_id: super::handlers::header_text(&headers, "x-request-id"),
+        client: super::handlers::header_text(&headers, "x-client")
+            .or_else(|| super::handlers::header_text(&headers, "user-agent")),
+    };
     match ws {
         Ok(ws) => {
             let Some(slot) = state.try_stream_slot() else {
@@ -122,7 +134,7 @@ pub async fn stream(
             ws.max_message_size(MAX_FRAME_BYTES)
                 .max_frame_size(MAX_FRAME_BYTES)
                 .on_upgrade(move |socket| async move {
-                    run(socket, state).await;
+                    run(socket, state, who).await;
                     drop(slot);
                     // The stream's buffers are gone: give their memory back.
                     super::memory::release_freed();
@@ -163,7 +175,13 @@ async fn next(
     }
 }
 
-async fn run(mut socket: WebSocket, state: Arc<AppState>) {
+/// Who opened the stream (for the impact record).
+struct Who {
+    request_id: Option<String>,
+    client: Option<String>,
+}
+
+async fn run(mut socket: WebSocket, state: Arc<AppState>, who: Who) {
     let mut stopping = Box::pin(state.stopping());
     // 1. The start message.
     let start: StreamStart = loop {
@@ -214,6 +232,13 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
         ["force_n"] => false,
         ["force_n", "piston_acceleration_m_s2"] => true,
         _ => return close(socket, 1007, "channels: accepted [\"force_n\"] or [\"force_n\", \"piston_acceleration_m_s2\"] (contact_force_n for force_n)".into()).await,
+    };
+    let tags = match crate::record::Tags::new(
+        start.test_id.clone(),
+        start.labels.clone().unwrap_or_default(),
+    ) {
+        Ok(t) => t,
+        Err(e) => return close(socket, 1007, e.to_string()).await,
     };
     let map = match state.map(start.map_id.as_deref()) {
         Ok(m) => m,
@@ -343,16 +368,21 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
             let msg = match event {
                 Event::None | Event::Estimate { .. } => continue,
                 Event::Ready { sample_index } => {
-                    decide(
-                        &state,
-                        &map,
-                        &ident,
-                        &start,
-                        &opts,
-                        anytime.as_ref(),
-                        sample_index,
-                    )
-                    .await
+                    let source = crate::record::Source {
+                        door: crate::record::Door::Stream,
+                        route: "GET /v1/stream".into(),
+                        request_id: who.request_id.clone(),
+                        client: who.client.clone(),
+                        stream_sample_index: Some(sample_index),
+                        tags: tags.clone(),
+                    };
+                    let how = crate::service::IdentifyOptions {
+                        map_id: start.map_id.clone(),
+                        options: opts,
+                        input_warnings: Vec::new(),
+                        anytime,
+                    };
+                    decide(&state, &map, &ident, &start, &how, source, sample_index).await
                 }
                 Event::ContactLost { sample_index } => {
                     serde_json::json!({"type": "contact_lost", "sample_index": sample_index, "time_s": sample_index as f64 / fs})
@@ -385,24 +415,31 @@ async fn run(mut socket: WebSocket, state: Arc<AppState>) {
 
 /// The decision message of one impact: the anytime decision (the batch identifier's on the
 /// buffered prefix, which makes the same estimates and the same decision) or the window's.
-#[allow(clippy::too_many_arguments)]
 async fn decide(
     state: &Arc<AppState>,
     map: &Arc<crate::maps::MapFile>,
     ident: &StreamIdentifier,
     start: &StreamStart,
-    opts: &Options,
-    anytime: Option<&crate::identify::anytime::AnytimeOptions>,
+    how: &crate::service::IdentifyOptions,
+    source: crate::record::Source,
     sample_index: u64,
 ) -> serde_json::Value {
     let fs = start.sample_rate_hz;
     let onset_index = ident.buffer_start();
     let trace = ident.trace(start.initial_gauge_pressure_pa);
-    let (st, m, opts, any) = (state.clone(), map.clone(), *opts, anytime.copied());
+    let (st, m, how) = (state.clone(), map.clone(), how.clone());
     let result = state
-        .compute(Work::Identify, move || match any {
-            Some(a) => st.service.decide_with(&m, &trace, &opts, &a),
-            None => st.service.identify_with(&m, &trace, &opts),
+        .compute(Work::Identify, move || {
+            let t0 = std::time::Instant::now();
+            let r = match &how.anytime {
+                Some(a) => st.service.decide_with(&m, &trace, &how.options, a),
+                None => st.service.identify_with(&m, &trace, &how.options),
+            };
+            if let Ok(out) = &r {
+                let micros = t0.elapsed().as_secs_f64() * 1e6;
+                st.service.record(source, &how, trace, out, micros);
+            }
+            r
         })
         .await
         .and_then(|r| r.map_err(ApiError::from));

@@ -41,6 +41,19 @@ pub struct IdentifyArgs {
     /// Anytime: decide at the first estimate at or after this time after contact (s).
     #[arg(long)]
     pub deadline_s: Option<f64>,
+    /// Keep the identification in the impact record: an SQLite file or a postgres:// URL
+    /// (what `serve --record` takes).
+    #[cfg(feature = "record")]
+    #[arg(long)]
+    pub record: Option<String>,
+    /// Test id kept with the record.
+    #[cfg(feature = "record")]
+    #[arg(long, requires = "record")]
+    pub test_id: Option<String>,
+    /// Labels kept with the record (comma-separated, or the flag repeated).
+    #[cfg(feature = "record")]
+    #[arg(long = "label", requires = "record")]
+    pub labels: Vec<String>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -62,6 +75,12 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         mass_tolerance,
         velocity_tolerance,
         deadline_s,
+        #[cfg(feature = "record")]
+        record,
+        #[cfg(feature = "record")]
+        test_id,
+        #[cfg(feature = "record")]
+        labels,
     } = args;
     use impactometer::identify::anytime::{self, Decide};
     let anytime = anytime::resolve(
@@ -103,17 +122,45 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         load_strategy_maps(&maps_dir)?,
         impactometer::service::Limits::local(),
     );
-    let r = service
-        .identify(
-            &input,
-            &impactometer::service::IdentifyOptions {
-                map_id: None,
-                options: opts,
-                input_warnings,
-                anytime,
-            },
-        )
-        .map_err(|e| e.to_string())?;
+    let how = impactometer::service::IdentifyOptions {
+        map_id: None,
+        options: opts,
+        input_warnings,
+        anytime,
+    };
+    let t0 = std::time::Instant::now();
+    let r = service.identify(&input, &how).map_err(|e| e.to_string())?;
+    #[cfg(feature = "record")]
+    if let Some(at) = record {
+        use impactometer::record::{writer, Door, Source, Tags};
+        let tags = Tags::new(test_id, labels.iter().flat_map(|l| Tags::split_labels(l)).collect())
+            .map_err(|e| format!("--{}: {}", e.field.replace('_', "-").trim_end_matches('s'), e.message))?;
+        let micros = t0.elapsed().as_secs_f64() * 1e6;
+        let records = std::sync::Arc::new(
+            writer::Records::open(writer::Location::parse(&at), Default::default())
+                .map_err(|e| format!("--record: {e}"))?,
+        );
+        service.set_record_sink(Some(records.clone()));
+        let source = Source {
+            door: Door::Cli,
+            route: "impactometer identify".into(),
+            request_id: None,
+            client: Some(format!("impactometer {}", env!("CARGO_PKG_VERSION"))),
+            stream_sample_index: None,
+            tags,
+        };
+        service.record(source, &how, input, &r, micros);
+        let s = records.close();
+        if s.written != 1 {
+            return Err(format!(
+                "--record: the identification was not recorded ({})",
+                records.last_error().unwrap_or_else(|| "dropped".into())
+            ));
+        }
+        eprintln!("recorded in {}", records.describe());
+    }
+    #[cfg(not(feature = "record"))]
+    let _ = t0;
     let mut s = serde_json::to_string_pretty(&r).map_err(|e| e.to_string())?;
     s.push('\n');
     write_out(&None, &s)

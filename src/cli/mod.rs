@@ -5,6 +5,8 @@
 
 mod calibrate_cmd;
 mod identify_cmd;
+#[cfg(feature = "record")]
+mod impacts_cmd;
 mod maps_cmd;
 mod serve_cmd;
 mod simulate_cmd;
@@ -75,6 +77,13 @@ pub enum Command {
     /// Identify the impact in a trace file and print the result (what `/v1/identify` answers,
     /// valve recommendation included): JSON, CSV (.csv) or UFF dataset 58/58b (.uff, .unv).
     Identify(identify_cmd::IdentifyArgs),
+    /// The impact record: list and export (CSV), show one, identify stored impacts again
+    /// with another map beside what was decided then, delete, prune.
+    #[cfg(feature = "record")]
+    Impacts {
+        #[command(subcommand)]
+        command: impacts_cmd::ImpactsCommand,
+    },
     /// Fit the rig's parameters to a lab's labelled drops (model updating), write the fitted
     /// rig and the report, plot measured against simulated force, and optionally build the
     /// fitted rig's response map and strategy map (--build-maps ID).
@@ -147,6 +156,8 @@ pub fn run(cli: Cli) -> Result<(), String> {
         Command::Simulate(a) => simulate_cmd::simulate_command(a),
         Command::Map { command } => maps_cmd::run(command),
         Command::Identify(a) => identify_cmd::run(a),
+        #[cfg(feature = "record")]
+        Command::Impacts { command } => impacts_cmd::run(command),
         Command::Calibrate(a) => calibrate_cmd::run(a),
         Command::Study(a) => study_cmd::run(a),
         Command::RatioMap(a) => simulate_cmd::ratio_map_command(a),

@@ -191,6 +191,9 @@ pub struct ServeArgs {
     /// Log format.
     #[arg(long, env = "IMPACTOMETER_LOG_FORMAT", value_enum, default_value_t = LogFormat::Human)]
     pub log_format: LogFormat,
+    /// The impact record.
+    #[command(flatten)]
+    pub record: super::impacts_cmd::RecordArgs,
 }
 
 #[cfg(feature = "server")]
@@ -213,6 +216,7 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
         max_in_flight,
         api_key,
         log_format,
+        record,
     } = args;
 
     let filter =
@@ -246,6 +250,8 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
     if !(maps_watch_s.is_finite() && (0.0..=3600.0).contains(&maps_watch_s)) {
         return Err("--maps-watch-s: accepted [0, 3600]".into());
     }
+    let record_settings = record.settings()?;
+    let record_at = record.location(Some(&maps));
     let (loaded, store) = open_maps(&maps, maps_lenient)?;
     let mut config = impactometer::api::Config {
         body_limit_bytes,
@@ -273,6 +279,27 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
         tracing::info!(id = %m.id, checksum = %m.checksum, "strategy map loaded");
     }
     let state = impactometer::api::AppState::with_store(loaded, strategies, config, store);
+    let records = match record_at {
+        Some(at) => {
+            let r = std::sync::Arc::new(
+                impactometer::record::writer::Records::open(at, record_settings)
+                    .map_err(|e| format!("--record: {e}"))?,
+            );
+            tracing::info!(
+                record = %r.describe(),
+                schema_version = r.schema_version().unwrap_or(0),
+                records = r.count().unwrap_or(0),
+                queue = record_settings.queue,
+                "impact record open"
+            );
+            state.attach_records(r.clone());
+            Some(r)
+        }
+        None => {
+            tracing::info!("impact record off: identifications are not kept");
+            None
+        }
+    };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -299,6 +326,17 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
         impactometer::api::run_with(listener, app, shutdown, &config)
             .await
             .map_err(|e| e.to_string())?;
+        if let Some(r) = &records {
+            // Every record accepted is written before the process ends.
+            let s = r.close();
+            tracing::info!(
+                accepted = s.accepted,
+                written = s.written,
+                dropped_queue_full = s.dropped_full,
+                failed = s.failed,
+                "impact record closed"
+            );
+        }
         tracing::info!("stopped");
         Ok::<(), String>(())
     })

@@ -1,0 +1,273 @@
+//! The record in an embedded SQLite file (rusqlite, the bundled library): WAL mode, so
+//! readers never wait for the writer and a committed batch survives the process being killed.
+
+use std::path::Path;
+
+use rusqlite::types::{ToSqlOutput, ValueRef};
+use rusqlite::{params_from_iter, Connection, OptionalExtension, ToSql};
+
+use super::{
+    detail_of, labels_of, latest_version, statements, where_clause, Detail, Door, Param, Query,
+    RecordError, Row, Store, Summary, Value, INSERT_COLUMNS, MIGRATIONS, SUMMARY_COLUMNS,
+};
+
+/// One connection to the record's SQLite file.
+pub struct Sqlite {
+    conn: Connection,
+}
+
+fn db(e: rusqlite::Error) -> RecordError {
+    RecordError::Database(format!("sqlite: {e}"))
+}
+
+impl ToSql for Param {
+    fn to_sql(&self) -> rusqlite::Result<ToSqlOutput<'_>> {
+        Ok(match self {
+            Param::Int(i) => ToSqlOutput::from(*i),
+            Param::Float(f) => ToSqlOutput::from(*f),
+            Param::Text(t) => ToSqlOutput::Borrowed(ValueRef::Text(t.as_bytes())),
+        })
+    }
+}
+
+impl ToSql for Value {
+    fn to_sql(&self) -> rusqlite::Result<ToSqlOutput<'_>> {
+        Ok(match self {
+            Value::Null => ToSqlOutput::Borrowed(ValueRef::Null),
+            Value::Int(i) => ToSqlOutput::from(*i),
+            Value::Float(f) => ToSqlOutput::from(*f),
+            Value::Text(t) => ToSqlOutput::Borrowed(ValueRef::Text(t.as_bytes())),
+        })
+    }
+}
+
+impl Sqlite {
+    /// Opens (creating) the file and migrates it to the latest schema.
+    pub fn open(path: &Path) -> Result<Sqlite, RecordError> {
+        let conn = Connection::open(path)
+            .map_err(|e| RecordError::Database(format!("sqlite: {}: {e}", path.display())))?;
+        conn.busy_timeout(std::time::Duration::from_secs(5))
+            .map_err(db)?;
+        // WAL: readers and the writer do not block each other; NORMAL: a committed
+        // transaction survives the process dying (only a power cut can lose the last ones).
+        conn.pragma_update(None, "journal_mode", "WAL")
+            .map_err(db)?;
+        conn.pragma_update(None, "synchronous", "NORMAL")
+            .map_err(db)?;
+        conn.pragma_update(None, "foreign_keys", "ON").map_err(db)?;
+        let mut s = Sqlite { conn };
+        s.migrate()?;
+        Ok(s)
+    }
+
+    fn migrate(&mut self) -> Result<(), RecordError> {
+        let tx = self.conn.transaction().map_err(db)?;
+        tx.execute_batch(
+            "CREATE TABLE IF NOT EXISTS schema_migrations (version BIGINT PRIMARY KEY, name TEXT NOT NULL, applied_at_ms BIGINT NOT NULL)",
+        )
+        .map_err(db)?;
+        let at: i64 = tx
+            .query_row(
+                "SELECT COALESCE(MAX(version), 0) FROM schema_migrations",
+                [],
+                |r| r.get(0),
+            )
+            .map_err(db)?;
+        if at > latest_version() {
+            return Err(RecordError::NewerSchema {
+                found: at,
+                known: latest_version(),
+            });
+        }
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as i64);
+        for m in MIGRATIONS.iter().filter(|m| m.version > at) {
+            for st in statements(m, "INTEGER PRIMARY KEY", "BLOB") {
+                tx.execute_batch(&st).map_err(db)?;
+            }
+            tx.execute(
+                "INSERT INTO schema_migrations (version, name, applied_at_ms) VALUES (?1, ?2, ?3)",
+                rusqlite::params![m.version, m.name, now],
+            )
+            .map_err(db)?;
+        }
+        tx.commit().map_err(db)
+    }
+
+    /// `PRAGMA integrity_check`'s answer (`ok` when sound).
+    pub fn integrity(&self) -> Result<String, RecordError> {
+        self.conn
+            .query_row("PRAGMA integrity_check", [], |r| r.get(0))
+            .map_err(db)
+    }
+}
+
+fn summary_of(r: &rusqlite::Row<'_>) -> rusqlite::Result<Summary> {
+    let door: String = r.get(2)?;
+    let labels: String = r.get(5)?;
+    Ok(Summary {
+        id: r.get(0)?,
+        recorded_at: super::format_utc_ms(r.get(1)?),
+        door: Door::parse(&door).unwrap_or(Door::Http),
+        route: r.get(3)?,
+        test_id: r.get(4)?,
+        labels: labels_of(&labels),
+        map_id: r.get(6)?,
+        map_checksum: r.get(7)?,
+        strategy_map_id: r.get(8)?,
+        strategy_map_checksum: r.get(9)?,
+        method: r.get(10)?,
+        mass_kg: r.get(11)?,
+        velocity_m_s: r.get(12)?,
+        mass_sigma_kg: r.get(13)?,
+        velocity_sigma_m_s: r.get(14)?,
+        fit_verdict: r.get(15)?,
+        reduced_chi_square: r.get(16)?,
+        decision_time_s: r.get(17)?,
+        decision_rule: r.get(18)?,
+        strategy: r.get(19)?,
+        warnings: r.get(20)?,
+        compute_time_us: r.get(21)?,
+        sample_rate_hz: r.get(22)?,
+        trace_samples: r.get(23)?,
+        trace_stored: r.get(24)?,
+    })
+}
+
+impl Store for Sqlite {
+    fn backend(&self) -> &'static str {
+        "sqlite"
+    }
+
+    fn schema_version(&mut self) -> Result<i64, RecordError> {
+        self.conn
+            .query_row(
+                "SELECT COALESCE(MAX(version), 0) FROM schema_migrations",
+                [],
+                |r| r.get(0),
+            )
+            .map_err(db)
+    }
+
+    fn insert(&mut self, rows: &[Row]) -> Result<Vec<i64>, RecordError> {
+        let tx = self.conn.transaction().map_err(db)?;
+        let mut ids = Vec::with_capacity(rows.len());
+        {
+            let cols = INSERT_COLUMNS.join(", ");
+            let marks: Vec<String> = (1..=INSERT_COLUMNS.len() + 1)
+                .map(|i| format!("?{i}"))
+                .collect();
+            let mut ins = tx
+                .prepare_cached(&format!(
+                    "INSERT INTO impacts ({cols}, trace) VALUES ({})",
+                    marks.join(", ")
+                ))
+                .map_err(db)?;
+            let mut lab = tx
+                .prepare_cached(
+                    "INSERT OR IGNORE INTO impact_labels (label, impact_id) VALUES (?1, ?2)",
+                )
+                .map_err(db)?;
+            for row in rows {
+                let vals = row.values();
+                let mut params: Vec<&dyn ToSql> = vals.iter().map(|v| v as &dyn ToSql).collect();
+                params.push(&row.trace);
+                ins.execute(params.as_slice()).map_err(db)?;
+                let id = tx.last_insert_rowid();
+                for l in &row.summary.labels {
+                    lab.execute(rusqlite::params![l, id]).map_err(db)?;
+                }
+                ids.push(id);
+            }
+        }
+        tx.commit().map_err(db)?;
+        Ok(ids)
+    }
+
+    fn query(&mut self, q: &Query) -> Result<Vec<Summary>, RecordError> {
+        let (w, params) = where_clause(q, &|i| format!("?{i}"));
+        let sql = format!(
+            "SELECT {SUMMARY_COLUMNS} FROM impacts{w} ORDER BY recorded_at_ms DESC, id DESC LIMIT {}",
+            q.limit.max(1)
+        );
+        let mut st = self.conn.prepare_cached(&sql).map_err(db)?;
+        let rows = st
+            .query_map(params_from_iter(params.iter()), summary_of)
+            .map_err(db)?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(db)
+    }
+
+    fn get(&mut self, id: i64, with_trace: bool) -> Result<Option<Detail>, RecordError> {
+        let sql = format!(
+            "SELECT {SUMMARY_COLUMNS}, request_id, client, stream_sample_index, options, result, trace_note, trace_encoding, trace_channels, initial_gauge_pressure_pa, {} FROM impacts WHERE id = ?1",
+            if with_trace { "trace" } else { "NULL" }
+        );
+        let mut st = self.conn.prepare_cached(&sql).map_err(db)?;
+        let got = st
+            .query_row([id], |r| {
+                let s = summary_of(r)?;
+                let blob: Option<Vec<u8>> = r.get(34)?;
+                Ok((
+                    s,
+                    r.get::<_, Option<String>>(25)?,
+                    r.get::<_, Option<String>>(26)?,
+                    r.get::<_, Option<i64>>(27)?,
+                    r.get::<_, String>(28)?,
+                    r.get::<_, String>(29)?,
+                    r.get::<_, Option<String>>(30)?,
+                    r.get::<_, Option<String>>(31)?,
+                    r.get::<_, i64>(32)?,
+                    r.get::<_, Option<f64>>(33)?,
+                    blob,
+                ))
+            })
+            .optional()
+            .map_err(db)?;
+        let Some((s, rid, client, idx, opts, result, note, enc, ch, p0, blob)) = got else {
+            return Ok(None);
+        };
+        let trace = blob.map(|b| (enc, ch, p0, b));
+        detail_of(s, rid, client, idx, &opts, &result, note, trace).map(Some)
+    }
+
+    fn delete(&mut self, id: i64) -> Result<bool, RecordError> {
+        self.conn
+            .execute("DELETE FROM impacts WHERE id = ?1", [id])
+            .map(|n| n > 0)
+            .map_err(db)
+    }
+
+    fn prune(
+        &mut self,
+        retention_days: Option<f64>,
+        max_records: Option<u64>,
+        now_ms: i64,
+    ) -> Result<u64, RecordError> {
+        let mut n = 0u64;
+        if let Some(days) = retention_days {
+            let cut = now_ms - (days * 86_400_000.0) as i64;
+            n += self
+                .conn
+                .execute("DELETE FROM impacts WHERE recorded_at_ms < ?1", [cut])
+                .map_err(db)? as u64;
+        }
+        if let Some(max) = max_records {
+            n += self
+                .conn
+                .execute(
+                    "DELETE FROM impacts WHERE id IN (SELECT id FROM impacts ORDER BY recorded_at_ms DESC, id DESC LIMIT -1 OFFSET ?1)",
+                    [max as i64],
+                )
+                .map_err(db)? as u64;
+        }
+        Ok(n)
+    }
+
+    fn count(&mut self) -> Result<u64, RecordError> {
+        self.conn
+            .query_row("SELECT COUNT(*) FROM impacts", [], |r| r.get::<_, i64>(0))
+            .map(|n| n as u64)
+            .map_err(db)
+    }
+}

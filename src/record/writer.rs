@@ -1,0 +1,430 @@
+//! Keeping the record without delaying an answer: a door hands a [`NewRecord`] to
+//! [`Records::submit`], which stamps the time and puts it on a bounded queue (a full queue
+//! drops the record and counts it: an answer never waits for the database). One writer
+//! thread, at a lower scheduling priority than the identifications, packs the records (the
+//! trace compression happens there) and writes them in batches, one transaction each;
+//! [`Records::close`] writes everything accepted before it returns (a clean shutdown loses
+//! nothing). A process killed outright loses at most the records not yet committed: the
+//! queue and the batch being written, at most `queue + batch` records.
+//!
+//! Reads (queries, a record, deletions) take a connection of their own from a small pool, so
+//! they never wait for the writer (SQLite in WAL mode; PostgreSQL).
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant, SystemTime};
+
+use super::{pack, Detail, NewRecord, Query, RecordError, Settings, Store, Summary};
+
+/// Where the record lives.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Location {
+    /// An SQLite file.
+    Sqlite(PathBuf),
+    /// A PostgreSQL URL.
+    Postgres(String),
+}
+
+impl Location {
+    /// `postgres://...` / `postgresql://...`, else a file path.
+    pub fn parse(s: &str) -> Location {
+        if super::postgres::is_url(s) {
+            Location::Postgres(s.to_string())
+        } else {
+            Location::Sqlite(PathBuf::from(s))
+        }
+    }
+
+    /// Opens a connection (creating and migrating the schema as needed).
+    pub fn open(&self) -> Result<Box<dyn Store>, RecordError> {
+        Ok(match self {
+            Location::Sqlite(p) => Box::new(super::sqlite::Sqlite::open(p)?),
+            Location::Postgres(u) => Box::new(super::postgres::Postgres::connect(u)?),
+        })
+    }
+
+    /// For logs: the file, or the URL without its password.
+    pub fn describe(&self) -> String {
+        match self {
+            Location::Sqlite(p) => format!("sqlite:{}", p.display()),
+            Location::Postgres(u) => match (u.find("://"), u.rfind('@')) {
+                (Some(a), Some(b)) if b > a => {
+                    let cred = &u[a + 3..b];
+                    let user = cred.split(':').next().unwrap_or("");
+                    format!("{}{user}:***{}", &u[..a + 3], &u[b..])
+                }
+                _ => u.clone(),
+            },
+        }
+    }
+}
+
+/// Counters of the record.
+#[derive(Debug, Default)]
+pub struct Counters {
+    /// Records accepted onto the queue.
+    pub accepted: AtomicU64,
+    /// Records committed.
+    pub written: AtomicU64,
+    /// Records dropped because the queue was full.
+    pub dropped_full: AtomicU64,
+    /// Records dropped because the record was closed.
+    pub dropped_closed: AtomicU64,
+    /// Records lost to a failed write.
+    pub failed: AtomicU64,
+    /// Records deleted by the retention policy.
+    pub pruned: AtomicU64,
+}
+
+/// A snapshot of [`Counters`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub struct Stats {
+    /// Accepted onto the queue.
+    pub accepted: u64,
+    /// Committed.
+    pub written: u64,
+    /// Dropped, queue full.
+    pub dropped_full: u64,
+    /// Dropped, record closed.
+    pub dropped_closed: u64,
+    /// Lost to a failed write.
+    pub failed: u64,
+    /// Deleted by the retention policy.
+    pub pruned: u64,
+}
+
+enum Msg {
+    Record(Box<NewRecord>),
+    Flush(mpsc::Sender<()>),
+    Stop,
+}
+
+/// The record: a writer thread behind a bounded queue, and a pool of read connections.
+pub struct Records {
+    location: Location,
+    settings: Settings,
+    tx: Mutex<Option<SyncSender<Msg>>>,
+    writer: Mutex<Option<JoinHandle<()>>>,
+    counters: Arc<Counters>,
+    last_error: Arc<Mutex<Option<String>>>,
+    readers: Mutex<Vec<Box<dyn Store>>>,
+    backend: &'static str,
+}
+
+/// UTC milliseconds now.
+pub fn now_ms() -> i64 {
+    SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+/// How often the writer applies the retention policy.
+pub const PRUNE_EVERY: Duration = Duration::from_secs(60);
+
+impl Records {
+    /// Opens the record at `location` (creating and migrating it), starts its writer and
+    /// applies the retention policy once.
+    pub fn open(location: Location, settings: Settings) -> Result<Records, RecordError> {
+        let mut store = location.open()?;
+        let backend = store.backend();
+        let counters = Arc::new(Counters::default());
+        let pruned = store.prune(settings.retention_days, settings.max_records, now_ms())?;
+        counters.pruned.fetch_add(pruned, Ordering::Relaxed);
+        let (tx, rx) = mpsc::sync_channel(settings.queue.max(1));
+        let last_error = Arc::new(Mutex::new(None));
+        let (c, e, l) = (counters.clone(), last_error.clone(), location.clone());
+        let writer = std::thread::Builder::new()
+            .name("impact-record".into())
+            .spawn(move || {
+                lower_priority();
+                write_loop(l, store, rx, settings, c, e)
+            })
+            .map_err(|e| RecordError::Database(format!("the writer thread: {e}")))?;
+        Ok(Records {
+            location,
+            settings,
+            tx: Mutex::new(Some(tx)),
+            writer: Mutex::new(Some(writer)),
+            counters,
+            last_error,
+            readers: Mutex::new(Vec::new()),
+            backend,
+        })
+    }
+
+    /// `sqlite` or `postgresql`.
+    pub fn backend(&self) -> &'static str {
+        self.backend
+    }
+
+    /// Where it lives, for logs.
+    pub fn describe(&self) -> String {
+        self.location.describe()
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &Settings {
+        &self.settings
+    }
+
+    /// Puts a record on the queue without waiting: stamped with the time now; dropped and
+    /// counted when the queue is full or the record closed. Whether it was accepted.
+    pub fn submit(&self, mut rec: NewRecord) -> bool {
+        rec.recorded_at_ms = now_ms();
+        let tx = self.tx.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let Some(tx) = tx else {
+            self.counters.dropped_closed.fetch_add(1, Ordering::Relaxed);
+            return false;
+        };
+        match tx.try_send(Msg::Record(Box::new(rec))) {
+            Ok(()) => {
+                self.counters.accepted.fetch_add(1, Ordering::Relaxed);
+                true
+            }
+            Err(TrySendError::Full(_)) => {
+                self.counters.dropped_full.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+            Err(TrySendError::Disconnected(_)) => {
+                self.counters.dropped_closed.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+        }
+    }
+
+    /// Waits until every record accepted so far is committed (or `timeout` passes).
+    pub fn flush(&self, timeout: Duration) -> bool {
+        let tx = self.tx.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let Some(tx) = tx else { return true };
+        let (ack, done) = mpsc::channel();
+        let deadline = Instant::now() + timeout;
+        let mut msg = Msg::Flush(ack);
+        loop {
+            match tx.try_send(msg) {
+                Ok(()) => break,
+                Err(TrySendError::Full(m)) => {
+                    if Instant::now() >= deadline {
+                        return false;
+                    }
+                    msg = m;
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Err(TrySendError::Disconnected(_)) => return true,
+            }
+        }
+        done.recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            .is_ok()
+    }
+
+    /// Stops taking records, writes every one accepted, and stops the writer; the counters
+    /// at the end. Later submissions are dropped (and counted).
+    pub fn close(&self) -> Stats {
+        let tx = self.tx.lock().unwrap_or_else(|p| p.into_inner()).take();
+        if let Some(tx) = tx {
+            // Blocking: the stop goes behind every accepted record.
+            let _ = tx.send(Msg::Stop);
+        }
+        if let Some(h) = self.writer.lock().unwrap_or_else(|p| p.into_inner()).take() {
+            let _ = h.join();
+        }
+        self.stats()
+    }
+
+    /// The counters now.
+    pub fn stats(&self) -> Stats {
+        let c = &self.counters;
+        Stats {
+            accepted: c.accepted.load(Ordering::Relaxed),
+            written: c.written.load(Ordering::Relaxed),
+            dropped_full: c.dropped_full.load(Ordering::Relaxed),
+            dropped_closed: c.dropped_closed.load(Ordering::Relaxed),
+            failed: c.failed.load(Ordering::Relaxed),
+            pruned: c.pruned.load(Ordering::Relaxed),
+        }
+    }
+
+    /// Records accepted and not yet committed.
+    pub fn pending(&self) -> u64 {
+        let s = self.stats();
+        s.accepted.saturating_sub(s.written + s.failed)
+    }
+
+    /// The last write error, if any.
+    pub fn last_error(&self) -> Option<String> {
+        self.last_error
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    fn with_reader<T>(
+        &self,
+        f: impl FnOnce(&mut dyn Store) -> Result<T, RecordError>,
+    ) -> Result<T, RecordError> {
+        let taken = self.readers.lock().unwrap_or_else(|p| p.into_inner()).pop();
+        let mut store = match taken {
+            Some(s) => s,
+            None => self.location.open()?,
+        };
+        let r = f(store.as_mut());
+        // A connection that failed may be broken: open a new one next time.
+        if r.is_ok() {
+            let mut idle = self.readers.lock().unwrap_or_else(|p| p.into_inner());
+            if idle.len() < 4 {
+                idle.push(store);
+            }
+        }
+        r
+    }
+
+    /// A page of summaries, newest first.
+    pub fn query(&self, q: &Query) -> Result<Vec<Summary>, RecordError> {
+        self.with_reader(|s| s.query(q))
+    }
+
+    /// One record.
+    pub fn get(&self, id: i64, with_trace: bool) -> Result<Option<Detail>, RecordError> {
+        self.with_reader(|s| s.get(id, with_trace))
+    }
+
+    /// Deletes one record.
+    pub fn delete(&self, id: i64) -> Result<bool, RecordError> {
+        self.with_reader(|s| s.delete(id))
+    }
+
+    /// Number of records.
+    pub fn count(&self) -> Result<u64, RecordError> {
+        self.with_reader(|s| s.count())
+    }
+
+    /// Applies the retention policy now.
+    pub fn prune(&self) -> Result<u64, RecordError> {
+        let n = self.with_reader(|s| {
+            s.prune(
+                self.settings.retention_days,
+                self.settings.max_records,
+                now_ms(),
+            )
+        })?;
+        self.counters.pruned.fetch_add(n, Ordering::Relaxed);
+        Ok(n)
+    }
+
+    /// The schema version.
+    pub fn schema_version(&self) -> Result<i64, RecordError> {
+        self.with_reader(|s| s.schema_version())
+    }
+}
+
+impl Drop for Records {
+    fn drop(&mut self) {
+        self.close();
+    }
+}
+
+impl crate::service::RecordSink for Records {
+    fn submit(&self, rec: NewRecord) -> bool {
+        Records::submit(self, rec)
+    }
+}
+
+/// The writer runs behind the identifications: on Linux its nice value goes up by 10, so
+/// under full load the cores go to answers first (and the queue, not an answer, waits).
+fn lower_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: setpriority on the calling thread (who = 0) only reads its arguments.
+    unsafe {
+        let now = libc::getpriority(libc::PRIO_PROCESS, 0);
+        libc::setpriority(libc::PRIO_PROCESS, 0, (now + 10).min(19));
+    }
+}
+
+fn write_loop(
+    location: Location,
+    mut store: Box<dyn Store>,
+    rx: Receiver<Msg>,
+    settings: Settings,
+    counters: Arc<Counters>,
+    last_error: Arc<Mutex<Option<String>>>,
+) {
+    let mut next_prune = Instant::now() + PRUNE_EVERY;
+    let mut batch: Vec<Box<NewRecord>> = Vec::with_capacity(settings.batch);
+    let mut acks: Vec<mpsc::Sender<()>> = Vec::new();
+    let write = |store: &mut Box<dyn Store>, batch: &mut Vec<Box<NewRecord>>| {
+        if batch.is_empty() {
+            return;
+        }
+        let rows: Vec<_> = batch.iter().map(|r| pack(r, &settings)).collect();
+        let n = rows.len() as u64;
+        let mut result = store.insert(&rows);
+        if result.is_err() {
+            // One retry on a fresh connection (a restarted server, a dropped socket).
+            std::thread::sleep(Duration::from_millis(200));
+            if let Ok(fresh) = location.open() {
+                *store = fresh;
+            }
+            result = store.insert(&rows);
+        }
+        match result {
+            Ok(_) => {
+                counters.written.fetch_add(n, Ordering::Relaxed);
+            }
+            Err(e) => {
+                counters.failed.fetch_add(n, Ordering::Relaxed);
+                *last_error.lock().unwrap_or_else(|p| p.into_inner()) = Some(e.to_string());
+            }
+        }
+        batch.clear();
+    };
+    loop {
+        let wait = next_prune.saturating_duration_since(Instant::now());
+        let first = match rx.recv_timeout(wait) {
+            Ok(m) => Some(m),
+            Err(RecvTimeoutError::Timeout) => None,
+            Err(RecvTimeoutError::Disconnected) => Some(Msg::Stop),
+        };
+        let mut stop = false;
+        let mut take = |m: Msg, batch: &mut Vec<Box<NewRecord>>| match m {
+            Msg::Record(r) => batch.push(r),
+            Msg::Flush(a) => acks.push(a),
+            Msg::Stop => stop = true,
+        };
+        if let Some(m) = first {
+            take(m, &mut batch);
+            while batch.len() < settings.batch.max(1) {
+                match rx.try_recv() {
+                    Ok(m) => take(m, &mut batch),
+                    Err(_) => break,
+                }
+            }
+        }
+        write(&mut store, &mut batch);
+        for a in acks.drain(..) {
+            let _ = a.send(());
+        }
+        if stop {
+            // Anything still queued behind the stop (none: the sender is gone).
+            while let Ok(Msg::Record(r)) = rx.try_recv() {
+                batch.push(r);
+                if batch.len() >= settings.batch.max(1) {
+                    write(&mut store, &mut batch);
+                }
+            }
+            write(&mut store, &mut batch);
+            return;
+        }
+        if Instant::now() >= next_prune {
+            next_prune = Instant::now() + PRUNE_EVERY;
+            if let Ok(n) = store.prune(
+                settings.retention_days,
+                settings.max_records,
+                super::writer::now_ms(),
+            ) {
+                counters.pruned.fetch_add(n, Ordering::Relaxed);
+            }
+        }
+    }
+}
