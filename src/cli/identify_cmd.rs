@@ -133,8 +133,17 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
     #[cfg(feature = "record")]
     if let Some(at) = record {
         use impactometer::record::{writer, Door, Source, Tags};
-        let tags = Tags::new(test_id, labels.iter().flat_map(|l| Tags::split_labels(l)).collect())
-            .map_err(|e| format!("--{}: {}", e.field.replace('_', "-").trim_end_matches('s'), e.message))?;
+        let tags = Tags::new(
+            test_id,
+            labels.iter().flat_map(|l| Tags::split_labels(l)).collect(),
+        )
+        .map_err(|e| {
+            format!(
+                "--{}: {}",
+                e.field.replace('_', "-").trim_end_matches('s'),
+                e.message
+            )
+        })?;
         let micros = t0.elapsed().as_secs_f64() * 1e6;
         let records = std::sync::Arc::new(
             writer::Records::open(writer::Location::parse(&at), Default::default())

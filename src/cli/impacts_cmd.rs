@@ -31,7 +31,11 @@ pub struct RecordArgs {
     #[arg(long, env = "IMPACTOMETER_RECORD_RETENTION_DAYS")]
     pub record_retention_days: Option<f64>,
     /// Keep at most this many records, the oldest deleted first (0: no cap).
-    #[arg(long, env = "IMPACTOMETER_RECORD_MAX_RECORDS", default_value_t = 1_000_000)]
+    #[arg(
+        long,
+        env = "IMPACTOMETER_RECORD_MAX_RECORDS",
+        default_value_t = 1_000_000
+    )]
     pub record_max_records: u64,
 }
 
@@ -130,8 +134,14 @@ impl FilterArgs {
         put("door", self.door.clone());
         put("mass_min_kg", self.mass_min_kg.map(|x| x.to_string()));
         put("mass_max_kg", self.mass_max_kg.map(|x| x.to_string()));
-        put("velocity_min_m_s", self.velocity_min_m_s.map(|x| x.to_string()));
-        put("velocity_max_m_s", self.velocity_max_m_s.map(|x| x.to_string()));
+        put(
+            "velocity_min_m_s",
+            self.velocity_min_m_s.map(|x| x.to_string()),
+        );
+        put(
+            "velocity_max_m_s",
+            self.velocity_max_m_s.map(|x| x.to_string()),
+        );
         put("limit", self.limit.map(|x| x.to_string()));
         put("cursor", self.cursor.clone());
         Query::from_params(&p, "map_id", default_limit, max_limit)
@@ -143,7 +153,11 @@ impl FilterArgs {
 #[derive(Args, Debug, Clone)]
 pub struct DbArgs {
     /// The record: an SQLite file or a postgres:// URL.
-    #[arg(long, env = "IMPACTOMETER_RECORD", default_value = "maps/impacts.sqlite")]
+    #[arg(
+        long,
+        env = "IMPACTOMETER_RECORD",
+        default_value = "maps/impacts.sqlite"
+    )]
     pub db: String,
 }
 
@@ -234,7 +248,16 @@ pub enum ImpactsCommand {
 fn table(rows: &[record::Summary]) -> String {
     let mut out = format!(
         "{:>8}  {:<24}  {:<6}  {:<16}  {:<12}  {:>9}  {:>8}  {:<8}  {:>8}  {:<16}\n",
-        "id", "recorded_at", "door", "test_id", "map", "mass_kg", "v_m_s", "fit", "t_ms", "strategy"
+        "id",
+        "recorded_at",
+        "door",
+        "test_id",
+        "map",
+        "mass_kg",
+        "v_m_s",
+        "fit",
+        "t_ms",
+        "strategy"
     );
     for r in rows {
         out.push_str(&format!(
@@ -322,21 +345,27 @@ pub fn run(cmd: ImpactsCommand) -> Result<(), String> {
             );
             let mut store = db.open()?;
             let rows = match id {
-                Some(id) => vec![store
-                    .get(id, false)
-                    .map_err(|e| e.to_string())?
-                    .ok_or_else(|| format!("no impact {id} in the record"))?
-                    .summary],
-                None => store.query(&filter.query(100, 1000)?).map_err(|e| e.to_string())?,
+                Some(id) => vec![
+                    store
+                        .get(id, false)
+                        .map_err(|e| e.to_string())?
+                        .ok_or_else(|| format!("no impact {id} in the record"))?
+                        .summary,
+                ],
+                None => store
+                    .query(&filter.query(100, 1000)?)
+                    .map_err(|e| e.to_string())?,
             };
             let mut out = Vec::with_capacity(rows.len());
             for s in &rows {
                 let d = store.get(s.id, true).map_err(|e| e.to_string())?;
-                out.push(match d.map(|d| service.reidentify(&d, Some(new_id.clone()))) {
-                    Some(Ok((c, _))) => c,
-                    Some(Err(e)) => record::Comparison::new(s, Err(e.to_string())),
-                    None => record::Comparison::new(s, Err("deleted meanwhile".into())),
-                });
+                out.push(
+                    match d.map(|d| service.reidentify(&d, Some(new_id.clone()))) {
+                        Some(Ok((c, _))) => c,
+                        Some(Err(e)) => record::Comparison::new(s, Err(e.to_string())),
+                        None => record::Comparison::new(s, Err("deleted meanwhile".into())),
+                    },
+                );
             }
             write_out(&None, &json(&ComparisonSummary::new(&new_id, out, None))?)
         }
