@@ -114,6 +114,36 @@ fn bench(c: &mut Criterion) {
     g.bench_function("pack_one_record_with_its_trace", |b| {
         b.iter(|| record::pack(black_box(&rec), &Settings::default()))
     });
+    // The writer's throughput: 500 records (each with its 2 x 2,651-sample trace) through
+    // the queue into a fresh file, until committed.
+    g.sample_size(10);
+    g.bench_function("writer_500_records_with_traces", |b| {
+        b.iter_custom(|iters| {
+            let mut total = std::time::Duration::ZERO;
+            for i in 0..iters {
+                let p = dir.join(format!("w{i}.sqlite"));
+                let r = impactometer::record::writer::Records::open(
+                    impactometer::record::writer::Location::Sqlite(p.clone()),
+                    Settings {
+                        queue: 1000,
+                        ..Settings::default()
+                    },
+                )
+                .expect("opens");
+                let t = std::time::Instant::now();
+                for _ in 0..500 {
+                    assert!(r.submit(rec.clone()));
+                }
+                assert_eq!(r.close().written, 500);
+                total += t.elapsed();
+                drop(r);
+                for ext in ["", "-wal", "-shm"] {
+                    let _ = std::fs::remove_file(format!("{}{ext}", p.display()));
+                }
+            }
+            total
+        })
+    });
     g.finish();
     drop(store);
     let _ = std::fs::remove_dir_all(&dir);

@@ -34,6 +34,7 @@ async fn over_the_stream(
     trace: &Value,
     method: &str,
     decide: Option<&str>,
+    test_id: &str,
 ) -> Value {
     let url = format!("ws://{addr}/v1/stream");
     let (mut ws, _) = tokio_tungstenite::connect_async(url.as_str())
@@ -42,7 +43,7 @@ async fn over_the_stream(
     ws.send(Message::Text(
         {
             let mut start = json!({"sample_rate_hz": trace["sample_rate_hz"], "channels": ["force_n", "piston_acceleration_m_s2"],
-               "initial_gauge_pressure_pa": trace["initial_gauge_pressure_pa"], "method": method});
+               "initial_gauge_pressure_pa": trace["initial_gauge_pressure_pa"], "method": method, "test_id": test_id});
             if let Some(d) = decide {
                 start["decide"] = json!(d);
             }
@@ -85,6 +86,19 @@ async fn over_the_stream(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn one_trace_gets_one_answer_through_every_door() {
     let srv = start(Config::default()).await;
+    // Every door records into one record (the CLI when asked to): the same record each time.
+    let dir = std::env::temp_dir().join(format!("impactometer-doors-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let db = dir.join("impacts.sqlite");
+    let records = std::sync::Arc::new(
+        impactometer::record::writer::Records::open(
+            impactometer::record::writer::Location::Sqlite(db.clone()),
+            Default::default(),
+        )
+        .unwrap(),
+    );
+    srv.state.attach_records(records.clone());
     let trace: Value = serde_json::from_slice(&std::fs::read(FIXTURE).unwrap()).unwrap();
     // The stream decides anytime by default with the response map (window with
     // peak-to-peak); the CLI and HTTP are asked for the same, and for the window decision.
@@ -94,11 +108,24 @@ async fn one_trace_gets_one_answer_through_every_door() {
         ("peak_to_peak", "peak-to-peak", "window"),
     ] {
         // CLI.
-        let from_cli = cli(&["identify", "--method", flag, "--decide", decide, FIXTURE]);
+        let test_id = format!("{method}-{decide}");
+        let from_cli = cli(&[
+            "identify",
+            "--method",
+            flag,
+            "--decide",
+            decide,
+            FIXTURE,
+            "--record",
+            db.to_str().unwrap(),
+            "--test-id",
+            &test_id,
+        ]);
         // HTTP.
         let mut body = trace.clone();
         body["method"] = json!(method);
         body["decide"] = json!(decide);
+        body["test_id"] = json!(test_id);
         let r = send(
             srv.addr,
             "POST",
@@ -116,6 +143,7 @@ async fn one_trace_gets_one_answer_through_every_door() {
             &trace,
             method,
             (method == "response_map" && decide == "window").then_some("window"),
+            &test_id,
         )
         .await;
         let mut from_ws = streamed["identification"].clone();
@@ -138,7 +166,42 @@ async fn one_trace_gets_one_answer_through_every_door() {
             from_http, from_ws,
             "HTTP and WebSocket differ ({method}, {decide})"
         );
+        // The record holds the same answer from each door, with the maps it used.
+        assert!(records.flush(std::time::Duration::from_secs(10)));
+        let page = records
+            .query(&impactometer::record::Query {
+                test_id: Some(test_id.clone()),
+                limit: 10,
+                ..Default::default()
+            })
+            .unwrap();
+        let mut doors: Vec<&str> = page.iter().map(|s| s.door.as_str()).collect();
+        doors.sort();
+        assert_eq!(doors, ["cli", "http", "stream"], "{test_id}");
+        for s in &page {
+            let d = records.get(s.id, true).unwrap().unwrap();
+            assert_eq!(
+                d.result,
+                from_http,
+                "{test_id}: the {} record",
+                s.door.as_str()
+            );
+            assert_eq!(
+                s.map_checksum,
+                srv.state.service.map(None).unwrap().checksum
+            );
+            assert_eq!(s.strategy_map_id, page[0].strategy_map_id);
+            assert!(s.strategy_map_id.is_some());
+            assert_eq!(
+                s.decision_rule == "window",
+                decide == "window" || method == "peak_to_peak"
+            );
+            assert_eq!(d.stream_sample_index.is_some(), s.door.as_str() == "stream");
+            assert!(d.trace.is_some());
+        }
     }
+    records.close();
+    std::fs::remove_dir_all(&dir).ok();
     drop(srv.stop);
 }
 

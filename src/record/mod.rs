@@ -353,7 +353,7 @@ pub struct Settings {
 impl Default for Settings {
     fn default() -> Self {
         Settings {
-            queue: 4096,
+            queue: 1024,
             max_trace_bytes: 8 << 20,
             retention_days: None,
             max_records: Some(1_000_000),

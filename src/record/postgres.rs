@@ -12,8 +12,32 @@ use super::{
 };
 
 /// One connection to the record's PostgreSQL database.
+///
+/// The synchronous client drives a runtime of its own, which cannot start on a thread that
+/// already drives one: every call (and the drop of the connection) runs on a thread of its
+/// own when made from inside a tokio runtime, so the record can be used from a handler, a
+/// test or `main` alike.
 pub struct Postgres {
-    client: Client,
+    client: Option<Client>,
+}
+
+impl Drop for Postgres {
+    fn drop(&mut self) {
+        if let Some(c) = self.client.take() {
+            off_runtime(move || drop(c));
+        }
+    }
+}
+
+/// Runs `f` on a scoped thread when this thread is inside a tokio runtime, else here.
+fn off_runtime<T: Send>(f: impl FnOnce() -> T + Send) -> T {
+    if tokio::runtime::Handle::try_current().is_err() {
+        return f();
+    }
+    std::thread::scope(|s| match s.spawn(f).join() {
+        Ok(v) => v,
+        Err(p) => std::panic::resume_unwind(p),
+    })
 }
 
 type BoxErr = Box<dyn std::error::Error + Sync + Send>;
@@ -66,14 +90,22 @@ impl Postgres {
         if cfg.get_connect_timeout().is_none() {
             cfg.connect_timeout(std::time::Duration::from_secs(5));
         }
-        let client = cfg.connect(NoTls).map_err(db)?;
-        let mut p = Postgres { client };
-        p.migrate()?;
+        let client = off_runtime(|| cfg.connect(NoTls)).map_err(db)?;
+        let mut p = Postgres {
+            client: Some(client),
+        };
+        off_runtime(|| p.migrate())?;
         Ok(p)
     }
 
+    fn c(&mut self) -> Result<&mut Client, RecordError> {
+        self.client
+            .as_mut()
+            .ok_or_else(|| RecordError::Database("postgresql: the connection is closed".into()))
+    }
+
     fn migrate(&mut self) -> Result<(), RecordError> {
-        let mut tx = self.client.transaction().map_err(db)?;
+        let mut tx = self.c()?.transaction().map_err(db)?;
         tx.batch_execute("SELECT pg_advisory_xact_lock(7734001)")
             .map_err(db)?;
         tx.batch_execute(
@@ -146,14 +178,10 @@ fn summary_of(r: &postgres::Row) -> Result<Summary, postgres::Error> {
     })
 }
 
-impl Store for Postgres {
-    fn backend(&self) -> &'static str {
-        "postgresql"
-    }
-
-    fn schema_version(&mut self) -> Result<i64, RecordError> {
+impl Postgres {
+    fn schema_version_now(&mut self) -> Result<i64, RecordError> {
         Ok(self
-            .client
+            .c()?
             .query_one(
                 "SELECT COALESCE(MAX(version), 0)::BIGINT FROM schema_migrations",
                 &[],
@@ -162,8 +190,8 @@ impl Store for Postgres {
             .get(0))
     }
 
-    fn insert(&mut self, rows: &[Row]) -> Result<Vec<i64>, RecordError> {
-        let mut tx = self.client.transaction().map_err(db)?;
+    fn insert_now(&mut self, rows: &[Row]) -> Result<Vec<i64>, RecordError> {
+        let mut tx = self.c()?.transaction().map_err(db)?;
         let cols = INSERT_COLUMNS.join(", ");
         let marks: Vec<String> = (1..=INSERT_COLUMNS.len() + 1)
             .map(|i| format!("${i}"))
@@ -193,26 +221,26 @@ impl Store for Postgres {
         Ok(ids)
     }
 
-    fn query(&mut self, q: &Query) -> Result<Vec<Summary>, RecordError> {
+    fn query_now(&mut self, q: &Query) -> Result<Vec<Summary>, RecordError> {
         let (w, params) = where_clause(q, &|i| format!("${i}"));
         let sql = format!(
             "SELECT {SUMMARY_COLUMNS} FROM impacts{w} ORDER BY recorded_at_ms DESC, id DESC LIMIT {}",
             q.limit.max(1)
         );
         let p: Vec<&(dyn ToSql + Sync)> = params.iter().map(|v| v as &(dyn ToSql + Sync)).collect();
-        let rows = self.client.query(&sql, &p).map_err(db)?;
+        let rows = self.c()?.query(&sql, &p).map_err(db)?;
         rows.iter()
             .map(summary_of)
             .collect::<Result<Vec<_>, _>>()
             .map_err(db)
     }
 
-    fn get(&mut self, id: i64, with_trace: bool) -> Result<Option<Detail>, RecordError> {
+    fn get_now(&mut self, id: i64, with_trace: bool) -> Result<Option<Detail>, RecordError> {
         let sql = format!(
             "SELECT {SUMMARY_COLUMNS}, request_id, client, stream_sample_index, options, result, trace_note, trace_encoding, trace_channels, initial_gauge_pressure_pa, {} FROM impacts WHERE id = $1",
             if with_trace { "trace" } else { "NULL::BYTEA" }
         );
-        let Some(r) = self.client.query_opt(&sql, &[&id]).map_err(db)? else {
+        let Some(r) = self.c()?.query_opt(&sql, &[&id]).map_err(db)? else {
             return Ok(None);
         };
         let s = summary_of(&r).map_err(db)?;
@@ -239,14 +267,14 @@ impl Store for Postgres {
         .map(Some)
     }
 
-    fn delete(&mut self, id: i64) -> Result<bool, RecordError> {
-        self.client
+    fn delete_now(&mut self, id: i64) -> Result<bool, RecordError> {
+        self.c()?
             .execute("DELETE FROM impacts WHERE id = $1", &[&id])
             .map(|n| n > 0)
             .map_err(db)
     }
 
-    fn prune(
+    fn prune_now(
         &mut self,
         retention_days: Option<f64>,
         max_records: Option<u64>,
@@ -256,14 +284,14 @@ impl Store for Postgres {
         if let Some(days) = retention_days {
             let cut = now_ms - (days * 86_400_000.0) as i64;
             n += self
-                .client
+                .c()?
                 .execute("DELETE FROM impacts WHERE recorded_at_ms < $1", &[&cut])
                 .map_err(db)?;
         }
         if let Some(max) = max_records {
             let max = max as i64;
             n += self
-                .client
+                .c()?
                 .execute(
                     "DELETE FROM impacts WHERE id IN (SELECT id FROM impacts ORDER BY recorded_at_ms DESC, id DESC OFFSET $1)",
                     &[&max],
@@ -273,12 +301,44 @@ impl Store for Postgres {
         Ok(n)
     }
 
-    fn count(&mut self) -> Result<u64, RecordError> {
+    fn count_now(&mut self) -> Result<u64, RecordError> {
         let n: i64 = self
-            .client
+            .c()?
             .query_one("SELECT COUNT(*) FROM impacts", &[])
             .map_err(db)?
             .get(0);
         Ok(n as u64)
+    }
+}
+
+impl Store for Postgres {
+    fn backend(&self) -> &'static str {
+        "postgresql"
+    }
+    fn schema_version(&mut self) -> Result<i64, RecordError> {
+        off_runtime(|| self.schema_version_now())
+    }
+    fn insert(&mut self, rows: &[Row]) -> Result<Vec<i64>, RecordError> {
+        off_runtime(|| self.insert_now(rows))
+    }
+    fn query(&mut self, q: &Query) -> Result<Vec<Summary>, RecordError> {
+        off_runtime(|| self.query_now(q))
+    }
+    fn get(&mut self, id: i64, with_trace: bool) -> Result<Option<Detail>, RecordError> {
+        off_runtime(|| self.get_now(id, with_trace))
+    }
+    fn delete(&mut self, id: i64) -> Result<bool, RecordError> {
+        off_runtime(|| self.delete_now(id))
+    }
+    fn prune(
+        &mut self,
+        retention_days: Option<f64>,
+        max_records: Option<u64>,
+        now_ms: i64,
+    ) -> Result<u64, RecordError> {
+        off_runtime(|| self.prune_now(retention_days, max_records, now_ms))
+    }
+    fn count(&mut self) -> Result<u64, RecordError> {
+        off_runtime(|| self.count_now())
     }
 }

@@ -73,13 +73,31 @@ spec:
             - configMapRef:
                 name: impactometer-config
           env:
-            # Required by POST /v1/maps. Not optional: a pod does not start without the Secret,
-            # rather than serving POST /v1/maps without a key.
+            # Required by the mutating routes (POST /v1/maps, DELETE /v1/maps/{id},
+            # POST /v1/calibrations, DELETE /v1/impacts/{id}, POST /v1/impacts/.../reidentify;
+            # GETs, including the record's, need no key). Not optional: a pod does not start
+            # without the Secret, rather than serving those routes without a key.
             - name: IMPACTOMETER_API_KEY
               valueFrom:
                 secretKeyRef:
                   name: impactometer-api-key
                   key: api-key
+            # The impact record (every identification, GET /v1/impacts): one PostgreSQL
+            # database shared by every replica, postgres://user:password@host:5432/db (plain
+            # TCP, no TLS: a server on the cluster's network). From a Secret because the URL
+            # carries the password (see secret-record.template.yaml). Never an SQLite file:
+            # one file on the shared network volume written by several replicas is not safe,
+            # and neither the server's default (impacts.sqlite in the maps folder, read-only
+            # here) nor the image's (/data/impacts.sqlite, on the read-only root filesystem)
+            # is writable in this pod. Not optional for that reason: a pod does not start
+            # without the Secret; a value of `off` runs without a record. The server connects
+            # (and migrates the schema, once for all replicas) after loading its maps, before
+            # it listens, and exits if it cannot: the pods restart until the database answers.
+            - name: IMPACTOMETER_RECORD
+              valueFrom:
+                secretKeyRef:
+                  name: impactometer-record
+                  key: url
           ports:
             - name: http
               containerPort: 8080
@@ -133,6 +151,12 @@ spec:
           #   plus one HTTP map build (POST /v1/maps, refused by the server over 512 MiB)
           #   ~ 850 MB -> 1Gi. Without POST /v1/maps in use, 512Mi would do; lowering
           #   IMPACTOMETER_BODY_BUDGET_BYTES lowers the first term.
+          # - Not under the body budget: the impact record's queue (IMPACTOMETER_RECORD_QUEUE,
+          #   1024 in config.env) holds the traces waiting for the database, unpacked: ~45 KB
+          #   for a typical trace (2,651 samples of two channels), ~45 MB with the queue full
+          #   (the database slow or away), more for longer traces. Lower the queue (or raise
+          #   the limit) for long traces. (Not measured with the record; estimated from the
+          #   queued record's size.)
           resources:
             requests:
               cpu: 250m

@@ -1,7 +1,8 @@
 # The service: Deployment, Service, HPA, PDB, the maps PVC and the settings ConfigMap.
 # Render: kubectl kustomize deploy/kubernetes/base
-# The API key Secret is not here (see secret-api-key.template.yaml); the map Jobs are in
-# ../jobs; a real setup is an overlay (../overlays/example).
+# The Secrets are not here (the API key, secret-api-key.template.yaml; the record's PostgreSQL
+# URL, secret-record.template.yaml); the map Jobs are in ../jobs; a real setup is an overlay
+# (../overlays/example).
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 labels:

@@ -1,0 +1,287 @@
+//! The record survives the process: a clean SIGTERM during a load test loses no accepted
+//! record; a kill -9 loses at most the records not yet committed (the queue and the batch
+//! being written, `--record-queue` + 256), and the file stays sound.
+#![cfg(feature = "server")]
+
+mod common;
+
+use std::process::{Child, Command};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use common::send;
+
+const FIXTURE: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/tests/fixtures/trace-30kg-0.2m-150kPa.json"
+);
+const QUEUE: u64 = 64;
+const BATCH: u64 = 256;
+
+fn serve(record: &str, port: u16, log: &std::path::Path) -> Child {
+    let log = std::fs::File::create(log).unwrap();
+    Command::new(env!("CARGO_BIN_EXE_impactometer"))
+        .args([
+            "serve",
+            "--addr",
+            &format!("127.0.0.1:{port}"),
+            "--maps",
+            "/nonexistent-maps",
+        ])
+        .args(["--record", record, "--record-queue", &QUEUE.to_string()])
+        .args(["--log-format", "json", "--shutdown-grace-s", "5"])
+        .stdout(log.try_clone().unwrap())
+        .stderr(log)
+        .spawn()
+        .unwrap()
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+async fn wait_ready(addr: std::net::SocketAddr) {
+    for _ in 0..200 {
+        if tokio::net::TcpStream::connect(addr).await.is_ok()
+            && send(addr, "GET", "/readyz", &[], b"").await.status == 200
+        {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("the server did not come up");
+}
+
+/// Clients posting identifications until `stop`; the count of 200 answers.
+fn load(
+    addr: std::net::SocketAddr,
+    clients: usize,
+    stop: Arc<AtomicBool>,
+) -> (Arc<AtomicU64>, Vec<tokio::task::JoinHandle<()>>) {
+    let ok = Arc::new(AtomicU64::new(0));
+    let body = std::fs::read(FIXTURE).unwrap();
+    let tasks = (0..clients)
+        .map(|_| {
+            let (ok, stop, body) = (ok.clone(), stop.clone(), body.clone());
+            tokio::spawn(async move {
+                while !stop.load(Ordering::Relaxed) {
+                    let r = tokio::time::timeout(Duration::from_secs(5), async {
+                        let mut s = match tokio::net::TcpStream::connect(addr).await {
+                            Ok(s) => s,
+                            Err(_) => return None,
+                        };
+                        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+                        let head = format!("POST /v1/identify HTTP/1.1\r\nHost: t\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n", body.len());
+                        s.write_all(head.as_bytes()).await.ok()?;
+                        s.write_all(&body).await.ok()?;
+                        let mut raw = Vec::new();
+                        s.read_to_end(&mut raw).await.ok()?;
+                        Some(raw.starts_with(b"HTTP/1.1 200"))
+                    })
+                    .await;
+                    match r {
+                        Ok(Some(true)) => {
+                            ok.fetch_add(1, Ordering::Relaxed);
+                        }
+                        Ok(Some(false)) => {}
+                        _ => tokio::time::sleep(Duration::from_millis(5)).await,
+                    }
+                }
+            })
+        })
+        .collect();
+    (ok, tasks)
+}
+
+fn count(db: &std::path::Path) -> (u64, String) {
+    let c = rusqlite::Connection::open(db).unwrap();
+    let n: i64 = c
+        .query_row("SELECT COUNT(*) FROM impacts", [], |r| r.get(0))
+        .unwrap();
+    let integrity: String = c
+        .query_row("PRAGMA integrity_check", [], |r| r.get(0))
+        .unwrap();
+    (n as u64, integrity)
+}
+
+fn temp(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("impactometer-crash-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn signal(child: &Child, sig: &str) {
+    assert!(Command::new("kill")
+        .args([sig, &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success());
+}
+
+/// What the run gave: identifications answered 200, the server's log, and the records it
+/// had dropped (queue full) at the last look before the signal.
+struct Run {
+    answered: u64,
+    log: String,
+    dropped_before_signal: u64,
+}
+
+async fn run_until_signal(
+    record: &str,
+    sig: &str,
+    clients: usize,
+    load_s: f64,
+    dir: &std::path::Path,
+) -> Run {
+    let port = free_port();
+    let addr: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let log = dir.join("server.log");
+    let mut child = serve(record, port, &log);
+    wait_ready(addr).await;
+    let stop = Arc::new(AtomicBool::new(false));
+    let (ok, tasks) = load(addr, clients, stop.clone());
+    tokio::time::sleep(Duration::from_secs_f64(load_s)).await;
+    let metrics = String::from_utf8(send(addr, "GET", "/metrics", &[], b"").await.body).unwrap();
+    let dropped_before_signal = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("impactometer_records_dropped_total "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap();
+    // The record answers queries during the load (a read connection of its own).
+    let page = send(addr, "GET", "/v1/impacts?limit=5", &[], b"").await;
+    assert_eq!(page.status, 200, "{}", String::from_utf8_lossy(&page.body));
+    assert_eq!(page.json()["impacts"].as_array().unwrap().len(), 5);
+    let before = ok.load(Ordering::Relaxed);
+    assert!(before > 50, "the load ran: {before} answers");
+    signal(&child, sig);
+    let t0 = Instant::now();
+    let status = tokio::task::spawn_blocking(move || {
+        let s = child.wait().unwrap();
+        (s, child)
+    })
+    .await
+    .unwrap();
+    stop.store(true, Ordering::Relaxed);
+    for t in tasks {
+        let _ = t.await;
+    }
+    let answered = ok.load(Ordering::Relaxed);
+    eprintln!(
+        "{sig}: {answered} answered 200, exit {:?} after {:.0} ms",
+        status.0,
+        t0.elapsed().as_secs_f64() * 1e3
+    );
+    let log = std::fs::read_to_string(&log).unwrap();
+    if sig == "-TERM" {
+        assert!(status.0.success(), "a clean stop exits 0: {log}");
+    }
+    Run {
+        answered,
+        log,
+        dropped_before_signal,
+    }
+}
+
+/// The record's counters as the server logged them when it closed the record.
+fn closing_counts(log: &str) -> (u64, u64, u64) {
+    let line = log
+        .lines()
+        .find(|l| l.contains("impact record closed"))
+        .unwrap_or_else(|| panic!("no closing line in the log: {log}"));
+    let v: serde_json::Value = serde_json::from_str(line).unwrap();
+    let f = &v["fields"];
+    let n = |k: &str| f[k].as_u64().unwrap_or_else(|| panic!("{k} in {line}"));
+    (n("accepted"), n("written"), n("dropped_queue_full"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_during_a_load_loses_no_record() {
+    let dir = temp("term");
+    let db = dir.join("impacts.sqlite");
+    let run = run_until_signal(db.to_str().unwrap(), "-TERM", 4, 2.0, &dir).await;
+    let (n, integrity) = count(&db);
+    assert_eq!(integrity, "ok");
+    let (accepted, written, dropped) = closing_counts(&run.log);
+    eprintln!("SIGTERM: {} answered, {accepted} accepted, {written} written, {dropped} dropped (queue full), {n} in the file", run.answered);
+    assert_eq!(
+        accepted + dropped,
+        run.answered,
+        "every answer was recorded or counted as dropped"
+    );
+    assert_eq!(
+        written, accepted,
+        "a clean stop writes every accepted record"
+    );
+    assert_eq!(n, written);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn kill_9_during_a_load_loses_at_most_the_uncommitted_records() {
+    let dir = temp("kill");
+    let db = dir.join("impacts.sqlite");
+    // Two clients: a load the writer keeps up with, so that what is lost is what was not
+    // yet committed, not what a full queue dropped.
+    let run = run_until_signal(db.to_str().unwrap(), "-KILL", 2, 2.0, &dir).await;
+    let (n, integrity) = count(&db);
+    assert_eq!(integrity, "ok", "the file is sound after kill -9");
+    let answered = run.answered;
+    assert!(n <= answered);
+    let lost = answered - n;
+    eprintln!(
+        "kill -9: {n} of {answered} answered identifications recorded, {lost} lost (bound {}; {} dropped before the kill)",
+        QUEUE + BATCH,
+        run.dropped_before_signal
+    );
+    assert!(
+        lost <= QUEUE + BATCH + run.dropped_before_signal,
+        "lost {lost}: more than the queue and one batch"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_loses_nothing_on_postgresql_either() {
+    let Ok(url) = std::env::var("IMPACTOMETER_TEST_POSTGRES_URL") else {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI sets IMPACTOMETER_TEST_POSTGRES_URL"
+        );
+        return;
+    };
+    // The synchronous client runs a runtime of its own: off this test's async threads.
+    let pg = |url: String, sql: &'static str| -> u64 {
+        std::thread::spawn(move || {
+            let mut c = postgres::Client::connect(&url, postgres::NoTls).unwrap();
+            if sql.starts_with("SELECT") {
+                c.query_one(sql, &[]).unwrap().get::<_, i64>(0) as u64
+            } else {
+                c.batch_execute(sql).unwrap();
+                0
+            }
+        })
+        .join()
+        .unwrap()
+    };
+    const RESET: &str = "DROP TABLE IF EXISTS impact_labels, impacts, schema_migrations";
+    pg(url.clone(), RESET);
+    let dir = temp("pg");
+    let run = run_until_signal(&url, "-TERM", 4, 1.5, &dir).await;
+    let n = pg(url.clone(), "SELECT COUNT(*) FROM impacts");
+    let (accepted, written, dropped) = closing_counts(&run.log);
+    eprintln!(
+        "PostgreSQL, SIGTERM: {} answered, {accepted} accepted, {written} written, {dropped} dropped",
+        run.answered
+    );
+    assert_eq!(accepted + dropped, run.answered);
+    assert_eq!(written, accepted);
+    assert_eq!(n, written);
+    std::fs::remove_dir_all(&dir).ok();
+    pg(url, RESET);
+}
