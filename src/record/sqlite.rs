@@ -50,6 +50,9 @@ impl Sqlite {
             .map_err(db)?;
         // WAL: readers and the writer do not block each other; NORMAL: a committed
         // transaction survives the process dying (only a power cut can lose the last ones).
+        // Records carry traces of tens of kB: large pages (a new file takes them) write a
+        // record in a few system calls.
+        conn.pragma_update(None, "page_size", 32768).map_err(db)?;
         conn.pragma_update(None, "journal_mode", "WAL")
             .map_err(db)?;
         conn.pragma_update(None, "synchronous", "NORMAL")
