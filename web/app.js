@@ -4,6 +4,7 @@
 import { parseTrace, detectFormat, CONTENT_TYPES, TraceParseError } from "./traces.js";
 import { TracePlot, StrategyPlot, COLORS, drawMap } from "./charts.js";
 import { LiveReplay, decimalsForSigma } from "./live.js";
+import { ImpactList } from "./record.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -107,7 +108,7 @@ const state = {
   generation: 0,   // bumps on every identify, to drop stale answers
 };
 
-let tracePlot, strategyPlot, live;
+let tracePlot, strategyPlot, live, impacts;
 
 // ---- server status and maps -------------------------------------------------------------------
 
@@ -369,7 +370,8 @@ function identifyRequest() {
   const f = state.file;
   const o = options();
   const q = new URLSearchParams();
-  const hdr = { Accept: "application/json, application/problem+json" };
+  // The record keeps who asked: the page says it is the page.
+  const hdr = { Accept: "application/json, application/problem+json", "X-Client": "impactometer-page" };
   let body;
   if (f.format === "json") {
     hdr["Content-Type"] = CONTENT_TYPES.json;
@@ -440,6 +442,7 @@ async function identify() {
     renderMarkers(r);
     renderMap(r, gen);
     runStrategy(r, gen);
+    if (state.file.source !== "the impact record") impacts.load();
   } catch (e) {
     if (gen !== state.generation) return;
     state.ident = null;
@@ -757,9 +760,20 @@ function main() {
     showProblem,
     Problem,
   });
+  impacts = new ImpactList({
+    tableBody: $("impacts-table").querySelector("tbody"),
+    statusEl: $("impacts-status"),
+    problemEl: $("impacts-problem"),
+    refreshBtn: $("impacts-refresh"),
+    limitSel: $("impacts-limit"),
+    api,
+    showProblem,
+    open: (name, buf, source) => loadFile(name, buf, source),
+  });
   wire();
   loadStatus();
   loadMaps();
+  impacts.load();
   document.body.dataset.ready = "true";
 }
 

@@ -78,6 +78,10 @@ pub struct IdentifyRequest {
     /// `A-Z a-z 0-9 - _ . : / = + @`).
     #[serde(default)]
     pub labels: Option<Vec<String>>,
+    /// Keep this identification in the impact record (default true; false for a re-run of
+    /// an impact already recorded, as the page does when it opens one).
+    #[serde(default)]
+    pub record: Option<bool>,
 }
 
 /// The identification, with the server's compute time and the valve recommendation.
@@ -150,10 +154,12 @@ pub struct IdentifyQuery {
     pub test_id: Option<String>,
     /// Labels for the impact record, comma-separated.
     pub labels: Option<String>,
+    /// Keep this identification in the impact record (default true).
+    pub record: Option<bool>,
 }
 
 /// The query parameters [`IdentifyQuery`] accepts.
-const QUERY_PARAMS: [&str; 13] = [
+const QUERY_PARAMS: [&str; 14] = [
     "sample_rate_hz",
     "initial_gauge_pressure_pa",
     "method",
@@ -167,6 +173,7 @@ const QUERY_PARAMS: [&str; 13] = [
     "deadline_s",
     "test_id",
     "labels",
+    "record",
 ];
 
 /// The query string of `uri` as `T`, an error naming the parameter (of `accepted`) at fault.
@@ -205,6 +212,8 @@ pub struct TraceBody {
     pub room: Option<super::memory::BodyRoom>,
     /// Test id and labels for the impact record.
     pub tags: Tags,
+    /// Whether the identification is kept in the record.
+    pub record: bool,
 }
 
 /// When to decide, as the body or the query asks.
@@ -263,6 +272,7 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
             let tags = Tags::new(r.test_id, r.labels.unwrap_or_default())?;
             return Ok(TraceBody {
                 tags,
+                record: r.record.unwrap_or(true),
                 input: TraceInput {
                     sample_rate_hz: r.sample_rate_hz,
                     force_n: r.force_n,
@@ -325,6 +335,7 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
             )?,
             room,
             tags,
+            record: q.record.unwrap_or(true),
         })
     }
 }
@@ -357,6 +368,7 @@ pub async fn identify(
         options: opts,
         room: _room,
         tags,
+        record,
     } = body;
     let source = Source {
         door: Door::Http,
@@ -372,7 +384,7 @@ pub async fn identify(
             let t0 = std::time::Instant::now();
             let r = st.service.identify(&input, &opts);
             let micros = t0.elapsed().as_secs_f64() * 1e6;
-            if let Ok(out) = &r {
+            if let (true, Ok(out)) = (record, &r) {
                 st.service.record(source, &opts, input, out, micros);
             }
             (r, micros)

@@ -54,6 +54,11 @@ const ASSETS: &[(&str, &str, &[u8])] = &[
         include_bytes!("../../web/live.js"),
     ),
     (
+        "record.js",
+        "text/javascript; charset=utf-8",
+        include_bytes!("../../web/record.js"),
+    ),
+    (
         "api.js",
         "text/javascript; charset=utf-8",
         include_bytes!("../../web/api.js"),

@@ -566,6 +566,47 @@ class Suite:
         finally:
             page.close()
 
+    # 14b: the impact record
+    def test_record_lists_recent_impacts_and_opens_one(self):
+        p = self.page
+        self.goto_main()
+        p.wait_for_function("() => ['on', 'off'].includes(document.getElementById('impacts-status').dataset.record)",
+                            timeout=60000)
+        check(p.get_attribute("#impacts-status", "data-record") == "on",
+              "the server under test keeps a record: %r" % p.inner_text("#impacts-status"))
+        before = get(self.base, "/v1/impacts?limit=1000")["impacts"]
+        # An identification made on the page appears at the top of the list, kept as the page's.
+        prev = stamp(p)
+        p.select_option("#example-select", "trace-30kg-0.2m-150kPa.json")
+        p.click("#example-load")
+        wait_new_identification(p, prev)
+        p.wait_for_function("(n) => document.querySelectorAll('#impacts-table tbody tr').length >= Math.min(10, n)",
+                            arg=len(before) + 1, timeout=60000)
+        after = get(self.base, "/v1/impacts?limit=1000")["impacts"]
+        check(len(after) == len(before) + 1, "one record more: %d then %d" % (len(before), len(after)))
+        newest = after[0]
+        p.wait_for_selector("#impacts-table tbody tr[data-impact-id='%d']" % newest["id"], timeout=60000)
+        rows = p.eval_on_selector_all("#impacts-table tbody tr", "rs => rs.map(r => Number(r.dataset.impactId))")
+        check(rows == [r["id"] for r in after[:len(rows)]], "list %r, API %r" % (rows, [r["id"] for r in after[:10]]))
+        detail = get(self.base, "/v1/impacts/%d" % newest["id"])
+        check(detail["client"] == "impactometer-page", "kept as the page's: %r" % detail["client"])
+        check(detail["result"]["mass_kg"] == newest["mass_kg"], "summary and result agree")
+        # Open an older one: it is identified again as when it was recorded, and not recorded twice.
+        older = next((r for r in after[1:] if r["trace_stored"]), None)
+        check(older is not None, "an older record with its trace: %r" % after[:3])
+        expected = get(self.base, "/v1/impacts/%d" % older["id"])["result"]
+        prev = stamp(p)
+        p.click("#impacts-table tbody tr[data-impact-id='%d'] button" % older["id"])
+        wait_new_identification(p, prev)
+        compare_identification(p, expected)
+        name = p.inner_text("#file-info")
+        check("impact-%d" % older["id"] in name, "the file shown is the impact: %r" % name[:200])
+        p.wait_for_timeout(300)
+        again = get(self.base, "/v1/impacts?limit=1000")["impacts"]
+        check(len(again) == len(after), "opening an impact does not record it again: %d then %d" % (len(after), len(again)))
+        px = color_pixels(p, "#trace-plot", FORCE_RGB)
+        check(px["n"] > 300, "the opened trace is drawn: %r" % px)
+
     # 15 (last: covers everything above)
     def test_console_clean(self):
         c = self.console
