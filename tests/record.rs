@@ -349,21 +349,6 @@ fn sqlite_keeps_and_answers_queries_and_migrates_once() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The URL of the PostgreSQL server for the tests; required on CI (`.ci/run` starts one).
-fn postgres_url() -> Option<String> {
-    match std::env::var("IMPACTOMETER_TEST_POSTGRES_URL") {
-        Ok(u) if !u.is_empty() => Some(u),
-        _ => {
-            assert!(
-                std::env::var("CI").is_err(),
-                "CI must run the PostgreSQL half: IMPACTOMETER_TEST_POSTGRES_URL is not set (.ci/run starts a server and sets it)"
-            );
-            eprintln!("IMPACTOMETER_TEST_POSTGRES_URL not set: the PostgreSQL half is skipped (it runs in .ci/run)");
-            None
-        }
-    }
-}
-
 fn reset_postgres(url: &str) {
     let mut c = postgres::Client::connect(url, postgres::NoTls).unwrap();
     c.batch_execute("DROP TABLE IF EXISTS impact_labels, impacts, schema_migrations")
@@ -372,7 +357,9 @@ fn reset_postgres(url: &str) {
 
 #[test]
 fn postgresql_answers_as_sqlite_does_and_serves_a_replica_set() {
-    let Some(url) = postgres_url() else { return };
+    let Some(url) = common::postgres_url() else {
+        return;
+    };
     reset_postgres(&url);
     {
         let mut p = record::postgres::Postgres::connect(&url).unwrap();
@@ -744,4 +731,128 @@ async fn a_server_without_a_record_says_so() {
             .problem(404, "/problems/no-record");
     }
     drop(srv.stop);
+}
+
+fn bin(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_impactometer"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn ok_text(args: &[&str]) -> String {
+    let out = bin(args);
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[test]
+fn the_cli_records_lists_exports_shows_reidentifies_and_prunes() {
+    let dir = temp("cli");
+    let db = dir.join("impacts.sqlite");
+    let db = db.to_str().unwrap();
+    let fixture = "tests/fixtures/trace-30kg-0.2m-150kPa.json";
+    let first: Value = serde_json::from_str(&ok_text(&[
+        "identify",
+        fixture,
+        "--record",
+        db,
+        "--test-id",
+        "d1",
+        "--label",
+        "a,b",
+    ]))
+    .unwrap();
+    ok_text(&[
+        "identify",
+        "tests/fixtures/trace-30kg-0.2m-150kPa.csv",
+        "--pressure-pa",
+        "150000",
+        "--record",
+        db,
+        "--test-id",
+        "d2",
+        "--decide",
+        "anytime",
+    ]);
+    let table = ok_text(&["impacts", "list", "--db", db]);
+    let lines: Vec<&str> = table.lines().collect();
+    assert_eq!(lines.len(), 3, "{table}");
+    assert!(
+        lines[1].contains("d2") && lines[2].contains("d1") && lines[2].contains("cli"),
+        "{table}"
+    );
+    let page: Value = serde_json::from_str(&ok_text(&[
+        "impacts", "list", "--db", db, "--format", "json", "--label", "a",
+    ]))
+    .unwrap();
+    assert_eq!(page["impacts"].as_array().unwrap().len(), 1);
+    let id = page["impacts"][0]["id"].as_i64().unwrap().to_string();
+    assert_eq!(page["impacts"][0]["mass_kg"], first["mass_kg"]);
+    let out = dir.join("export.csv");
+    ok_text(&[
+        "impacts",
+        "list",
+        "--db",
+        db,
+        "--format",
+        "csv",
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    let csv = std::fs::read_to_string(&out).unwrap();
+    assert_eq!(csv.lines().next(), Some(record::CSV_HEADER));
+    assert_eq!(csv.lines().count(), 3);
+    let shown: Value =
+        serde_json::from_str(&ok_text(&["impacts", "show", &id, "--db", db, "--trace"])).unwrap();
+    assert_eq!(shown["result"], first);
+    assert_eq!(
+        shown["client"],
+        format!("impactometer {}", env!("CARGO_PKG_VERSION"))
+    );
+    assert!(shown["trace"]["force_n"].as_array().unwrap().len() > 2000);
+    // Identified again with the same map: what was decided then, for both (the anytime one too).
+    let again: Value = serde_json::from_str(&ok_text(&[
+        "impacts",
+        "reidentify",
+        "--db",
+        db,
+        "--map",
+        "maps/reference.json",
+    ]))
+    .unwrap();
+    assert_eq!(again["records"], 2);
+    assert_eq!(again["identified"], 2);
+    assert_eq!(again["max_abs_mass_change"], 0.0, "{again}");
+    assert_eq!(again["strategy_changes"], 0);
+    // Filters are checked as over HTTP, named as flags.
+    let bad = bin(&["impacts", "list", "--db", db, "--from", "last week"]);
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("--from: got \"last week\""),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+    let missing = bin(&[
+        "impacts",
+        "list",
+        "--db",
+        dir.join("none.sqlite").to_str().unwrap(),
+    ]);
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("no record there"));
+    // Delete and prune.
+    ok_text(&["impacts", "delete", &id, "--db", db]);
+    assert!(!bin(&["impacts", "delete", &id, "--db", db])
+        .status
+        .success());
+    ok_text(&["identify", fixture, "--record", db]);
+    let out = bin(&["impacts", "prune", "--db", db, "--max-records", "1"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("deleted 1 records"));
+    assert_eq!(ok_text(&["impacts", "list", "--db", db]).lines().count(), 2);
+    std::fs::remove_dir_all(&dir).ok();
 }

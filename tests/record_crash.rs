@@ -147,16 +147,17 @@ async fn run_until_signal(
     let stop = Arc::new(AtomicBool::new(false));
     let (ok, tasks) = load(addr, clients, stop.clone());
     tokio::time::sleep(Duration::from_secs_f64(load_s)).await;
+    // The record answers queries during the load (a read connection of its own).
+    let page = send(addr, "GET", "/v1/impacts?limit=5", &[], b"").await;
+    assert_eq!(page.status, 200, "{}", String::from_utf8_lossy(&page.body));
+    assert_eq!(page.json()["impacts"].as_array().unwrap().len(), 5);
+    // The last look at the drops, just before the signal.
     let metrics = String::from_utf8(send(addr, "GET", "/metrics", &[], b"").await.body).unwrap();
     let dropped_before_signal = metrics
         .lines()
         .find_map(|l| l.strip_prefix("impactometer_records_dropped_total "))
         .and_then(|v| v.trim().parse().ok())
         .unwrap();
-    // The record answers queries during the load (a read connection of its own).
-    let page = send(addr, "GET", "/v1/impacts?limit=5", &[], b"").await;
-    assert_eq!(page.status, 200, "{}", String::from_utf8_lossy(&page.body));
-    assert_eq!(page.json()["impacts"].as_array().unwrap().len(), 5);
     let before = ok.load(Ordering::Relaxed);
     assert!(before > 50, "the load ran: {before} answers");
     signal(&child, sig);
@@ -248,11 +249,7 @@ async fn kill_9_during_a_load_loses_at_most_the_uncommitted_records() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_loses_nothing_on_postgresql_either() {
-    let Ok(url) = std::env::var("IMPACTOMETER_TEST_POSTGRES_URL") else {
-        assert!(
-            std::env::var("CI").is_err(),
-            "CI sets IMPACTOMETER_TEST_POSTGRES_URL"
-        );
+    let Some(url) = common::postgres_url() else {
         return;
     };
     // The synchronous client runs a runtime of its own: off this test's async threads.

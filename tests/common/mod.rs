@@ -176,3 +176,41 @@ pub async fn start(config: Config) -> Server {
         state,
     }
 }
+
+/// The PostgreSQL server of the impact record's tests: IMPACTOMETER_TEST_POSTGRES_URL, else a
+/// throwaway one started by `scripts/postgres_test_server.sh` when PostgreSQL is installed
+/// (Debian's `postgresql`; `.ci/run` installs it). Without either, the PostgreSQL half is
+/// skipped with a message, except on CI (`CI` set), where it must run.
+pub fn postgres_url() -> Option<String> {
+    if let Ok(u) = std::env::var("IMPACTOMETER_TEST_POSTGRES_URL") {
+        if !u.is_empty() {
+            return Some(u);
+        }
+    }
+    let installed = std::fs::read_dir("/usr/lib/postgresql")
+        .map(|d| d.flatten().any(|v| v.path().join("bin/initdb").is_file()))
+        .unwrap_or(false);
+    if installed {
+        let out = std::process::Command::new("bash")
+            .arg(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/scripts/postgres_test_server.sh"
+            ))
+            .output()
+            .expect("bash runs");
+        assert!(
+            out.status.success(),
+            "scripts/postgres_test_server.sh: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let url = String::from_utf8_lossy(&out.stdout).trim().to_string();
+        assert!(url.starts_with("postgres://"), "{url}");
+        return Some(url);
+    }
+    assert!(
+        std::env::var("CI").is_err(),
+        "CI must run the PostgreSQL half: install Debian's postgresql or set IMPACTOMETER_TEST_POSTGRES_URL (.ci/run does)"
+    );
+    eprintln!("PostgreSQL is not installed and IMPACTOMETER_TEST_POSTGRES_URL is not set: the PostgreSQL half is skipped (.ci/run runs it)");
+    None
+}
