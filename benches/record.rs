@@ -111,6 +111,30 @@ fn bench(c: &mut Criterion) {
     g.bench_function("month_map_and_mass_range_1000_rows", |b| {
         b.iter(|| store.query(black_box(&month)).expect("queries"))
     });
+    // The door's share of recording, on the answer's path: the record made and handed over
+    // (here to a sink that drops it, as a full queue does).
+    struct Drop0;
+    impl impactometer::service::RecordSink for Drop0 {
+        fn submit(&self, rec: record::NewRecord) -> bool {
+            drop(black_box(rec));
+            false
+        }
+    }
+    service.set_record_sink(Some(std::sync::Arc::new(Drop0)));
+    g.bench_function("door_record_call_on_the_answer_path", |b| {
+        b.iter_batched(
+            || rec.trace.clone(),
+            |t| service.record(rec.source.clone(), &opts, t, &rec.outcome, 20.0),
+            criterion::BatchSize::SmallInput,
+        )
+    });
+    g.bench_function("baseline_identify_same_trace", |b| {
+        b.iter(|| {
+            service
+                .identify(black_box(&rec.trace), &opts)
+                .expect("identifies")
+        })
+    });
     g.bench_function("pack_one_record_with_its_trace", |b| {
         b.iter(|| record::pack(black_box(&rec), &Settings::default()))
     });

@@ -352,6 +352,13 @@ fn safe_closed(mut rec: Recommendation) -> Recommendation {
 pub trait RecordSink: Send + Sync {
     /// Takes a record without waiting; whether it was accepted.
     fn submit(&self, rec: crate::record::NewRecord) -> bool;
+    /// Whether a record would be accepted now; when not, the door counts it as dropped
+    /// ([`RecordSink::dropped`]) without making it.
+    fn has_room(&self) -> bool {
+        true
+    }
+    /// Counts a record the door did not make because there was no room.
+    fn dropped(&self) {}
 }
 
 /// The options of an identification as the record keeps them (and a re-identification
@@ -504,6 +511,11 @@ impl Service {
         let Some(sink) = self.sink.read().ok().and_then(|s| s.clone()) else {
             return false;
         };
+        if !sink.has_room() {
+            // A full queue: not even made (the answer's path stays as without a record).
+            sink.dropped();
+            return false;
+        }
         let id = &outcome.identification;
         let map = self.map(Some(&id.map_id)).ok();
         let strategy_map = map

@@ -17,7 +17,7 @@ const FIXTURE: &str = concat!(
     "/tests/fixtures/trace-30kg-0.2m-150kPa.json"
 );
 const QUEUE: u64 = 64;
-const BATCH: u64 = 256;
+const BATCH: u64 = 64;
 
 fn serve(record: &str, port: u16, log: &std::path::Path) -> Child {
     let log = std::fs::File::create(log).unwrap();

@@ -134,6 +134,8 @@ pub struct AppState {
     fallback_maps: std::sync::Mutex<Vec<Arc<MapFile>>>,
     /// The impact record, when the server keeps one.
     records: std::sync::OnceLock<Arc<crate::record::writer::Records>>,
+    /// API requests in flight (the record's writer gives way while there are any).
+    in_flight: Arc<std::sync::atomic::AtomicUsize>,
 }
 
 /// Body bytes are budgeted in KiB permits.
@@ -186,6 +188,7 @@ impl AppState {
             built_in_memory: Default::default(),
             fallback_maps: Default::default(),
             records: Default::default(),
+            in_flight: Default::default(),
             config,
         })
     }
@@ -193,6 +196,12 @@ impl AppState {
     /// Keeps every identification from now on in `records` (once; a second call is ignored).
     pub fn attach_records(&self, records: Arc<crate::record::writer::Records>) {
         let sink: Arc<dyn crate::service::RecordSink> = records.clone();
+        // The writer gives way while requests are in flight or streams are open.
+        let (requests, streams) = (self.in_flight.clone(), self.streams.clone());
+        let n_streams = self.config.max_streams.max(1);
+        records.set_busy(move || {
+            requests.load(Ordering::Relaxed) > 0 || streams.available_permits() < n_streams
+        });
         if self.records.set(records).is_ok() {
             self.service.set_record_sink(Some(sink));
         }
@@ -404,6 +413,14 @@ async fn observe(state: axum::extract::State<Arc<AppState>>, req: Request, next:
         .unwrap_or_else(|| "unmatched".into());
     let method = method_label(req.method());
     let t0 = std::time::Instant::now();
+    struct InFlight(Arc<std::sync::atomic::AtomicUsize>);
+    impl Drop for InFlight {
+        fn drop(&mut self) {
+            self.0.fetch_sub(1, Ordering::Relaxed);
+        }
+    }
+    state.in_flight.fetch_add(1, Ordering::Relaxed);
+    let _in_flight = InFlight(state.in_flight.clone());
     let limit = state.config.body_limit_bytes;
     let declared = req
         .headers()

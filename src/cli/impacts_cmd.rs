@@ -21,8 +21,8 @@ pub struct RecordArgs {
     pub record: Option<String>,
     /// Records waiting to be written; one more is dropped and counted
     /// (impactometer_records_dropped_total). A kill -9 loses at most this many plus one batch
-    /// (256).
-    #[arg(long, env = "IMPACTOMETER_RECORD_QUEUE", default_value_t = 1024)]
+    /// (64).
+    #[arg(long, env = "IMPACTOMETER_RECORD_QUEUE", default_value_t = 256)]
     pub record_queue: usize,
     /// Largest packed trace kept (bytes); an impact with a larger one is recorded without it.
     #[arg(long, env = "IMPACTOMETER_RECORD_MAX_TRACE_BYTES", default_value_t = 8 << 20)]

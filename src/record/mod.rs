@@ -348,16 +348,21 @@ pub struct Settings {
     pub max_records: Option<u64>,
     /// Records written in one transaction at most.
     pub batch: usize,
+    /// While the service is busy (see [`writer::Records::set_busy`]), the writer holds a
+    /// batch back for up to this long (ms) before it writes it: under full load it takes at
+    /// most about one batch's work per this interval, and a full queue drops (and counts).
+    pub yield_ms: u64,
 }
 
 impl Default for Settings {
     fn default() -> Self {
         Settings {
-            queue: 1024,
+            queue: 256,
             max_trace_bytes: 8 << 20,
             retention_days: None,
             max_records: Some(1_000_000),
-            batch: 256,
+            batch: 64,
+            yield_ms: 500,
         }
     }
 }
@@ -981,6 +986,9 @@ pub trait Store: Send {
     fn count(&mut self) -> Result<u64, RecordError>;
 }
 
+/// A stored trace as read: its encoding, channels, initial pressure and bytes.
+pub type PackedTrace = (Option<String>, i64, Option<f64>, Vec<u8>);
+
 /// The detail of a row read back: the summary columns, then request id, client, stream
 /// index, options, result, trace note, and the trace (encoding, channels, initial pressure,
 /// bytes).
@@ -993,7 +1001,7 @@ pub fn detail_of(
     options: &str,
     result: &str,
     trace_note: Option<String>,
-    trace: Option<(Option<String>, i64, Option<f64>, Vec<u8>)>,
+    trace: Option<PackedTrace>,
 ) -> Result<Detail, RecordError> {
     let id = summary.id;
     let corrupt = |what: String| RecordError::Corrupt { id, what };

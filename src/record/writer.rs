@@ -7,6 +7,11 @@
 //! nothing). A process killed outright loses at most the records not yet committed: the
 //! queue and the batch being written, at most `queue + batch` records.
 //!
+//! The writer gives way to the answers: it runs SCHED_IDLE, and while the service says it is
+//! busy ([`Records::set_busy`]: identifications in flight) it holds each batch back for up to
+//! `yield_ms`, so that under full load the record costs the identification about one batch's
+//! work (a few ms) per `yield_ms`; what the queue cannot hold meanwhile is dropped and counted.
+//!
 //! Reads (queries, a record, deletions) take a connection of their own from a small pool, so
 //! they never wait for the writer (SQLite in WAL mode; PostgreSQL).
 
@@ -77,6 +82,8 @@ pub struct Counters {
     pub failed: AtomicU64,
     /// Records deleted by the retention policy.
     pub pruned: AtomicU64,
+    /// Records on the queue now.
+    pub queued: AtomicU64,
 }
 
 /// A snapshot of [`Counters`].
@@ -112,7 +119,11 @@ pub struct Records {
     last_error: Arc<Mutex<Option<String>>>,
     readers: Mutex<Vec<Box<dyn Store>>>,
     backend: &'static str,
+    busy: Busy,
 }
+
+/// Whether the service is busy now (set by the adapter that owns the record).
+type Busy = Arc<std::sync::RwLock<Option<Box<dyn Fn() -> bool + Send + Sync>>>>;
 
 /// UTC milliseconds now.
 pub fn now_ms() -> i64 {
@@ -136,11 +147,13 @@ impl Records {
         let (tx, rx) = mpsc::sync_channel(settings.queue.max(1));
         let last_error = Arc::new(Mutex::new(None));
         let (c, e, l) = (counters.clone(), last_error.clone(), location.clone());
+        let busy: Busy = Default::default();
+        let b = busy.clone();
         let writer = std::thread::Builder::new()
             .name("impact-record".into())
             .spawn(move || {
                 lower_priority();
-                write_loop(l, store, rx, settings, c, e)
+                write_loop(l, store, rx, settings, c, e, b)
             })
             .map_err(|e| RecordError::Database(format!("the writer thread: {e}")))?;
         Ok(Records {
@@ -152,7 +165,14 @@ impl Records {
             last_error,
             readers: Mutex::new(Vec::new()),
             backend,
+            busy,
         })
+    }
+
+    /// Tells the writer how to see that the service is busy (for example: identifications in
+    /// flight): it then holds batches back (see the module docs).
+    pub fn set_busy(&self, probe: impl Fn() -> bool + Send + Sync + 'static) {
+        *self.busy.write().unwrap_or_else(|p| p.into_inner()) = Some(Box::new(probe));
     }
 
     /// `sqlite` or `postgresql`.
@@ -182,6 +202,7 @@ impl Records {
         match tx.try_send(Msg::Record(Box::new(rec))) {
             Ok(()) => {
                 self.counters.accepted.fetch_add(1, Ordering::Relaxed);
+                self.counters.queued.fetch_add(1, Ordering::Relaxed);
                 true
             }
             Err(TrySendError::Full(_)) => {
@@ -329,16 +350,25 @@ impl crate::service::RecordSink for Records {
     fn submit(&self, rec: NewRecord) -> bool {
         Records::submit(self, rec)
     }
+    fn has_room(&self) -> bool {
+        self.counters.queued.load(Ordering::Relaxed) < self.settings.queue.max(1) as u64
+    }
+    fn dropped(&self) {
+        self.counters.dropped_full.fetch_add(1, Ordering::Relaxed);
+    }
 }
 
-/// The writer runs behind the identifications: on Linux its nice value goes up by 10, so
-/// under full load the cores go to answers first (and the queue, not an answer, waits).
+/// The writer runs behind the identifications: on Linux it is scheduled SCHED_IDLE (it runs
+/// only on CPU time nothing else wants; failing that, nice 19), so under full load the cores
+/// go to answers and the queue, not an answer, waits (and overflows, counted).
 fn lower_priority() {
     #[cfg(target_os = "linux")]
-    // SAFETY: setpriority on the calling thread (who = 0) only reads its arguments.
+    // SAFETY: both calls act on the calling thread (pid 0) and only read their arguments.
     unsafe {
-        let now = libc::getpriority(libc::PRIO_PROCESS, 0);
-        libc::setpriority(libc::PRIO_PROCESS, 0, (now + 10).min(19));
+        let param = libc::sched_param { sched_priority: 0 };
+        if libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) != 0 {
+            libc::setpriority(libc::PRIO_PROCESS, 0, 19);
+        }
     }
 }
 
@@ -349,7 +379,14 @@ fn write_loop(
     settings: Settings,
     counters: Arc<Counters>,
     last_error: Arc<Mutex<Option<String>>>,
+    busy: Busy,
 ) {
+    let is_busy = || {
+        busy.read()
+            .ok()
+            .and_then(|b| b.as_ref().map(|f| f()))
+            .unwrap_or(false)
+    };
     let mut next_prune = Instant::now() + PRUNE_EVERY;
     let mut batch: Vec<Box<NewRecord>> = Vec::with_capacity(settings.batch);
     let mut acks: Vec<mpsc::Sender<()>> = Vec::new();
@@ -387,16 +424,31 @@ fn write_loop(
             Err(RecvTimeoutError::Disconnected) => Some(Msg::Stop),
         };
         let mut stop = false;
-        let mut take = |m: Msg, batch: &mut Vec<Box<NewRecord>>| match m {
-            Msg::Record(r) => batch.push(r),
-            Msg::Flush(a) => acks.push(a),
-            Msg::Stop => stop = true,
+        let take = |m: Msg,
+                    batch: &mut Vec<Box<NewRecord>>,
+                    acks: &mut Vec<mpsc::Sender<()>>,
+                    stop: &mut bool| {
+            match m {
+                Msg::Record(r) => {
+                    counters.queued.fetch_sub(1, Ordering::Relaxed);
+                    batch.push(r)
+                }
+                Msg::Flush(a) => acks.push(a),
+                Msg::Stop => *stop = true,
+            }
         };
         if let Some(m) = first {
-            take(m, &mut batch);
+            take(m, &mut batch, &mut acks, &mut stop);
+            // Give way while the service is busy, up to yield_ms (not when asked to flush or
+            // stop).
+            let held = Instant::now();
+            let hold = Duration::from_millis(settings.yield_ms);
+            while !stop && acks.is_empty() && held.elapsed() < hold && is_busy() {
+                std::thread::sleep(Duration::from_millis(10));
+            }
             while batch.len() < settings.batch.max(1) {
                 match rx.try_recv() {
-                    Ok(m) => take(m, &mut batch),
+                    Ok(m) => take(m, &mut batch, &mut acks, &mut stop),
                     Err(_) => break,
                 }
             }

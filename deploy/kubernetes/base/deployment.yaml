@@ -152,8 +152,8 @@ spec:
           #   ~ 850 MB -> 1Gi. Without POST /v1/maps in use, 512Mi would do; lowering
           #   IMPACTOMETER_BODY_BUDGET_BYTES lowers the first term.
           # - Not under the body budget: the impact record's queue (IMPACTOMETER_RECORD_QUEUE,
-          #   1024 in config.env) holds the traces waiting for the database, unpacked: ~45 KB
-          #   for a typical trace (2,651 samples of two channels), ~45 MB with the queue full
+          #   256 in config.env) holds the traces waiting for the database, unpacked: ~45 KB
+          #   for a typical trace (2,651 samples of two channels), ~12 MB with the queue full
           #   (the database slow or away), more for longer traces. Lower the queue (or raise
           #   the limit) for long traces. (Not measured with the record; estimated from the
           #   queued record's size.)
