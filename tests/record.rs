@@ -505,6 +505,7 @@ async fn over_http_the_record_lists_exports_guards_traces_and_reidentifies() {
     srv.state.attach_records(records.clone());
     let map = common::reference();
     let mut sent = Vec::new();
+    let mut sent_body = Value::Null;
     for k in 0..4 {
         let imp = Impact {
             pressure_pa: 100_000.0,
@@ -520,8 +521,42 @@ async fn over_http_the_record_lists_exports_guards_traces_and_reidentifies() {
             vec!["odd", "x"]
         });
         sent.push(identify(srv.addr, &body, &[("X-Client", "impactometer-page")]).await);
+        sent_body = body;
     }
+    // The answer says what the record did; `record: false` keeps an identification out.
+    let mut again = sent_body.clone();
+    let r = send(
+        srv.addr,
+        "POST",
+        "/v1/identify",
+        &[("Content-Type", "application/json")],
+        &serde_json::to_vec(&again).unwrap(),
+    )
+    .await;
+    assert_eq!(r.header("x-impact-record"), Some("accepted"));
+    again["record"] = json!(false);
+    let r = send(
+        srv.addr,
+        "POST",
+        "/v1/identify",
+        &[("Content-Type", "application/json")],
+        &serde_json::to_vec(&again).unwrap(),
+    )
+    .await;
+    assert_eq!(r.header("x-impact-record"), Some("skipped"));
     assert!(records.flush(Duration::from_secs(10)));
+    let extra = records
+        .query(&Query {
+            limit: 100,
+            ..Query::default()
+        })
+        .unwrap();
+    assert_eq!(
+        extra.len(),
+        5,
+        "four, and one more accepted; the skipped one is not kept"
+    );
+    assert!(records.delete(extra[0].id).unwrap());
     // The listing, newest first, as the answers were sent.
     let page = send(srv.addr, "GET", "/v1/impacts", &[], b"").await.json();
     let list = page["impacts"].as_array().unwrap();
@@ -709,7 +744,7 @@ async fn over_http_the_record_lists_exports_guards_traces_and_reidentifies() {
         .problem(404, "/problems/not-found");
     // The metrics count what was written.
     let m = String::from_utf8(send(srv.addr, "GET", "/metrics", &[], b"").await.body).unwrap();
-    assert!(m.contains("impactometer_records_written_total 4"), "{m}");
+    assert!(m.contains("impactometer_records_written_total 5"), "{m}");
     assert!(m.contains("impactometer_records_dropped_total 0"));
     drop(srv.stop);
     records.close();
@@ -719,6 +754,20 @@ async fn over_http_the_record_lists_exports_guards_traces_and_reidentifies() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_without_a_record_says_so() {
     let srv = start(Config::default()).await;
+    let body = std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/trace-30kg-0.2m-150kPa.json"
+    ))
+    .unwrap();
+    let r = send(
+        srv.addr,
+        "POST",
+        "/v1/identify",
+        &[("Content-Type", "application/json")],
+        &body,
+    )
+    .await;
+    assert_eq!(r.header("x-impact-record"), Some("off"));
     for (m, p) in [
         ("GET", "/v1/impacts"),
         ("GET", "/v1/impacts/1"),

@@ -57,17 +57,24 @@ async fn wait_ready(addr: std::net::SocketAddr) {
     panic!("the server did not come up");
 }
 
-/// Clients posting identifications until `stop`; the count of 200 answers.
+/// Clients posting identifications until `stop`; the count of 200 answers, and of those the
+/// record accepted (the answer's `x-impact-record: accepted`).
+#[allow(clippy::type_complexity)]
 fn load(
     addr: std::net::SocketAddr,
     clients: usize,
     stop: Arc<AtomicBool>,
-) -> (Arc<AtomicU64>, Vec<tokio::task::JoinHandle<()>>) {
+) -> (
+    Arc<AtomicU64>,
+    Arc<AtomicU64>,
+    Vec<tokio::task::JoinHandle<()>>,
+) {
     let ok = Arc::new(AtomicU64::new(0));
+    let accepted = Arc::new(AtomicU64::new(0));
     let body = std::fs::read(FIXTURE).unwrap();
     let tasks = (0..clients)
         .map(|_| {
-            let (ok, stop, body) = (ok.clone(), stop.clone(), body.clone());
+            let (ok, acc, stop, body) = (ok.clone(), accepted.clone(), stop.clone(), body.clone());
             tokio::spawn(async move {
                 while !stop.load(Ordering::Relaxed) {
                     let r = tokio::time::timeout(Duration::from_secs(5), async {
@@ -81,21 +88,25 @@ fn load(
                         s.write_all(&body).await.ok()?;
                         let mut raw = Vec::new();
                         s.read_to_end(&mut raw).await.ok()?;
-                        Some(raw.starts_with(b"HTTP/1.1 200"))
+                        let head = String::from_utf8_lossy(&raw[..raw.len().min(1024)]).to_ascii_lowercase();
+                        Some((raw.starts_with(b"HTTP/1.1 200"), head.contains("x-impact-record: accepted")))
                     })
                     .await;
                     match r {
-                        Ok(Some(true)) => {
+                        Ok(Some((true, kept))) => {
                             ok.fetch_add(1, Ordering::Relaxed);
+                            if kept {
+                                acc.fetch_add(1, Ordering::Relaxed);
+                            }
                         }
-                        Ok(Some(false)) => {}
+                        Ok(Some((false, _))) => {}
                         _ => tokio::time::sleep(Duration::from_millis(5)).await,
                     }
                 }
             })
         })
         .collect();
-    (ok, tasks)
+    (ok, accepted, tasks)
 }
 
 fn count(db: &std::path::Path) -> (u64, String) {
@@ -124,12 +135,12 @@ fn signal(child: &Child, sig: &str) {
         .success());
 }
 
-/// What the run gave: identifications answered 200, the server's log, and the records it
-/// had dropped (queue full) at the last look before the signal.
+/// What the run gave: identifications answered 200, of those the record accepted (their
+/// `x-impact-record` header), and the server's log.
 struct Run {
     answered: u64,
+    accepted: u64,
     log: String,
-    dropped_before_signal: u64,
 }
 
 async fn run_until_signal(
@@ -145,19 +156,12 @@ async fn run_until_signal(
     let mut child = serve(record, port, &log);
     wait_ready(addr).await;
     let stop = Arc::new(AtomicBool::new(false));
-    let (ok, tasks) = load(addr, clients, stop.clone());
+    let (ok, accepted, tasks) = load(addr, clients, stop.clone());
     tokio::time::sleep(Duration::from_secs_f64(load_s)).await;
     // The record answers queries during the load (a read connection of its own).
     let page = send(addr, "GET", "/v1/impacts?limit=5", &[], b"").await;
     assert_eq!(page.status, 200, "{}", String::from_utf8_lossy(&page.body));
-    assert_eq!(page.json()["impacts"].as_array().unwrap().len(), 5);
-    // The last look at the drops, just before the signal.
-    let metrics = String::from_utf8(send(addr, "GET", "/metrics", &[], b"").await.body).unwrap();
-    let dropped_before_signal = metrics
-        .lines()
-        .find_map(|l| l.strip_prefix("impactometer_records_dropped_total "))
-        .and_then(|v| v.trim().parse().ok())
-        .unwrap();
+    assert!(!page.json()["impacts"].as_array().unwrap().is_empty());
     let before = ok.load(Ordering::Relaxed);
     assert!(before > 50, "the load ran: {before} answers");
     signal(&child, sig);
@@ -173,8 +177,9 @@ async fn run_until_signal(
         let _ = t.await;
     }
     let answered = ok.load(Ordering::Relaxed);
+    let accepted = accepted.load(Ordering::Relaxed);
     eprintln!(
-        "{sig}: {answered} answered 200, exit {:?} after {:.0} ms",
+        "{sig}: {answered} answered 200 ({accepted} accepted by the record), exit {:?} after {:.0} ms",
         status.0,
         t0.elapsed().as_secs_f64() * 1e3
     );
@@ -184,8 +189,8 @@ async fn run_until_signal(
     }
     Run {
         answered,
+        accepted,
         log,
-        dropped_before_signal,
     }
 }
 
@@ -219,6 +224,7 @@ async fn sigterm_during_a_load_loses_no_record() {
         written, accepted,
         "a clean stop writes every accepted record"
     );
+    assert_eq!(accepted, run.accepted, "the answers said so");
     assert_eq!(n, written);
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -227,21 +233,25 @@ async fn sigterm_during_a_load_loses_no_record() {
 async fn kill_9_during_a_load_loses_at_most_the_uncommitted_records() {
     let dir = temp("kill");
     let db = dir.join("impacts.sqlite");
-    // Two clients: a load the writer keeps up with, so that what is lost is what was not
-    // yet committed, not what a full queue dropped.
-    let run = run_until_signal(db.to_str().unwrap(), "-KILL", 2, 2.0, &dir).await;
+    let run = run_until_signal(db.to_str().unwrap(), "-KILL", 4, 2.0, &dir).await;
     let (n, integrity) = count(&db);
     assert_eq!(integrity, "ok", "the file is sound after kill -9");
-    let answered = run.answered;
-    assert!(n <= answered);
-    let lost = answered - n;
+    // Of the identifications the record accepted (their answers said so), what was not yet
+    // committed is lost: at most the queue and the batch in hand.
+    assert!(
+        n <= run.accepted,
+        "{n} in the file, {} accepted",
+        run.accepted
+    );
+    let lost = run.accepted - n;
     eprintln!(
-        "kill -9: {n} of {answered} answered identifications recorded, {lost} lost (bound {}; {} dropped before the kill)",
-        QUEUE + BATCH,
-        run.dropped_before_signal
+        "kill -9: {} answered, {} accepted by the record, {n} in the file: {lost} lost (bound {})",
+        run.answered,
+        run.accepted,
+        QUEUE + BATCH
     );
     assert!(
-        lost <= QUEUE + BATCH + run.dropped_before_signal,
+        lost <= QUEUE + BATCH,
         "lost {lost}: more than the queue and one batch"
     );
     std::fs::remove_dir_all(&dir).ok();
@@ -278,6 +288,7 @@ async fn sigterm_loses_nothing_on_postgresql_either() {
     );
     assert_eq!(accepted + dropped, run.answered);
     assert_eq!(written, accepted);
+    assert_eq!(accepted, run.accepted);
     assert_eq!(n, written);
     std::fs::remove_dir_all(&dir).ok();
     pg(url, RESET);

@@ -350,7 +350,8 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for TraceBody {
         content((IdentifyRequest = "application/json"), (String = "text/csv"), (String = "application/x-uff"))
     ),
     responses(
-        (status = 200, description = "The identified impact", body = IdentifyResponse),
+        (status = 200, description = "The identified impact", body = IdentifyResponse,
+            headers(("x-impact-record" = String, description = "What the impact record did with this identification: `accepted` (queued for the record), `dropped` (the record's queue was full; counted), `skipped` (`record: false`) or `off` (the server keeps no record)"))),
         (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not an accepted content type", body = Problem, content_type = "application/problem+json"),
@@ -362,7 +363,7 @@ pub async fn identify(
     State(state): State<Arc<AppState>>,
     headers: HeaderMap,
     body: TraceBody,
-) -> Result<Json<IdentifyResponse>, ApiError> {
+) -> Result<Response, ApiError> {
     let TraceBody {
         input,
         options: opts,
@@ -379,24 +380,37 @@ pub async fn identify(
         tags,
     };
     let st = state.clone();
-    let (result, micros) = state
+    let (result, micros, kept) = state
         .compute(Work::Identify, move || {
             let t0 = std::time::Instant::now();
             let r = st.service.identify(&input, &opts);
             let micros = t0.elapsed().as_secs_f64() * 1e6;
-            if let (true, Ok(out)) = (record, &r) {
-                st.service.record(source, &opts, input, out, micros);
-            }
-            (r, micros)
+            let kept = match (&r, record, st.service.recording()) {
+                (_, _, false) => "off",
+                (_, false, _) => "skipped",
+                (Ok(out), true, true) => {
+                    if st.service.record(source, &opts, input, out, micros) {
+                        "accepted"
+                    } else {
+                        "dropped"
+                    }
+                }
+                (Err(_), ..) => "off",
+            };
+            (r, micros, kept)
         })
         .await?;
     let outcome = result?;
     state.metrics.identified(outcome.identification.method);
-    Ok(Json(IdentifyResponse {
+    let mut resp = Json(IdentifyResponse {
         identification: outcome.identification,
         compute_time_us: micros,
         valve_strategy: outcome.valve_strategy,
-    }))
+    })
+    .into_response();
+    resp.headers_mut()
+        .insert("x-impact-record", HeaderValue::from_static(kept));
+    Ok(resp)
 }
 
 /// Recommend a valve strategy for an impact: interpolated from the strategy map, or optimised

@@ -123,7 +123,8 @@ fn impact_id(id: &str) -> Result<i64, ApiError> {
         ("format" = Option<String>, Query, description = "json (default) or csv"),
     ),
     responses(
-        (status = 200, description = "A page of records (JSON), or CSV with the next cursor in X-Next-Cursor", body = ImpactPage, content_type = "application/json"),
+        (status = 200, description = "A page of records (JSON), or the CSV export (`format=csv`) with the next cursor in X-Next-Cursor",
+            content((ImpactPage = "application/json"), (String = "text/csv"))),
         (status = 404, description = "The server keeps no record", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid parameter", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "Overloaded, timed out, or the record's database failed", body = Problem, content_type = "application/problem+json"),
