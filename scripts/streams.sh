@@ -25,7 +25,9 @@ json.dump({"sample_rate_hz": d["sample_rate_hz"], "force_n": d["contact_force_n"
            "piston_acceleration_m_s2": d["piston_acceleration_m_s2"], "initial_gauge_pressure_pa": 150000.0},
           open(sys.argv[1] + "/trace.json", "w"))
 PY
-$bin serve --addr "127.0.0.1:$port" >"$work/server.log" 2>&1 &
+# The impact record: a fresh SQLite file (RECORD=off runs without one; RECORD=URL or PATH).
+record=${RECORD:-$work/impacts.sqlite}
+$bin serve --addr "127.0.0.1:$port" --record "$record" >"$work/server.log" 2>&1 &
 server=$!
 trap 'kill $server 2>/dev/null || true; rm -rf "$work"' EXIT
 sleep 1
@@ -55,3 +57,7 @@ print(f"{n} streams of {secs:.1f} s at 50 kHz: {ok} identified; sending took med
       f"worst {max(sent) if sent else float('nan'):.1f} ms (real time: {1e3 * secs:.0f} ms); identification "
       f"reached the client median {med(lags):.2f} ms, worst {max(lags) if lags else float('nan'):.2f} ms after its sample")
 PY
+if [ "$record" != off ]; then
+  sleep 1  # the writer catches up once the streams are done
+  curl -fs "http://127.0.0.1:$port/metrics" | awk '/^impactometer_records_(written|dropped)_total/ {printf "%s %s  ", $1, $2} END {print ""}'
+fi

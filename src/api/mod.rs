@@ -196,11 +196,12 @@ impl AppState {
     /// Keeps every identification from now on in `records` (once; a second call is ignored).
     pub fn attach_records(&self, records: Arc<crate::record::writer::Records>) {
         let sink: Arc<dyn crate::service::RecordSink> = records.clone();
-        // The writer gives way while requests are in flight or streams are open.
-        let (requests, streams) = (self.in_flight.clone(), self.streams.clone());
-        let n_streams = self.config.max_streams.max(1);
+        // The writer gives way while requests are in flight or identifications run (a
+        // stream's among them; an open stream waiting for samples is not busy).
+        let (requests, ids) = (self.in_flight.clone(), self.identify_slots.clone());
+        let n_ids = self.config.identify_slots.max(1);
         records.set_busy(move || {
-            requests.load(Ordering::Relaxed) > 0 || streams.available_permits() < n_streams
+            requests.load(Ordering::Relaxed) > 0 || ids.available_permits() < n_ids
         });
         if self.records.set(records).is_ok() {
             self.service.set_record_sink(Some(sink));
