@@ -986,6 +986,92 @@ pub trait Store: Send {
     fn count(&mut self) -> Result<u64, RecordError>;
 }
 
+/// A row read back, column by column: each database's row type implements it, so that the
+/// column order of [`SUMMARY_COLUMNS`] (and of the detail's columns after it) is read in one
+/// place.
+pub trait Columns {
+    /// An integer.
+    fn int(&self, i: usize) -> Result<i64, String>;
+    /// A nullable integer.
+    fn opt_int(&self, i: usize) -> Result<Option<i64>, String>;
+    /// A float.
+    fn float(&self, i: usize) -> Result<f64, String>;
+    /// A nullable float.
+    fn opt_float(&self, i: usize) -> Result<Option<f64>, String>;
+    /// A text.
+    fn text(&self, i: usize) -> Result<String, String>;
+    /// A nullable text.
+    fn opt_text(&self, i: usize) -> Result<Option<String>, String>;
+    /// A boolean (SQLite: an integer).
+    fn flag(&self, i: usize) -> Result<bool, String>;
+    /// A nullable blob.
+    fn opt_blob(&self, i: usize) -> Result<Option<Vec<u8>>, String>;
+}
+
+/// The summary of a row selected with [`SUMMARY_COLUMNS`] first.
+pub fn summary_of(r: &dyn Columns) -> Result<Summary, RecordError> {
+    let e = RecordError::Database;
+    let door = r.text(2).map_err(e)?;
+    Ok(Summary {
+        id: r.int(0).map_err(e)?,
+        recorded_at: format_utc_ms(r.int(1).map_err(e)?),
+        door: Door::parse(&door).unwrap_or(Door::Http),
+        route: r.text(3).map_err(e)?,
+        test_id: r.opt_text(4).map_err(e)?,
+        labels: labels_of(&r.text(5).map_err(e)?),
+        map_id: r.text(6).map_err(e)?,
+        map_checksum: r.text(7).map_err(e)?,
+        strategy_map_id: r.opt_text(8).map_err(e)?,
+        strategy_map_checksum: r.opt_text(9).map_err(e)?,
+        method: r.text(10).map_err(e)?,
+        mass_kg: r.float(11).map_err(e)?,
+        velocity_m_s: r.float(12).map_err(e)?,
+        mass_sigma_kg: r.opt_float(13).map_err(e)?,
+        velocity_sigma_m_s: r.opt_float(14).map_err(e)?,
+        fit_verdict: r.opt_text(15).map_err(e)?,
+        reduced_chi_square: r.opt_float(16).map_err(e)?,
+        decision_time_s: r.float(17).map_err(e)?,
+        decision_rule: r.text(18).map_err(e)?,
+        strategy: r.opt_text(19).map_err(e)?,
+        warnings: r.int(20).map_err(e)?,
+        compute_time_us: r.float(21).map_err(e)?,
+        sample_rate_hz: r.float(22).map_err(e)?,
+        trace_samples: r.int(23).map_err(e)?,
+        trace_stored: r.flag(24).map_err(e)?,
+    })
+}
+
+/// The columns a record's detail selects after [`SUMMARY_COLUMNS`]; the last is the trace
+/// (`NULL` of the blob type when it is not asked for).
+pub fn detail_columns(trace: &str) -> String {
+    format!("{SUMMARY_COLUMNS}, request_id, client, stream_sample_index, options, result, trace_note, trace_encoding, trace_channels, initial_gauge_pressure_pa, {trace}")
+}
+
+/// The detail of a row selected with [`detail_columns`].
+pub fn detail_from_row(r: &dyn Columns) -> Result<Detail, RecordError> {
+    let e = RecordError::Database;
+    let s = summary_of(r)?;
+    let trace = match r.opt_blob(34).map_err(e)? {
+        Some(b) => Some((
+            r.opt_text(31).map_err(e)?,
+            r.int(32).map_err(e)?,
+            r.opt_float(33).map_err(e)?,
+            b,
+        )),
+        None => None,
+    };
+    detail_of(
+        s,
+        r.opt_text(25).map_err(e)?,
+        r.opt_text(26).map_err(e)?,
+        r.opt_int(27).map_err(e)?,
+        &r.text(28).map_err(e)?,
+        &r.text(29).map_err(e)?,
+        r.opt_text(30).map_err(e)?,
+        trace,
+    )
+}
+
 /// A stored trace as read: its encoding, channels, initial pressure and bytes.
 pub type PackedTrace = (Option<String>, i64, Option<f64>, Vec<u8>);
 

@@ -7,8 +7,9 @@ use postgres::types::{to_sql_checked, IsNull, ToSql, Type};
 use postgres::{Client, NoTls};
 
 use super::{
-    detail_of, labels_of, latest_version, statements, where_clause, Detail, Door, Param, Query,
-    RecordError, Row, Store, Summary, Value, INSERT_COLUMNS, MIGRATIONS, SUMMARY_COLUMNS,
+    detail_columns, detail_from_row, latest_version, statements, summary_of, where_clause, Columns,
+    Detail, Param, Query, RecordError, Row, Store, Summary, Value, INSERT_COLUMNS, MIGRATIONS,
+    SUMMARY_COLUMNS,
 };
 
 /// One connection to the record's PostgreSQL database.
@@ -146,36 +147,33 @@ impl Postgres {
     }
 }
 
-fn summary_of(r: &postgres::Row) -> Result<Summary, postgres::Error> {
-    let door: String = r.try_get(2)?;
-    let labels: String = r.try_get(5)?;
-    Ok(Summary {
-        id: r.try_get(0)?,
-        recorded_at: super::format_utc_ms(r.try_get(1)?),
-        door: Door::parse(&door).unwrap_or(Door::Http),
-        route: r.try_get(3)?,
-        test_id: r.try_get(4)?,
-        labels: labels_of(&labels),
-        map_id: r.try_get(6)?,
-        map_checksum: r.try_get(7)?,
-        strategy_map_id: r.try_get(8)?,
-        strategy_map_checksum: r.try_get(9)?,
-        method: r.try_get(10)?,
-        mass_kg: r.try_get(11)?,
-        velocity_m_s: r.try_get(12)?,
-        mass_sigma_kg: r.try_get(13)?,
-        velocity_sigma_m_s: r.try_get(14)?,
-        fit_verdict: r.try_get(15)?,
-        reduced_chi_square: r.try_get(16)?,
-        decision_time_s: r.try_get(17)?,
-        decision_rule: r.try_get(18)?,
-        strategy: r.try_get(19)?,
-        warnings: r.try_get(20)?,
-        compute_time_us: r.try_get(21)?,
-        sample_rate_hz: r.try_get(22)?,
-        trace_samples: r.try_get(23)?,
-        trace_stored: r.try_get(24)?,
-    })
+struct PgRow<'a>(&'a postgres::Row);
+
+impl Columns for PgRow<'_> {
+    fn int(&self, i: usize) -> Result<i64, String> {
+        self.0.try_get(i).map_err(|e| e.to_string())
+    }
+    fn opt_int(&self, i: usize) -> Result<Option<i64>, String> {
+        self.0.try_get(i).map_err(|e| e.to_string())
+    }
+    fn float(&self, i: usize) -> Result<f64, String> {
+        self.0.try_get(i).map_err(|e| e.to_string())
+    }
+    fn opt_float(&self, i: usize) -> Result<Option<f64>, String> {
+        self.0.try_get(i).map_err(|e| e.to_string())
+    }
+    fn text(&self, i: usize) -> Result<String, String> {
+        self.0.try_get(i).map_err(|e| e.to_string())
+    }
+    fn opt_text(&self, i: usize) -> Result<Option<String>, String> {
+        self.0.try_get(i).map_err(|e| e.to_string())
+    }
+    fn flag(&self, i: usize) -> Result<bool, String> {
+        self.0.try_get(i).map_err(|e| e.to_string())
+    }
+    fn opt_blob(&self, i: usize) -> Result<Option<Vec<u8>>, String> {
+        self.0.try_get(i).map_err(|e| e.to_string())
+    }
 }
 
 impl Postgres {
@@ -229,42 +227,18 @@ impl Postgres {
         );
         let p: Vec<&(dyn ToSql + Sync)> = params.iter().map(|v| v as &(dyn ToSql + Sync)).collect();
         let rows = self.c()?.query(&sql, &p).map_err(db)?;
-        rows.iter()
-            .map(summary_of)
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(db)
+        rows.iter().map(|r| summary_of(&PgRow(r))).collect()
     }
 
     fn get_now(&mut self, id: i64, with_trace: bool) -> Result<Option<Detail>, RecordError> {
         let sql = format!(
-            "SELECT {SUMMARY_COLUMNS}, request_id, client, stream_sample_index, options, result, trace_note, trace_encoding, trace_channels, initial_gauge_pressure_pa, {} FROM impacts WHERE id = $1",
-            if with_trace { "trace" } else { "NULL::BYTEA" }
+            "SELECT {} FROM impacts WHERE id = $1",
+            detail_columns(if with_trace { "trace" } else { "NULL::BYTEA" })
         );
-        let Some(r) = self.c()?.query_opt(&sql, &[&id]).map_err(db)? else {
-            return Ok(None);
-        };
-        let s = summary_of(&r).map_err(db)?;
-        let blob: Option<Vec<u8>> = r.try_get(34).map_err(db)?;
-        let trace = match blob {
-            Some(b) => Some((
-                r.try_get::<_, Option<String>>(31).map_err(db)?,
-                r.try_get::<_, i64>(32).map_err(db)?,
-                r.try_get::<_, Option<f64>>(33).map_err(db)?,
-                b,
-            )),
-            None => None,
-        };
-        detail_of(
-            s,
-            r.try_get(25).map_err(db)?,
-            r.try_get(26).map_err(db)?,
-            r.try_get(27).map_err(db)?,
-            r.try_get::<_, &str>(28).map_err(db)?,
-            r.try_get::<_, &str>(29).map_err(db)?,
-            r.try_get(30).map_err(db)?,
-            trace,
-        )
-        .map(Some)
+        match self.c()?.query_opt(&sql, &[&id]).map_err(db)? {
+            Some(r) => detail_from_row(&PgRow(&r)).map(Some),
+            None => Ok(None),
+        }
     }
 
     fn delete_now(&mut self, id: i64) -> Result<bool, RecordError> {

@@ -4,11 +4,12 @@
 use std::path::Path;
 
 use rusqlite::types::{ToSqlOutput, ValueRef};
-use rusqlite::{params_from_iter, Connection, OptionalExtension, ToSql};
+use rusqlite::{params_from_iter, Connection, ToSql};
 
 use super::{
-    detail_of, labels_of, latest_version, statements, where_clause, Detail, Door, Param, Query,
-    RecordError, Row, Store, Summary, Value, INSERT_COLUMNS, MIGRATIONS, SUMMARY_COLUMNS,
+    detail_columns, detail_from_row, latest_version, statements, summary_of, where_clause, Columns,
+    Detail, Param, Query, RecordError, Row, Store, Summary, Value, INSERT_COLUMNS, MIGRATIONS,
+    SUMMARY_COLUMNS,
 };
 
 /// One connection to the record's SQLite file.
@@ -106,36 +107,33 @@ impl Sqlite {
     }
 }
 
-fn summary_of(r: &rusqlite::Row<'_>) -> rusqlite::Result<Summary> {
-    let door: String = r.get(2)?;
-    let labels: String = r.get(5)?;
-    Ok(Summary {
-        id: r.get(0)?,
-        recorded_at: super::format_utc_ms(r.get(1)?),
-        door: Door::parse(&door).unwrap_or(Door::Http),
-        route: r.get(3)?,
-        test_id: r.get(4)?,
-        labels: labels_of(&labels),
-        map_id: r.get(6)?,
-        map_checksum: r.get(7)?,
-        strategy_map_id: r.get(8)?,
-        strategy_map_checksum: r.get(9)?,
-        method: r.get(10)?,
-        mass_kg: r.get(11)?,
-        velocity_m_s: r.get(12)?,
-        mass_sigma_kg: r.get(13)?,
-        velocity_sigma_m_s: r.get(14)?,
-        fit_verdict: r.get(15)?,
-        reduced_chi_square: r.get(16)?,
-        decision_time_s: r.get(17)?,
-        decision_rule: r.get(18)?,
-        strategy: r.get(19)?,
-        warnings: r.get(20)?,
-        compute_time_us: r.get(21)?,
-        sample_rate_hz: r.get(22)?,
-        trace_samples: r.get(23)?,
-        trace_stored: r.get(24)?,
-    })
+struct SqlRow<'a, 'b>(&'a rusqlite::Row<'b>);
+
+impl Columns for SqlRow<'_, '_> {
+    fn int(&self, i: usize) -> Result<i64, String> {
+        self.0.get(i).map_err(|e| e.to_string())
+    }
+    fn opt_int(&self, i: usize) -> Result<Option<i64>, String> {
+        self.0.get(i).map_err(|e| e.to_string())
+    }
+    fn float(&self, i: usize) -> Result<f64, String> {
+        self.0.get(i).map_err(|e| e.to_string())
+    }
+    fn opt_float(&self, i: usize) -> Result<Option<f64>, String> {
+        self.0.get(i).map_err(|e| e.to_string())
+    }
+    fn text(&self, i: usize) -> Result<String, String> {
+        self.0.get(i).map_err(|e| e.to_string())
+    }
+    fn opt_text(&self, i: usize) -> Result<Option<String>, String> {
+        self.0.get(i).map_err(|e| e.to_string())
+    }
+    fn flag(&self, i: usize) -> Result<bool, String> {
+        self.0.get(i).map_err(|e| e.to_string())
+    }
+    fn opt_blob(&self, i: usize) -> Result<Option<Vec<u8>>, String> {
+        self.0.get(i).map_err(|e| e.to_string())
+    }
 }
 
 impl Store for Sqlite {
@@ -195,43 +193,25 @@ impl Store for Sqlite {
             q.limit.max(1)
         );
         let mut st = self.conn.prepare_cached(&sql).map_err(db)?;
-        let rows = st
-            .query_map(params_from_iter(params.iter()), summary_of)
-            .map_err(db)?;
-        rows.collect::<Result<Vec<_>, _>>().map_err(db)
+        let mut rows = st.query(params_from_iter(params.iter())).map_err(db)?;
+        let mut out = Vec::new();
+        while let Some(r) = rows.next().map_err(db)? {
+            out.push(summary_of(&SqlRow(r))?);
+        }
+        Ok(out)
     }
 
     fn get(&mut self, id: i64, with_trace: bool) -> Result<Option<Detail>, RecordError> {
         let sql = format!(
-            "SELECT {SUMMARY_COLUMNS}, request_id, client, stream_sample_index, options, result, trace_note, trace_encoding, trace_channels, initial_gauge_pressure_pa, {} FROM impacts WHERE id = ?1",
-            if with_trace { "trace" } else { "NULL" }
+            "SELECT {} FROM impacts WHERE id = ?1",
+            detail_columns(if with_trace { "trace" } else { "NULL" })
         );
         let mut st = self.conn.prepare_cached(&sql).map_err(db)?;
-        let got = st
-            .query_row([id], |r| {
-                let s = summary_of(r)?;
-                let blob: Option<Vec<u8>> = r.get(34)?;
-                Ok((
-                    s,
-                    r.get::<_, Option<String>>(25)?,
-                    r.get::<_, Option<String>>(26)?,
-                    r.get::<_, Option<i64>>(27)?,
-                    r.get::<_, String>(28)?,
-                    r.get::<_, String>(29)?,
-                    r.get::<_, Option<String>>(30)?,
-                    r.get::<_, Option<String>>(31)?,
-                    r.get::<_, i64>(32)?,
-                    r.get::<_, Option<f64>>(33)?,
-                    blob,
-                ))
-            })
-            .optional()
-            .map_err(db)?;
-        let Some((s, rid, client, idx, opts, result, note, enc, ch, p0, blob)) = got else {
-            return Ok(None);
-        };
-        let trace = blob.map(|b| (enc, ch, p0, b));
-        detail_of(s, rid, client, idx, &opts, &result, note, trace).map(Some)
+        let mut rows = st.query([id]).map_err(db)?;
+        match rows.next().map_err(db)? {
+            Some(r) => detail_from_row(&SqlRow(r)).map(Some),
+            None => Ok(None),
+        }
     }
 
     fn delete(&mut self, id: i64) -> Result<bool, RecordError> {
