@@ -42,7 +42,8 @@ fn bench(c: &mut Criterion) {
         map_checksum: "sha256:0".into(),
         strategy_map: None,
         options: impactometer::service::options_json(&opts),
-        outcome,
+        identification: outcome.identification.clone(),
+        valve_strategy: outcome.valve_strategy.clone(),
         trace: trace.clone(),
         compute_time_us: 20.0,
     };
@@ -124,7 +125,7 @@ fn bench(c: &mut Criterion) {
     g.bench_function("door_record_call_on_the_answer_path", |b| {
         b.iter_batched(
             || rec.trace.clone(),
-            |t| service.record(rec.source.clone(), &opts, t, &rec.outcome, 20.0),
+            |t| service.record(rec.source.clone(), &opts, t, &outcome, 20.0),
             criterion::BatchSize::SmallInput,
         )
     });

@@ -347,19 +347,7 @@ fn safe_closed(mut rec: Recommendation) -> Recommendation {
     rec
 }
 
-/// Where the door hands every identification to be recorded ([`crate::record`]): the
-/// adapters attach one (the record's writer); the door itself never waits for it.
-pub trait RecordSink: Send + Sync {
-    /// Takes a record without waiting; whether it was accepted.
-    fn submit(&self, rec: crate::record::NewRecord) -> bool;
-    /// Whether a record would be accepted now; when not, the door counts it as dropped
-    /// ([`RecordSink::dropped`]) without making it.
-    fn has_room(&self) -> bool {
-        true
-    }
-    /// Counts a record the door did not make because there was no room.
-    fn dropped(&self) {}
-}
+pub use crate::record::RecordSink;
 
 /// The options of an identification as the record keeps them (and a re-identification
 /// reads them back with [`IdentifyOptions::from_record`]).
@@ -530,7 +518,8 @@ impl Service {
             map_checksum: map.map(|m| m.checksum.clone()).unwrap_or_default(),
             strategy_map,
             options: options_json(opts),
-            outcome: outcome.clone(),
+            identification: outcome.identification.clone(),
+            valve_strategy: outcome.valve_strategy.clone(),
             trace,
             compute_time_us,
         })
@@ -552,7 +541,11 @@ impl Service {
         };
         let opts = IdentifyOptions::from_record(&d.options, map_id);
         let out = self.identify(&trace.input(), &opts)?;
-        Ok((crate::record::Comparison::new(&d.summary, Ok(&out)), out))
+        let c = crate::record::Comparison::new(
+            &d.summary,
+            Ok((&out.identification, out.valve_strategy.as_ref())),
+        );
+        Ok((c, out))
     }
 
     /// The limits in force.

@@ -66,7 +66,8 @@ fn new_records(n: usize) -> Vec<NewRecord> {
                 map_checksum: map.checksum.clone(),
                 strategy_map: Some(("reference".into(), "sha256:x".into())),
                 options: impactometer::service::options_json(&opts),
-                outcome,
+                identification: outcome.identification,
+                valve_strategy: outcome.valve_strategy,
                 trace,
                 compute_time_us: 20.0 + k as f64,
             }
@@ -107,17 +108,9 @@ fn contract(store: &mut dyn Store) {
     assert!(s.trace_stored && s.trace_samples > 2500);
     assert_eq!(
         s.strategy.as_deref(),
-        Some(
-            recs[0]
-                .outcome
-                .valve_strategy
-                .as_ref()
-                .unwrap()
-                .strategy
-                .as_str()
-        )
+        Some(recs[0].valve_strategy.as_ref().unwrap().strategy.as_str())
     );
-    assert_eq!(s.mass_kg, recs[0].outcome.identification.mass_kg);
+    assert_eq!(s.mass_kg, recs[0].identification.mass_kg);
     // Filters, alone and together.
     assert_eq!(
         count(
@@ -250,7 +243,10 @@ fn contract(store: &mut dyn Store) {
         recs[3].trace.piston_acceleration_m_s2
     );
     assert_eq!(t.sample_rate_hz, recs[3].trace.sample_rate_hz);
-    assert_eq!(d.result, serde_json::to_value(&recs[3].outcome).unwrap());
+    assert_eq!(
+        d.result,
+        record::answer_json(&recs[3].identification, recs[3].valve_strategy.as_ref())
+    );
     assert_eq!(d.stream_sample_index, Some(1003));
     assert_eq!(d.request_id.as_deref(), Some("r3"));
     assert_eq!(d.options["decide"], "window");

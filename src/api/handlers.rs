@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::{OpenApi, ToSchema};
 
 use super::error::{ApiError, ApiJson, Problem};
+use super::request::{header_text, query_params};
 use super::{AppState, Work};
 use crate::identify::anytime::Decide;
 use crate::identify::features::FeatureSet;
@@ -25,14 +26,6 @@ use crate::signal::Trace;
 use crate::simulate::{self, Scenario};
 use crate::solver::Stats;
 use crate::strategy::Recommendation;
-
-/// A header's value as text, at most 120 characters (for the impact record).
-pub fn header_text(h: &HeaderMap, name: &str) -> Option<String> {
-    h.get(name)
-        .and_then(|v| v.to_str().ok())
-        .map(|v| v.chars().take(120).collect::<String>())
-        .filter(|v| !v.is_empty())
-}
 
 /// A trace to identify.
 #[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
@@ -175,31 +168,6 @@ const QUERY_PARAMS: [&str; 14] = [
     "labels",
     "record",
 ];
-
-/// The query string of `uri` as `T`, an error naming the parameter (of `accepted`) at fault.
-pub fn query_params<T: serde::de::DeserializeOwned>(
-    uri: &axum::http::Uri,
-    accepted: &[&str],
-) -> Result<T, ApiError> {
-    axum::extract::Query::<T>::try_from_uri(uri)
-        .map(|q| q.0)
-        .map_err(|e| {
-            // "Failed to deserialize query string: FIELD: what" -> the field by name.
-            let text = e.body_text();
-            let what = text
-                .split_once("query string: ")
-                .map_or(text.as_str(), |(_, w)| w);
-            let field = what
-                .split_once(':')
-                .map(|(f, _)| f.trim())
-                .filter(|f| accepted.contains(f))
-                .unwrap_or("query");
-            ApiError::invalid(
-                field,
-                format!("{what}; accepted parameters: {}", accepted.join(", ")),
-            )
-        })
-}
 
 /// The identify body in any accepted format: the trace, the options for the door, and the room
 /// the body holds in the server's body budget until the answer is sent.

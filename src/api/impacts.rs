@@ -71,7 +71,7 @@ fn record_error(e: RecordError) -> ApiError {
 
 /// The query string as name -> value, refusing names outside `accepted`.
 fn pairs(uri: &Uri, accepted: &[&str]) -> Result<HashMap<String, String>, ApiError> {
-    let p: HashMap<String, String> = super::handlers::query_params(uri, accepted)?;
+    let p: HashMap<String, String> = super::request::query_params(uri, accepted)?;
     if let Some(k) = p.keys().find(|k| !accepted.contains(&k.as_str())) {
         return Err(ApiError::invalid(
             "query",

@@ -13,6 +13,7 @@ pub mod impacts;
 pub mod maps_dir;
 pub mod memory;
 pub mod metrics;
+pub mod request;
 pub mod stream;
 pub mod web;
 

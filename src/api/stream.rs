@@ -117,9 +117,9 @@ pub async fn stream(
     ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> Response {
     let who = Who {
-        request_id: super::handlers::header_text(&headers, "x-request-id"),
-        client: super::handlers::header_text(&headers, "x-client")
-            .or_else(|| super::handlers::header_text(&headers, "user-agent")),
+        request_id: super::request::header_text(&headers, "x-request-id"),
+        client: super::request::header_text(&headers, "x-client")
+            .or_else(|| super::request::header_text(&headers, "user-agent")),
     };
     match ws {
         Ok(ws) => {

@@ -24,8 +24,8 @@ use std::collections::HashMap;
 use serde::{Deserialize, Serialize};
 
 use crate::error::InvalidField;
-use crate::identify::TraceInput;
-use crate::service::IdentifyOutcome;
+use crate::identify::{Identification, TraceInput};
+use crate::strategy::Recommendation;
 
 /// Why the record could not do what was asked.
 #[derive(Debug, thiserror::Error)]
@@ -193,12 +193,28 @@ pub struct NewRecord {
     pub strategy_map: Option<(String, String)>,
     /// The options as asked (JSON).
     pub options: serde_json::Value,
-    /// The answer.
-    pub outcome: IdentifyOutcome,
+    /// The identification as answered.
+    pub identification: Identification,
+    /// The valve recommendation as answered.
+    pub valve_strategy: Option<Recommendation>,
     /// The trace identified.
     pub trace: TraceInput,
     /// Compute time of the identification (us).
     pub compute_time_us: f64,
+}
+
+/// Where the door hands every identification to be recorded (this module): the
+/// adapters attach one (the record's writer); the door itself never waits for it.
+pub trait RecordSink: Send + Sync {
+    /// Takes a record without waiting; whether it was accepted.
+    fn submit(&self, rec: NewRecord) -> bool;
+    /// Whether a record would be accepted now; when not, the door counts it as dropped
+    /// ([`RecordSink::dropped`]) without making it.
+    fn has_room(&self) -> bool {
+        true
+    }
+    /// Counts a record the door did not make because there was no room.
+    fn dropped(&self) {}
 }
 
 /// One record in a listing: what a query filters on and a lab reads in a spreadsheet.
@@ -426,7 +442,7 @@ pub fn decode_trace(bytes: &[u8], channels: usize, samples: usize) -> Option<Vec
 
 /// Packs a record into a row (what the writer does off the hot path).
 pub fn pack(rec: &NewRecord, settings: &Settings) -> Row {
-    let id = &rec.outcome.identification;
+    let id = &rec.identification;
     let t = &rec.trace;
     let mut channels: Vec<&[f64]> = vec![&t.force_n];
     if let Some(a) = &t.piston_acceleration_m_s2 {
@@ -470,11 +486,7 @@ pub fn pack(rec: &NewRecord, settings: &Settings) -> Row {
             .as_ref()
             .map(|d| enum_name(&d.rule))
             .unwrap_or_else(|| "window".into()),
-        strategy: rec
-            .outcome
-            .valve_strategy
-            .as_ref()
-            .map(|r| r.strategy.clone()),
+        strategy: rec.valve_strategy.as_ref().map(|r| r.strategy.clone()),
         warnings: id.warnings.len() as i64,
         compute_time_us: rec.compute_time_us,
         sample_rate_hz: t.sample_rate_hz,
@@ -488,12 +500,25 @@ pub fn pack(rec: &NewRecord, settings: &Settings) -> Row {
         client: rec.source.client.clone(),
         stream_sample_index: rec.source.stream_sample_index.map(|i| i as i64),
         options: rec.options.to_string(),
-        result: serde_json::to_string(&rec.outcome).unwrap_or_else(|_| "{}".into()),
+        result: answer_json(&rec.identification, rec.valve_strategy.as_ref()).to_string(),
         initial_gauge_pressure_pa: t.initial_gauge_pressure_pa,
         trace_channels: channels.len() as i64,
         trace,
         trace_note,
     }
+}
+
+/// The answer as `/v1/identify` sends it (without the compute time): the identification's
+/// fields and `valve_strategy`.
+pub fn answer_json(id: &Identification, rec: Option<&Recommendation>) -> serde_json::Value {
+    let mut v = serde_json::to_value(id).unwrap_or_else(|_| serde_json::json!({}));
+    if let Some(o) = v.as_object_mut() {
+        o.insert(
+            "valve_strategy".into(),
+            serde_json::to_value(rec).unwrap_or(serde_json::Value::Null),
+        );
+    }
+    v
 }
 
 fn enum_name<T: Serialize>(v: &T) -> String {
@@ -1344,16 +1369,15 @@ impl Verdict {
         }
     }
 
-    /// What an identification decides now.
-    pub fn of_outcome(o: &IdentifyOutcome) -> Verdict {
-        let id = &o.identification;
+    /// What an identification and its recommendation decide now.
+    pub fn of_answer(id: &Identification, rec: Option<&Recommendation>) -> Verdict {
         Verdict {
             map_id: id.map_id.clone(),
             mass_kg: id.mass_kg,
             velocity_m_s: id.velocity_m_s,
             fit_verdict: id.fit.map(|f| enum_name(&f.verdict)),
             decision_time_s: id.decision_time_s,
-            strategy: o.valve_strategy.as_ref().map(|r| r.strategy.clone()),
+            strategy: rec.map(|r| r.strategy.clone()),
         }
     }
 }
@@ -1386,11 +1410,14 @@ pub struct Comparison {
 
 impl Comparison {
     /// Then beside now.
-    pub fn new(s: &Summary, now: Result<&IdentifyOutcome, String>) -> Comparison {
+    pub fn new(
+        s: &Summary,
+        now: Result<(&Identification, Option<&Recommendation>), String>,
+    ) -> Comparison {
         let then = Verdict::of_summary(s);
         match now {
-            Ok(o) => {
-                let now = Verdict::of_outcome(o);
+            Ok((id, rec)) => {
+                let now = Verdict::of_answer(id, rec);
                 Comparison {
                     id: s.id,
                     recorded_at: s.recorded_at.clone(),

@@ -346,7 +346,7 @@ impl Drop for Records {
     }
 }
 
-impl crate::service::RecordSink for Records {
+impl super::RecordSink for Records {
     fn submit(&self, rec: NewRecord) -> bool {
         Records::submit(self, rec)
     }
