@@ -293,3 +293,63 @@ async fn sigterm_loses_nothing_on_postgresql_either() {
     std::fs::remove_dir_all(&dir).ok();
     pg(url, RESET);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_default_record_that_does_not_open_leaves_the_server_answering() {
+    // The maps folder's impacts.sqlite cannot be opened (a directory stands there, as a
+    // read-only folder would refuse it): the default record is left out, loudly, and the
+    // server still answers; asked for explicitly, the same record stops startup.
+    let dir = temp("unopenable");
+    let maps = dir.join("maps");
+    std::fs::create_dir_all(maps.join("impacts.sqlite")).unwrap();
+    std::fs::copy(
+        concat!(env!("CARGO_MANIFEST_DIR"), "/maps/reference.json"),
+        maps.join("reference.json"),
+    )
+    .unwrap();
+    let port = free_port();
+    let addr: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let log = dir.join("server.log");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_impactometer"))
+        .args([
+            "serve",
+            "--addr",
+            &addr.to_string(),
+            "--log-format",
+            "json",
+            "--maps",
+        ])
+        .arg(&maps)
+        .stdout(std::fs::File::create(&log).unwrap())
+        .stderr(std::fs::File::create(dir.join("err.log")).unwrap())
+        .spawn()
+        .unwrap();
+    wait_ready(addr).await;
+    let body = std::fs::read(FIXTURE).unwrap();
+    let r = send(
+        addr,
+        "POST",
+        "/v1/identify",
+        &[("Content-Type", "application/json")],
+        &body,
+    )
+    .await;
+    assert_eq!(r.status, 200);
+    assert_eq!(r.header("x-impact-record"), Some("off"));
+    assert_eq!(send(addr, "GET", "/v1/impacts", &[], b"").await.status, 404);
+    signal(&child, "-TERM");
+    assert!(child.wait().unwrap().success());
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(text.contains("running WITHOUT a record"), "{text}");
+    let out = Command::new(env!("CARGO_BIN_EXE_impactometer"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--maps"])
+        .arg(&maps)
+        .arg("--record")
+        .arg(maps.join("impacts.sqlite"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--record:"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

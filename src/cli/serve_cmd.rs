@@ -279,12 +279,28 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
         tracing::info!(id = %m.id, checksum = %m.checksum, "strategy map loaded");
     }
     let state = impactometer::api::AppState::with_store(loaded, strategies, config, store);
-    let records = match record_at {
-        Some(at) => {
-            let r = std::sync::Arc::new(
-                impactometer::record::writer::Records::open(at, record_settings)
-                    .map_err(|e| format!("--record: {e}"))?,
+    // Asked for (--record), a record that does not open stops startup; the default one
+    // beside the maps (a read-only folder, say) is left out with an error in the log, so
+    // that a server that answered before still answers.
+    let opened = record_at.map(|at| {
+        let described = at.describe();
+        (
+            described,
+            impactometer::record::writer::Records::open(at, record_settings),
+        )
+    });
+    let records = match opened {
+        Some((_, Err(e))) if record.record.is_some() => return Err(format!("--record: {e}")),
+        Some((at, Err(e))) => {
+            tracing::error!(
+                record = %at,
+                error = %e,
+                "the default impact record does not open: running WITHOUT a record; give --record PATH (or a postgres:// URL), or --record off"
             );
+            None
+        }
+        Some((_, Ok(r))) => {
+            let r = std::sync::Arc::new(r);
             tracing::info!(
                 record = %r.describe(),
                 schema_version = r.schema_version().unwrap_or(0),

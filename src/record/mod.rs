@@ -220,6 +220,7 @@ pub trait RecordSink: Send + Sync {
 /// One record in a listing: what a query filters on and a lab reads in a spreadsheet.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[cfg_attr(feature = "openapi", schema(as = ImpactSummary))]
 pub struct Summary {
     /// Record id.
     pub id: i64,
