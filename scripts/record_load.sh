@@ -4,16 +4,18 @@
 # shipped maps, wrk with CONNECTIONS connections on loopback posting the README's load trace
 # (tests/fixtures/load-trace.json), alternating record off / on ROUNDS times, DURATION_S
 # seconds each, a fresh SQLite record each time; prints each round and the medians, their
-# ratio, and what the record wrote and dropped (its queue full) in the "on" rounds.
+# ratio, the median of the paired round ratios (each "on" round against the "off" round just
+# before it: the machine's drift cancels), and what the record wrote and dropped (its queue
+# full) in the "on" rounds. The README's figure: `bash scripts/record_load.sh 5 8 8`.
 #
 #   bash scripts/record_load.sh [DURATION_S] [CONNECTIONS] [ROUNDS]
 #
 # Needs wrk (Debian: apt-get install wrk).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-duration=${1:-10}
+duration=${1:-5}
 conns=${2:-8}
-rounds=${3:-3}
+rounds=${3:-8}
 port=${PORT:-18085}
 cargo build --release --locked --quiet
 work=$(mktemp -d)
@@ -59,6 +61,8 @@ on = [float(r[1]) for r in rows if r[0] == "on"]
 w = sum(int(float(r[2])) for r in rows if r[0] == "on")
 d = sum(int(float(r[3])) for r in rows if r[0] == "on")
 mo, mn = statistics.median(off), statistics.median(on)
-print(f"median throughput: record off {mo:.0f} req/s, on {mn:.0f} req/s: on/off {mn / mo:.3f} ({(1 - mn / mo) * 100:+.1f}% cost)")
+paired = statistics.median(b / a for a, b in zip(off, on))
+print(f"median throughput: record off {mo:.0f} req/s, on {mn:.0f} req/s: on/off {mn / mo:.3f}")
+print(f"paired rounds, median on/off: {paired:.3f} ({(1 - paired) * 100:.1f}% cost)")
 print(f"record on: {w} records written, {d} dropped (queue full): {w / max(1, w + d) * 100:.1f}% kept")
 '
