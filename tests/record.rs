@@ -901,3 +901,35 @@ fn the_cli_records_lists_exports_shows_reidentifies_and_prunes() {
     assert_eq!(ok_text(&["impacts", "list", "--db", db]).lines().count(), 2);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn the_shipped_trace_packs_losslessly_to_under_nine_tenths() {
+    // The README's figure: the 1%-noise simulated fixture packs to about 0.85 of its raw f64
+    // size (noisy mantissas compress little; real ADC data packs better).
+    let t: Value = serde_json::from_slice(
+        &std::fs::read(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/trace-30kg-0.2m-150kPa.json"
+        ))
+        .unwrap(),
+    )
+    .unwrap();
+    let ch = |k: &str| -> Vec<f64> {
+        t[k].as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    let (f, a) = (ch("force_n"), ch("piston_acceleration_m_s2"));
+    let packed = record::encode_trace(&[&f, &a]);
+    let ratio = packed.len() as f64 / ((f.len() + a.len()) * 8) as f64;
+    eprintln!(
+        "{} samples x 2 channels pack to {} bytes: {ratio:.3} of raw",
+        f.len(),
+        packed.len()
+    );
+    assert!(ratio < 0.9, "{ratio}");
+    let back = record::decode_trace(&packed, 2, f.len()).unwrap();
+    assert_eq!(back, vec![f, a]);
+}

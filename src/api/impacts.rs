@@ -19,18 +19,7 @@ use utoipa::ToSchema;
 use super::error::{ApiError, Problem};
 use super::{AppState, Work};
 use crate::record::writer::Records;
-use crate::record::{
-    parse_utc, Comparison, ComparisonSummary, Cursor, Detail, Query, RecordError, Summary,
-};
-
-/// A page of the record.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-pub struct ImpactPage {
-    /// The records, newest first.
-    pub impacts: Vec<Summary>,
-    /// Pass as `cursor` for the next (older) page; null on the last page.
-    pub next_cursor: Option<String>,
-}
+use crate::record::{Comparison, ComparisonSummary, Detail, Query, RecordError, Summary};
 
 /// One stored impact identified again.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
@@ -58,6 +47,37 @@ const FILTERS: [&str; 12] = [
     "cursor",
 ];
 
+/// The record's filters, as the document describes them (the query string is read by
+/// [`Query::from_params`], which names what it refuses); every one optional, combined with
+/// AND.
+#[derive(utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+#[allow(dead_code)]
+struct Filters {
+    /// Recorded at or after (RFC 3339, e.g. 2026-12-14T14:00:00Z, or a date).
+    from: Option<String>,
+    /// Recorded before (RFC 3339 or a date).
+    to: Option<String>,
+    /// The client's test id.
+    test_id: Option<String>,
+    /// Carries this label.
+    label: Option<String>,
+    /// `good`, `poor` or `mismatch`.
+    fit_verdict: Option<String>,
+    /// `http`, `stream` or `cli`.
+    door: Option<String>,
+    /// Identified mass (then) at least (kg).
+    mass_min_kg: Option<f64>,
+    /// Identified mass (then) at most (kg).
+    mass_max_kg: Option<f64>,
+    /// Identified velocity (then) at least (m/s).
+    velocity_min_m_s: Option<f64>,
+    /// Identified velocity (then) at most (m/s).
+    velocity_max_m_s: Option<f64>,
+    /// The previous page's (or call's) `next_cursor`.
+    cursor: Option<String>,
+}
+
 fn records(state: &AppState) -> Result<Arc<Records>, ApiError> {
     state.records().cloned().ok_or_else(ApiError::no_record)
 }
@@ -84,18 +104,6 @@ fn pairs(uri: &Uri, accepted: &[&str]) -> Result<HashMap<String, String>, ApiErr
     Ok(p)
 }
 
-fn next_cursor(rows: &[Summary], q: &Query) -> Option<String> {
-    let last = rows.last().filter(|_| rows.len() == q.limit)?;
-    let ms = parse_utc(&last.recorded_at)?;
-    Some(
-        Cursor {
-            recorded_at_ms: ms,
-            id: last.id,
-        }
-        .text(),
-    )
-}
-
 fn impact_id(id: &str) -> Result<i64, ApiError> {
     id.parse::<i64>()
         .ok()
@@ -107,24 +115,14 @@ fn impact_id(id: &str) -> Result<i64, ApiError> {
 #[utoipa::path(
     get, path = "/v1/impacts", tag = "record",
     params(
-        ("from" = Option<String>, Query, description = "Recorded at or after (RFC 3339, e.g. 2026-12-14T14:00:00Z, or a date)"),
-        ("to" = Option<String>, Query, description = "Recorded before (RFC 3339 or a date)"),
+        Filters,
         ("map_id" = Option<String>, Query, description = "Identified with this map"),
-        ("test_id" = Option<String>, Query, description = "The client's test id"),
-        ("label" = Option<String>, Query, description = "Carries this label"),
-        ("fit_verdict" = Option<String>, Query, description = "good, poor or mismatch"),
-        ("door" = Option<String>, Query, description = "http, stream or cli"),
-        ("mass_min_kg" = Option<f64>, Query, description = "Identified mass at least (kg)"),
-        ("mass_max_kg" = Option<f64>, Query, description = "Identified mass at most (kg)"),
-        ("velocity_min_m_s" = Option<f64>, Query, description = "Identified velocity at least (m/s)"),
-        ("velocity_max_m_s" = Option<f64>, Query, description = "Identified velocity at most (m/s)"),
         ("limit" = Option<usize>, Query, description = "Records per page: 1 to 1000 (default 100); CSV 1 to 100000 (default 10000)"),
-        ("cursor" = Option<String>, Query, description = "The previous page's next_cursor"),
         ("format" = Option<String>, Query, description = "json (default) or csv"),
     ),
     responses(
         (status = 200, description = "A page of records (JSON), or the CSV export (`format=csv`) with the next cursor in X-Next-Cursor",
-            content((ImpactPage = "application/json"), (String = "text/csv"))),
+            content((crate::record::Page = "application/json"), (String = "text/csv"))),
         (status = 404, description = "The server keeps no record", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid parameter", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "Overloaded, timed out, or the record's database failed", body = Problem, content_type = "application/problem+json"),
@@ -155,7 +153,7 @@ pub async fn list(State(state): State<Arc<AppState>>, uri: Uri) -> Result<Respon
         .compute(Work::Identify, move || records.query(&q2))
         .await?
         .map_err(record_error)?;
-    let next = next_cursor(&rows, &q);
+    let page = crate::record::Page::new(rows, &q);
     if csv {
         let mut resp = (
             [
@@ -165,19 +163,18 @@ pub async fn list(State(state): State<Arc<AppState>>, uri: Uri) -> Result<Respon
                     "attachment; filename=\"impacts.csv\"",
                 ),
             ],
-            crate::record::csv(&rows),
+            crate::record::csv(&page.impacts),
         )
             .into_response();
-        if let Some(c) = next.and_then(|c| HeaderValue::from_str(&c).ok()) {
+        if let Some(c) = page
+            .next_cursor
+            .and_then(|c| HeaderValue::from_str(&c).ok())
+        {
             resp.headers_mut().insert("x-next-cursor", c);
         }
         return Ok(resp);
     }
-    Ok(Json(ImpactPage {
-        impacts: rows,
-        next_cursor: next,
-    })
-    .into_response())
+    Ok(Json(page).into_response())
 }
 
 /// One record: source, maps, options, the answer as sent; the trace with `trace=true` (the
@@ -334,20 +331,10 @@ pub async fn reidentify_one(
 #[utoipa::path(
     post, path = "/v1/impacts/reidentify", tag = "record",
     params(
+        Filters,
         ("map_id" = Option<String>, Query, description = "Map to identify with (default: the server's default map)"),
         ("recorded_map_id" = Option<String>, Query, description = "Only records identified then with this map"),
-        ("from" = Option<String>, Query, description = "Recorded at or after (RFC 3339 or a date)"),
-        ("to" = Option<String>, Query, description = "Recorded before"),
-        ("test_id" = Option<String>, Query, description = "The client's test id"),
-        ("label" = Option<String>, Query, description = "Carries this label"),
-        ("fit_verdict" = Option<String>, Query, description = "good, poor or mismatch"),
-        ("door" = Option<String>, Query, description = "http, stream or cli"),
-        ("mass_min_kg" = Option<f64>, Query, description = "Mass then at least (kg)"),
-        ("mass_max_kg" = Option<f64>, Query, description = "Mass then at most (kg)"),
-        ("velocity_min_m_s" = Option<f64>, Query, description = "Velocity then at least (m/s)"),
-        ("velocity_max_m_s" = Option<f64>, Query, description = "Velocity then at most (m/s)"),
         ("limit" = Option<usize>, Query, description = "Records: 1 to 1000 (default 100)"),
-        ("cursor" = Option<String>, Query, description = "The previous call's next_cursor"),
         ("X-Api-Key" = Option<String>, Header, description = "The server's API key, when it has one"),
     ),
     responses(
@@ -383,7 +370,7 @@ pub async fn reidentify_batch(
                     Err(e) => Comparison::new(s, Err(e.problem().detail)),
                 });
             }
-            Ok::<_, ApiError>(ComparisonSummary::new(&new_id, out, next_cursor(&rows, &q)))
+            Ok::<_, ApiError>(ComparisonSummary::new(&new_id, out, q.next_cursor(&rows)))
         })
         .await??;
     Ok(Json(summary))

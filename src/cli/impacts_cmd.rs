@@ -299,21 +299,7 @@ pub fn run(cmd: ImpactsCommand) -> Result<(), String> {
             let text = match format {
                 ListFormat::Table => table(&rows),
                 ListFormat::Csv => record::csv(&rows),
-                ListFormat::Json => {
-                    let next = (rows.len() == q.limit)
-                        .then(|| rows.last())
-                        .flatten()
-                        .and_then(|r| {
-                            Some(
-                                record::Cursor {
-                                    recorded_at_ms: record::parse_utc(&r.recorded_at)?,
-                                    id: r.id,
-                                }
-                                .text(),
-                            )
-                        });
-                    json(&serde_json::json!({"impacts": rows, "next_cursor": next}))?
-                }
+                ListFormat::Json => json(&record::Page::new(rows, &q))?,
             };
             write_out(&output, &text)
         }

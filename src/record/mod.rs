@@ -685,6 +685,41 @@ impl Query {
     }
 }
 
+/// A page of the record, as `GET /v1/impacts` and `impactometer impacts list` give it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[cfg_attr(feature = "openapi", schema(as = ImpactPage))]
+pub struct Page {
+    /// The records, newest first.
+    pub impacts: Vec<Summary>,
+    /// Pass as `cursor` for the next (older) page; null on the last page.
+    pub next_cursor: Option<String>,
+}
+
+impl Page {
+    /// The page `q` gave: a next cursor when it is full (there may be more).
+    pub fn new(impacts: Vec<Summary>, q: &Query) -> Page {
+        Page {
+            next_cursor: q.next_cursor(&impacts),
+            impacts,
+        }
+    }
+}
+
+impl Query {
+    /// The cursor after `rows`, the answer to this query, when the page is full.
+    pub fn next_cursor(&self, rows: &[Summary]) -> Option<String> {
+        let last = rows.last().filter(|_| rows.len() == self.limit)?;
+        Some(
+            Cursor {
+                recorded_at_ms: parse_utc(&last.recorded_at)?,
+                id: last.id,
+            }
+            .text(),
+        )
+    }
+}
+
 /// A position in the newest-first order: the last record of a page.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Cursor {
@@ -1033,6 +1068,42 @@ pub trait Columns {
     /// A nullable blob.
     fn opt_blob(&self, i: usize) -> Result<Option<Vec<u8>>, String>;
 }
+
+/// Implements [`Columns`] for a row wrapper whose `$get(row, i)` reads any column type
+/// (rusqlite's `get`, postgres' `try_get`).
+#[cfg(feature = "record")]
+macro_rules! columns_by {
+    ($ty:ty, $get:ident) => {
+        impl $crate::record::Columns for $ty {
+            fn int(&self, i: usize) -> Result<i64, String> {
+                self.0.$get(i).map_err(|e| e.to_string())
+            }
+            fn opt_int(&self, i: usize) -> Result<Option<i64>, String> {
+                self.0.$get(i).map_err(|e| e.to_string())
+            }
+            fn float(&self, i: usize) -> Result<f64, String> {
+                self.0.$get(i).map_err(|e| e.to_string())
+            }
+            fn opt_float(&self, i: usize) -> Result<Option<f64>, String> {
+                self.0.$get(i).map_err(|e| e.to_string())
+            }
+            fn text(&self, i: usize) -> Result<String, String> {
+                self.0.$get(i).map_err(|e| e.to_string())
+            }
+            fn opt_text(&self, i: usize) -> Result<Option<String>, String> {
+                self.0.$get(i).map_err(|e| e.to_string())
+            }
+            fn flag(&self, i: usize) -> Result<bool, String> {
+                self.0.$get(i).map_err(|e| e.to_string())
+            }
+            fn opt_blob(&self, i: usize) -> Result<Option<Vec<u8>>, String> {
+                self.0.$get(i).map_err(|e| e.to_string())
+            }
+        }
+    };
+}
+#[cfg(feature = "record")]
+pub(crate) use columns_by;
 
 /// The summary of a row selected with [`SUMMARY_COLUMNS`] first.
 pub fn summary_of(r: &dyn Columns) -> Result<Summary, RecordError> {

@@ -7,8 +7,8 @@ use postgres::types::{to_sql_checked, IsNull, ToSql, Type};
 use postgres::{Client, NoTls};
 
 use super::{
-    detail_columns, detail_from_row, latest_version, statements, summary_of, where_clause, Columns,
-    Detail, Param, Query, RecordError, Row, Store, Summary, Value, INSERT_COLUMNS, MIGRATIONS,
+    detail_columns, detail_from_row, latest_version, statements, summary_of, where_clause, Detail,
+    Param, Query, RecordError, Row, Store, Summary, Value, INSERT_COLUMNS, MIGRATIONS,
     SUMMARY_COLUMNS,
 };
 
@@ -126,9 +126,7 @@ impl Postgres {
                 known: latest_version(),
             });
         }
-        let now = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_millis() as i64);
+        let now = super::writer::now_ms();
         for m in MIGRATIONS.iter().filter(|m| m.version > at) {
             for st in statements(
                 m,
@@ -149,32 +147,7 @@ impl Postgres {
 
 struct PgRow<'a>(&'a postgres::Row);
 
-impl Columns for PgRow<'_> {
-    fn int(&self, i: usize) -> Result<i64, String> {
-        self.0.try_get(i).map_err(|e| e.to_string())
-    }
-    fn opt_int(&self, i: usize) -> Result<Option<i64>, String> {
-        self.0.try_get(i).map_err(|e| e.to_string())
-    }
-    fn float(&self, i: usize) -> Result<f64, String> {
-        self.0.try_get(i).map_err(|e| e.to_string())
-    }
-    fn opt_float(&self, i: usize) -> Result<Option<f64>, String> {
-        self.0.try_get(i).map_err(|e| e.to_string())
-    }
-    fn text(&self, i: usize) -> Result<String, String> {
-        self.0.try_get(i).map_err(|e| e.to_string())
-    }
-    fn opt_text(&self, i: usize) -> Result<Option<String>, String> {
-        self.0.try_get(i).map_err(|e| e.to_string())
-    }
-    fn flag(&self, i: usize) -> Result<bool, String> {
-        self.0.try_get(i).map_err(|e| e.to_string())
-    }
-    fn opt_blob(&self, i: usize) -> Result<Option<Vec<u8>>, String> {
-        self.0.try_get(i).map_err(|e| e.to_string())
-    }
-}
+super::columns_by!(PgRow<'_>, try_get);
 
 impl Postgres {
     fn schema_version_now(&mut self) -> Result<i64, RecordError> {

@@ -7,8 +7,8 @@ use rusqlite::types::{ToSqlOutput, ValueRef};
 use rusqlite::{params_from_iter, Connection, ToSql};
 
 use super::{
-    detail_columns, detail_from_row, latest_version, statements, summary_of, where_clause, Columns,
-    Detail, Param, Query, RecordError, Row, Store, Summary, Value, INSERT_COLUMNS, MIGRATIONS,
+    detail_columns, detail_from_row, latest_version, statements, summary_of, where_clause, Detail,
+    Param, Query, RecordError, Row, Store, Summary, Value, INSERT_COLUMNS, MIGRATIONS,
     SUMMARY_COLUMNS,
 };
 
@@ -83,9 +83,7 @@ impl Sqlite {
                 known: latest_version(),
             });
         }
-        let now = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_millis() as i64);
+        let now = super::writer::now_ms();
         for m in MIGRATIONS.iter().filter(|m| m.version > at) {
             for st in statements(m, "INTEGER PRIMARY KEY", "BLOB") {
                 tx.execute_batch(&st).map_err(db)?;
@@ -109,32 +107,7 @@ impl Sqlite {
 
 struct SqlRow<'a, 'b>(&'a rusqlite::Row<'b>);
 
-impl Columns for SqlRow<'_, '_> {
-    fn int(&self, i: usize) -> Result<i64, String> {
-        self.0.get(i).map_err(|e| e.to_string())
-    }
-    fn opt_int(&self, i: usize) -> Result<Option<i64>, String> {
-        self.0.get(i).map_err(|e| e.to_string())
-    }
-    fn float(&self, i: usize) -> Result<f64, String> {
-        self.0.get(i).map_err(|e| e.to_string())
-    }
-    fn opt_float(&self, i: usize) -> Result<Option<f64>, String> {
-        self.0.get(i).map_err(|e| e.to_string())
-    }
-    fn text(&self, i: usize) -> Result<String, String> {
-        self.0.get(i).map_err(|e| e.to_string())
-    }
-    fn opt_text(&self, i: usize) -> Result<Option<String>, String> {
-        self.0.get(i).map_err(|e| e.to_string())
-    }
-    fn flag(&self, i: usize) -> Result<bool, String> {
-        self.0.get(i).map_err(|e| e.to_string())
-    }
-    fn opt_blob(&self, i: usize) -> Result<Option<Vec<u8>>, String> {
-        self.0.get(i).map_err(|e| e.to_string())
-    }
-}
+super::columns_by!(SqlRow<'_, '_>, get);
 
 impl Store for Sqlite {
     fn backend(&self) -> &'static str {

@@ -458,7 +458,7 @@ fn write_loop(
             let _ = a.send(());
         }
         if stop {
-            // Anything still queued behind the stop (none: the sender is gone).
+            // Records a submit sent after the stop (it cloned the sender before close took it).
             while let Ok(Msg::Record(r)) = rx.try_recv() {
                 batch.push(r);
                 if batch.len() >= settings.batch.max(1) {
