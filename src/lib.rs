@@ -60,6 +60,7 @@ pub mod identify;
 pub mod ingest;
 pub mod maps;
 pub mod model;
+pub mod priority;
 pub mod record;
 pub mod rig;
 pub mod service;

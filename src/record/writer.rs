@@ -350,14 +350,7 @@ impl super::RecordSink for Records {
 /// only on CPU time nothing else wants; failing that, nice 19), so under full load the cores
 /// go to answers and the queue, not an answer, waits (and overflows, counted).
 fn lower_priority() {
-    #[cfg(target_os = "linux")]
-    // SAFETY: both calls act on the calling thread (pid 0) and only read their arguments.
-    unsafe {
-        let param = libc::sched_param { sched_priority: 0 };
-        if libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) != 0 {
-            libc::setpriority(libc::PRIO_PROCESS, 0, 19);
-        }
-    }
+    crate::priority::idle_this_thread();
 }
 
 fn write_loop(
