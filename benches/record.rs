@@ -44,6 +44,8 @@ fn bench(c: &mut Criterion) {
         options: impactometer::service::options_json(&opts),
         identification: outcome.identification.clone(),
         valve_strategy: outcome.valve_strategy.clone(),
+        known: outcome.known,
+        analysis: outcome.analysis.clone(),
         trace: trace.clone(),
         compute_time_us: 20.0,
     };

@@ -482,6 +482,8 @@ function renderIdentification(r) {
     ? "± one standard deviation (1σ): the map's peak-to-peak error model for this noise level, measured on held-out impacts when the map was built."
     : "± one standard deviation (1σ), from the features' sensitivity and the measured noise, scaled by the map's calibration on held-out impacts (the 2σ interval holds the truth in about 95% of impacts).";
 
+  renderAnalysis(r.analysis);
+
   const facts = $("fit-facts");
   facts.textContent = "";
   const add = (k, v, id) => {
@@ -535,6 +537,61 @@ function renderIdentification(r) {
   bp.textContent = words.length ? words.join(" ") : "Inside the map's range in both mass and velocity.";
   bp.className = words.length ? "boundary-flag" : "boundary-ok";
   bp.dataset.flags = Object.entries(r.boundary).filter(([, v]) => v).map(([k]) => k).join(" ");
+}
+
+// The instrumented-impact analysis of the answer (absent when the request opted out).
+const ANALYSIS_ROWS = [
+  ["Peak force", "peak_force_n", 1e-3, "kN", 3],
+  ["Time of peak", "time_of_peak_s", 1e3, "ms", 2],
+  ["Deflection at peak", "deflection_at_peak_m", 1e3, "mm", 2],
+  ["Energy at peak", "energy_at_peak_j", 1, "J", 1],
+  ["Maximum deflection", "max_deflection_m", 1e3, "mm", 2],
+  ["Absorbed energy", "absorbed_energy_j", 1, "J", 1],
+  ["Rebound velocity", "rebound_velocity_m_s", 1, "m/s", 3],
+  ["Coefficient of restitution", "coefficient_of_restitution", 1, "", 3],
+  ["Impulse", "impulse_n_s", 1, "N·s", 2],
+  ["Contact duration", "contact_duration_s", 1e3, "ms", 2],
+];
+
+function renderAnalysis(a) {
+  const table = $("analysis-table");
+  const empty = $("analysis-empty");
+  const tb = table.querySelector("tbody");
+  tb.textContent = "";
+  table.hidden = !a;
+  $("analysis-note").hidden = !a;
+  empty.hidden = !!a;
+  if (!a) {
+    empty.textContent = "No analysis in this answer.";
+    return;
+  }
+  for (const [label, key, scale, unit, digits] of ANALYSIS_ROWS) {
+    const q = a[key];
+    if (!q) continue;
+    const tr = document.createElement("tr");
+    tr.dataset.quantity = key;
+    const th = document.createElement("th");
+    th.scope = "row";
+    th.textContent = label;
+    const td = document.createElement("td");
+    const v = document.createElement("span");
+    v.className = "num";
+    v.textContent = (q.value * scale).toFixed(digits);
+    v.dataset.value = String(q.value);
+    const pm = document.createElement("span");
+    pm.className = "pm";
+    pm.textContent = q.sigma > 0 ? `± ${(q.sigma * scale).toFixed(digits)}` : "";
+    const u = document.createElement("span");
+    u.className = "unit";
+    u.textContent = `${unit}${q.basis === "measured" ? " (measured)" : ""}`;
+    td.append(v, " ", pm, " ", u);
+    tr.append(th, td);
+    tb.appendChild(tr);
+  }
+  if (!a.contact_ended) {
+    empty.hidden = false;
+    empty.textContent = "The contact had not ended within the trace: the quantities at its end are at the last sample.";
+  }
 }
 
 function renderMarkers(r) {

@@ -89,6 +89,16 @@ export class ImpactList {
       b.setAttribute("aria-label", `Open impact ${r.id}`);
       b.addEventListener("click", () => this.open(r));
       td.appendChild(b);
+      if (r.trace_stored) {
+        const a = document.createElement("a");
+        a.href = `/v1/impacts/${r.id}/report`;
+        a.target = "_blank";
+        a.rel = "noopener";
+        a.className = "report-link";
+        a.textContent = "Report";
+        a.title = "The printable report (HTML; print it to PDF from the browser)";
+        td.append(" ", a);
+      }
       tr.appendChild(td);
       tb.appendChild(tr);
     }

@@ -376,3 +376,93 @@ pub async fn reidentify_batch(
         .await??;
     Ok(Json(summary))
 }
+
+/// The printable report of one impact (HTML: the trace with onset and peak, force-deflection,
+/// velocity and energy histories, the quantities with their uncertainties, the identification,
+/// the valve recommendation and the provenance; print it to PDF from the browser), or the
+/// analysis's histories at every sample of the contact as CSV (`format=csv`). The recorded
+/// trace is identified again with the options and map it was recorded with, so the figures
+/// are the answer's. Needs the trace: the API key when the server has one.
+#[utoipa::path(
+    get, path = "/v1/impacts/{id}/report", tag = "record",
+    params(
+        ("id" = i64, Path, description = "Record id"),
+        ("format" = Option<String>, Query, description = "html (default) or csv (the curves)"),
+        ("X-Api-Key" = Option<String>, Header, description = "The server's API key, when it has one"),
+    ),
+    responses(
+        (status = 200, description = "The report (HTML) or the curves (CSV)",
+            content((String = "text/html"), (String = "text/csv"))),
+        (status = 401, description = "The server has an API key and the request does not carry it", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such record, or no record kept", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The record holds no trace, or the trace cannot be analysed", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid parameter", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Overloaded, timed out, or the record's database failed", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn report(
+    State(state): State<Arc<AppState>>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    uri: Uri,
+) -> Result<Response, ApiError> {
+    let p = pairs(&uri, &["format"])?;
+    let csv = match p.get("format").map(String::as_str) {
+        None | Some("html") => false,
+        Some("csv") => true,
+        Some(v) => {
+            return Err(ApiError::invalid(
+                "format",
+                format!("got {v:?}, accepted: html, csv"),
+            ))
+        }
+    };
+    if !super::has_key(&state.config, &headers) {
+        return Err(ApiError::unauthorized());
+    }
+    let id = impact_id(&id)?;
+    let records = records(&state)?;
+    let st = state.clone();
+    let generated = format!(
+        "Made by impactometer {} on {}",
+        env!("CARGO_PKG_VERSION"),
+        crate::record::format_utc_ms(crate::record::now_ms())
+    );
+    let made = state
+        .compute(Work::Record, move || {
+            let d = match records.get(id, true) {
+                Ok(Some(d)) => d,
+                Ok(None) => return Ok(None),
+                Err(e) => return Err(Err(e)),
+            };
+            let out = if csv {
+                st.service.report_curves_csv(&d)
+            } else {
+                st.service.report_html(&d, generated)
+            };
+            out.map(Some).map_err(Ok)
+        })
+        .await?;
+    let body = match made {
+        Ok(Some(b)) => b,
+        Ok(None) => return Err(ApiError::not_found(format!("no impact {id} in the record"))),
+        Err(Err(e)) => return Err(record_error(e)),
+        Err(Ok(e)) => return Err(e.into()),
+    };
+    let (ct, disposition) = if csv {
+        (
+            "text/csv; charset=utf-8",
+            format!("attachment; filename=\"impact-{id}-curves.csv\""),
+        )
+    } else {
+        (
+            "text/html; charset=utf-8",
+            format!("inline; filename=\"impact-{id}-report.html\""),
+        )
+    };
+    let mut resp = ([(header::CONTENT_TYPE, ct)], body).into_response();
+    if let Ok(v) = HeaderValue::from_str(&disposition) {
+        resp.headers_mut().insert(header::CONTENT_DISPOSITION, v);
+    }
+    Ok(resp)
+}

@@ -7,6 +7,7 @@
 //!   requests (graceful shutdown);
 //! - [`openapi`] is the OpenAPI 3.1 document (committed at `openapi/openapi.json`).
 
+pub mod background;
 pub mod error;
 pub mod handlers;
 pub mod impacts;
@@ -145,6 +146,8 @@ pub struct AppState {
     body_reserve: Arc<Semaphore>,
     shutdown: watch::Sender<bool>,
     build_pool: Option<rayon::ThreadPool>,
+    /// The lowered-priority threads of everything but identification.
+    background: background::Background,
     /// The maps folder, when the server has one.
     pub maps_dir: Option<maps_dir::MapsDir>,
     /// Maps built over HTTP and held in memory only (no folder): deletable.
@@ -190,8 +193,14 @@ impl AppState {
         let build_pool = rayon::ThreadPoolBuilder::new()
             .num_threads(config.limits.build_threads.max(1))
             .thread_name(|i| format!("map-build-{i}"))
+            .start_handler(|_| crate::priority::lower_this_thread(crate::priority::BACKGROUND_NICE))
             .build()
             .ok();
+        let background = background::Background::new(
+            config.compute_slots.max(1) + config.record_slots.max(1),
+            crate::priority::BACKGROUND_NICE,
+        )
+        .expect("the background threads start");
         let budget_units =
             (config.body_budget_bytes / BUDGET_UNIT).clamp(4, Semaphore::MAX_PERMITS);
         let reserve_units = budget_units / 4;
@@ -206,6 +215,7 @@ impl AppState {
             body_reserve: Arc::new(Semaphore::new(reserve_units)),
             shutdown: watch::channel(false).0,
             build_pool,
+            background,
             maps_dir: store,
             built_in_memory: Default::default(),
             fallback_maps: Default::default(),
@@ -360,10 +370,25 @@ impl AppState {
         let token = Cancel::new();
         let _guard = CancelOnDrop(token.clone());
         let scope_token = token.clone();
-        let task = tokio::task::spawn_blocking(move || {
+        let job = move || {
             let _permit = permit;
             cancel::scope(Some(&scope_token), f)
-        });
+        };
+        // Identification on the blocking pool at normal priority; the rest on the
+        // lowered-priority threads (background.rs).
+        let task = async {
+            if work == Work::Identify {
+                tokio::task::spawn_blocking(job)
+                    .await
+                    .map_err(|e| e.to_string())
+            } else {
+                match self.background.run(job).await {
+                    Ok(Ok(r)) => Ok(r),
+                    Ok(Err(background::Panicked)) => Err("the work panicked".to_string()),
+                    Err(_) => Err("the background threads stopped".to_string()),
+                }
+            }
+        };
         let stopping = self.stopping();
         let grace = self.config.shutdown_grace;
         let stopping = async move {
@@ -618,6 +643,13 @@ pub fn app(state: Arc<AppState>) -> Router {
                     state.clone(),
                     require_key_to_read,
                 )),
+        )
+        .route(
+            "/v1/impacts/{id}/report",
+            get(impacts::report).route_layer(middleware::from_fn_with_state(
+                state.clone(),
+                require_key_to_read,
+            )),
         )
         .route(
             "/v1/impacts/{id}/reidentify",

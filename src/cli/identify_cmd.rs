@@ -1,6 +1,7 @@
 //! `identify`: a trace file through the library door, as `/v1/identify` would answer.
 
 use super::*;
+use impactometer::service::IdentifyParams;
 
 /// Identify the impact in a trace file and print the result: JSON (sample_rate_hz, force_n,
 /// optional piston_acceleration_m_s2, optional initial_gauge_pressure_pa), CSV (.csv: a
@@ -49,6 +50,9 @@ pub struct IdentifyArgs {
     /// Anytime: decide at the first estimate at or after this time after contact (s).
     #[arg(long)]
     pub deadline_s: Option<f64>,
+    /// The instrumented-impact analysis and what the lab knows.
+    #[command(flatten)]
+    pub analysis: AnalysisArgs,
     /// Keep the identification in the impact record: an SQLite file or a postgres:// URL
     /// (what `serve --record` takes).
     #[cfg(feature = "record")]
@@ -62,6 +66,63 @@ pub struct IdentifyArgs {
     #[cfg(feature = "record")]
     #[arg(long = "label", requires = "record")]
     pub labels: Vec<String>,
+}
+
+/// The analysis in the answer and what the lab knows of the impact.
+#[derive(Args, Clone, Default)]
+pub struct AnalysisArgs {
+    /// Leave the instrumented-impact analysis (peak force, deflection, absorbed energy, ...)
+    /// out of the answer.
+    #[arg(long)]
+    pub no_analysis: bool,
+    /// CFC filter applied to the force before the analysis (SAE J211-1 / ISO 6487).
+    #[arg(long, value_enum)]
+    pub analysis_cfc: Option<CfcArg>,
+    /// The analysis's histories (time, force, velocity, deflection, energy) in the answer.
+    #[arg(long)]
+    pub analysis_curves: bool,
+    /// The striking mass as the lab knows it (kg): the answer conditions on it and checks it.
+    #[arg(long)]
+    pub known_mass_kg: Option<f64>,
+    /// Its one-sigma uncertainty (kg; default 0: exact).
+    #[arg(long, requires = "known_mass_kg")]
+    pub known_mass_sigma_kg: Option<f64>,
+    /// The contact velocity as the lab knows it (m/s, down positive; a light gate).
+    #[arg(long)]
+    pub known_velocity_m_s: Option<f64>,
+    /// Its one-sigma uncertainty (m/s; default 0: exact).
+    #[arg(long, requires = "known_velocity_m_s")]
+    pub known_velocity_sigma_m_s: Option<f64>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum CfcArg {
+    Cfc60,
+    Cfc180,
+    Cfc600,
+    Cfc1000,
+}
+
+impl AnalysisArgs {
+    /// These flags as the door's parameters (the rest left as `base` has them).
+    pub fn apply(&self, base: IdentifyParams) -> IdentifyParams {
+        use impactometer::analysis::cfc::Cfc;
+        IdentifyParams {
+            analysis: self.no_analysis.then_some(false),
+            analysis_cfc: self.analysis_cfc.map(|c| match c {
+                CfcArg::Cfc60 => Cfc::Cfc60,
+                CfcArg::Cfc180 => Cfc::Cfc180,
+                CfcArg::Cfc600 => Cfc::Cfc600,
+                CfcArg::Cfc1000 => Cfc::Cfc1000,
+            }),
+            analysis_curves: self.analysis_curves.then_some(true),
+            known_mass_kg: self.known_mass_kg,
+            known_mass_sigma_kg: self.known_mass_sigma_kg,
+            known_velocity_m_s: self.known_velocity_m_s,
+            known_velocity_sigma_m_s: self.known_velocity_sigma_m_s,
+            ..base
+        }
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -85,6 +146,7 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         mass_tolerance,
         velocity_tolerance,
         deadline_s,
+        analysis,
         #[cfg(feature = "record")]
         record,
         #[cfg(feature = "record")]
@@ -107,7 +169,7 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
     };
     let (input, input_warnings) =
         read_trace_file_with(&trace, sample_rate_hz, pressure_pa, &units)?;
-    let params = impactometer::service::IdentifyParams {
+    let params = IdentifyParams {
         map_id,
         method: Some(match method {
             MethodArg::Auto => Method::Auto,
@@ -137,6 +199,7 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         ),
         ..Default::default()
     };
+    let params = analysis.apply(params);
     let service = impactometer::service::Service::with_strategy_maps(
         loaded,
         load_strategy_maps(&maps_dir)?,

@@ -126,7 +126,7 @@ pub fn pack(rec: &NewRecord, settings: &Settings) -> Row {
         client: rec.source.client.clone(),
         stream_sample_index: rec.source.stream_sample_index.map(|i| i as i64),
         options: rec.options.to_string(),
-        result: answer_json(&rec.identification, rec.valve_strategy.as_ref()).to_string(),
+        result: rec.answer().to_string(),
         initial_gauge_pressure_pa: t.initial_gauge_pressure_pa,
         trace_channels: channels.len() as i64,
         trace,
@@ -145,6 +145,26 @@ pub fn answer_json(id: &Identification, rec: Option<&Recommendation>) -> serde_j
         );
     }
     v
+}
+
+impl NewRecord {
+    /// The answer as the door gave it (the identification, the recommendation, and the
+    /// conditioning and analysis when there were any): the record's `result`.
+    pub fn answer(&self) -> serde_json::Value {
+        let mut v = answer_json(&self.identification, self.valve_strategy.as_ref());
+        if let Some(o) = v.as_object_mut() {
+            if let Some(k) = &self.known {
+                o.insert("known".into(), serde_json::to_value(k).unwrap_or_default());
+            }
+            if let Some(a) = &self.analysis {
+                o.insert(
+                    "analysis".into(),
+                    serde_json::to_value(a).unwrap_or_default(),
+                );
+            }
+        }
+        v
+    }
 }
 
 pub(crate) fn enum_name<T: Serialize>(v: &T) -> String {

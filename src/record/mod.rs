@@ -212,6 +212,10 @@ pub struct NewRecord {
     pub identification: Identification,
     /// The valve recommendation as answered.
     pub valve_strategy: Option<Recommendation>,
+    /// The identification conditioned on what the lab stated, as answered.
+    pub known: Option<crate::analysis::known::Conditioned>,
+    /// The instrumented-impact analysis, as answered.
+    pub analysis: Option<crate::analysis::impact::ImpactAnalysis>,
     /// The trace identified.
     pub trace: TraceInput,
     /// Compute time of the identification (us).

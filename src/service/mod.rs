@@ -29,14 +29,17 @@ use crate::simulate::{self, Scenario, Simulation};
 use crate::strategy::map::StrategyMap;
 use crate::strategy::{self, Recommendation, StrategyOptions};
 
+mod analysis;
 mod catalogue;
 mod dto;
 mod params;
+mod report;
 pub mod stream;
 mod work;
 
 pub use dto::*;
 pub use params::*;
+pub use report::Analysed;
 
 /// Caps of one service. The defaults are the HTTP server's; the CLI uses [`Limits::local`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -169,6 +172,14 @@ pub struct IdentifyOutcome {
     /// The recommended valve strategy; `None` when no strategy map fits the map's rig (a
     /// warning of the identification says so).
     pub valve_strategy: Option<Recommendation>,
+    /// The identification conditioned on what the lab states it knows (known mass or
+    /// velocity), and whether the trace agrees with it; absent when nothing is known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub known: Option<crate::analysis::known::Conditioned>,
+    /// The instrumented-impact analysis (peak force, deflection, absorbed energy, ...);
+    /// absent when not asked for.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub analysis: Option<crate::analysis::impact::ImpactAnalysis>,
 }
 
 /// The safe recommendation when the identification cannot be trusted: keep the valve closed
@@ -275,6 +286,8 @@ impl Service {
             options: options_json(opts),
             identification: outcome.identification.clone(),
             valve_strategy: outcome.valve_strategy.clone(),
+            known: outcome.known,
+            analysis: outcome.analysis.clone(),
             trace,
             compute_time_us,
         })
@@ -335,10 +348,14 @@ impl Service {
             }
             None => identify::identify(input, map, &opts.options)?,
         };
-        let valve_strategy = self.recommend(&map.rig, &mut identification);
+        let known = analysis::conditioned(&mut identification, &opts.known)?;
+        let joint = analysis::best_joint(&identification, known.as_ref());
+        let valve_strategy = self.recommend_at(&map.rig, &mut identification, &joint);
         let mut out = IdentifyOutcome {
             identification,
             valve_strategy,
+            known,
+            analysis: None,
         };
         if out
             .identification
@@ -351,6 +368,9 @@ impl Service {
                 ));
             }
         }
+        if let Some(choice) = &opts.analysis {
+            out.analysis = analysis::analysis(input, &mut out.identification, &joint, choice);
+        }
         if !opts.input_warnings.is_empty() {
             let w = &mut out.identification.warnings;
             let rest = std::mem::take(w);
@@ -358,6 +378,31 @@ impl Service {
             w.extend(rest);
         }
         Ok(out)
+    }
+
+    /// [`Service::recommend`] for the mass and velocity of `joint` (the identification's own,
+    /// or conditioned on what the lab knows: then the note says so).
+    fn recommend_at(
+        &self,
+        map_rig: &Rig,
+        identification: &mut Identification,
+        joint: &crate::analysis::known::Joint,
+    ) -> Option<Recommendation> {
+        let own = (identification.mass_kg, identification.velocity_m_s);
+        let at = (joint.mass_kg.value, joint.velocity_m_s.value);
+        if at == own {
+            return self.recommend(map_rig, identification);
+        }
+        (identification.mass_kg, identification.velocity_m_s) = at;
+        let rec = self.recommend(map_rig, identification);
+        (identification.mass_kg, identification.velocity_m_s) = own;
+        rec.map(|mut r| {
+            r.note = format!(
+                "for {:.3} kg at {:.3} m/s, the identification conditioned on what the lab knows: {}",
+                at.0, at.1, r.note
+            );
+            r
+        })
     }
 
     /// The loaded map other than `map` that explains the trace best, if any does (its id and

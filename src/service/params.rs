@@ -3,6 +3,9 @@
 use serde::{Deserialize, Serialize};
 
 use super::{Service, ServiceError};
+use crate::analysis::cfc::Cfc;
+use crate::analysis::impact::{AnalysisOptions, Estimate};
+use crate::analysis::known::Known;
 use crate::error::InvalidField;
 use crate::identify::anytime::{self, AnytimeOptions, Decide};
 use crate::identify::features::FeatureSet;
@@ -48,6 +51,29 @@ pub struct IdentifyParams {
     /// Keep the identification in the impact record (default true).
     #[serde(default)]
     pub record: Option<bool>,
+    /// The instrumented-impact analysis in the answer (default: on for a whole trace, off
+    /// for a stream, which decides before the contact ends).
+    #[serde(default)]
+    pub analysis: Option<bool>,
+    /// The CFC filter applied to the force before the analysis (default none).
+    #[serde(default)]
+    pub analysis_cfc: Option<Cfc>,
+    /// The analysis's histories (time, force, velocity, deflection, energy) in the answer
+    /// (default false: the quantities only).
+    #[serde(default)]
+    pub analysis_curves: Option<bool>,
+    /// The striking mass as the lab knows it (kg, weighed).
+    #[serde(default)]
+    pub known_mass_kg: Option<f64>,
+    /// Its one-sigma uncertainty (kg; default 0: exact).
+    #[serde(default)]
+    pub known_mass_sigma_kg: Option<f64>,
+    /// The contact velocity as the lab knows it (m/s, down positive; a light gate).
+    #[serde(default)]
+    pub known_velocity_m_s: Option<f64>,
+    /// Its one-sigma uncertainty (m/s; default 0: exact).
+    #[serde(default)]
+    pub known_velocity_sigma_m_s: Option<f64>,
 }
 
 /// When an entrance decides if the request does not say.
@@ -121,6 +147,114 @@ impl IdentifyParams {
             test_id: same("test_id", &self.test_id, &other.test_id, from)?,
             labels: same("labels", &self.labels, &other.labels, from)?,
             record: same("record", &self.record, &other.record, from)?,
+            analysis: same("analysis", &self.analysis, &other.analysis, from)?,
+            analysis_cfc: same(
+                "analysis_cfc",
+                &self.analysis_cfc,
+                &other.analysis_cfc,
+                from,
+            )?,
+            analysis_curves: same(
+                "analysis_curves",
+                &self.analysis_curves,
+                &other.analysis_curves,
+                from,
+            )?,
+            known_mass_kg: same(
+                "known_mass_kg",
+                &self.known_mass_kg,
+                &other.known_mass_kg,
+                from,
+            )?,
+            known_mass_sigma_kg: same(
+                "known_mass_sigma_kg",
+                &self.known_mass_sigma_kg,
+                &other.known_mass_sigma_kg,
+                from,
+            )?,
+            known_velocity_m_s: same(
+                "known_velocity_m_s",
+                &self.known_velocity_m_s,
+                &other.known_velocity_m_s,
+                from,
+            )?,
+            known_velocity_sigma_m_s: same(
+                "known_velocity_sigma_m_s",
+                &self.known_velocity_sigma_m_s,
+                &other.known_velocity_sigma_m_s,
+                from,
+            )?,
+        })
+    }
+
+    /// What the lab states it knows, checked: values finite and > 0, sigmas finite and >= 0,
+    /// a sigma only with its value.
+    pub fn known(&self) -> Result<Known, InvalidField> {
+        fn one(
+            name: &str,
+            sigma_name: &str,
+            value: Option<f64>,
+            sigma: Option<f64>,
+        ) -> Result<Option<Estimate>, InvalidField> {
+            let Some(value) = value else {
+                return match sigma {
+                    Some(_) => Err(InvalidField::new(
+                        sigma_name,
+                        format!("a sigma without its value: give {name} too"),
+                    )),
+                    None => Ok(None),
+                };
+            };
+            if !(value.is_finite() && value > 0.0) {
+                return Err(InvalidField::new(
+                    name,
+                    format!("got {value}, accepted: a finite number > 0"),
+                ));
+            }
+            let sigma = sigma.unwrap_or(0.0);
+            if !(sigma.is_finite() && sigma >= 0.0) {
+                return Err(InvalidField::new(
+                    sigma_name,
+                    format!("got {sigma}, accepted: a finite number >= 0"),
+                ));
+            }
+            Ok(Some(Estimate { value, sigma }))
+        }
+        Ok(Known {
+            mass_kg: one(
+                "known_mass_kg",
+                "known_mass_sigma_kg",
+                self.known_mass_kg,
+                self.known_mass_sigma_kg,
+            )?,
+            velocity_m_s: one(
+                "known_velocity_m_s",
+                "known_velocity_sigma_m_s",
+                self.known_velocity_m_s,
+                self.known_velocity_sigma_m_s,
+            )?,
+        })
+    }
+
+    /// The analysis asked for, or `None` when it is off (`on_by_default` when not said).
+    pub fn analysis_choice(&self, on_by_default: bool) -> Option<AnalysisChoice> {
+        if !self.analysis.unwrap_or(on_by_default) {
+            return None;
+        }
+        let curves = self.analysis_curves.unwrap_or(false);
+        Some(AnalysisChoice {
+            options: AnalysisOptions {
+                filter: self.analysis_cfc,
+                // Without curves in the answer a few points suffice (the quantities come
+                // from every sample either way).
+                max_curve_points: if curves {
+                    AnalysisOptions::default().max_curve_points
+                } else {
+                    16
+                },
+                ..AnalysisOptions::default()
+            },
+            curves,
         })
     }
 
@@ -169,12 +303,15 @@ impl Service {
             Service::check_anytime(&options, a)?;
         }
         let tags = Tags::new(p.test_id.clone(), p.labels.clone().unwrap_or_default())?;
+        let known = p.known()?;
         Ok(Resolved {
             options: IdentifyOptions {
                 map_id: p.map_id.clone(),
                 options,
                 input_warnings,
                 anytime,
+                analysis: p.analysis_choice(default == DefaultDecide::Window),
+                known,
             },
             tags,
             record: p.record.unwrap_or(true),
@@ -194,6 +331,19 @@ pub struct IdentifyOptions {
     /// Decide as early as the answer is good enough ([`identify::anytime`]); `None`: at the
     /// end of the feature window.
     pub anytime: Option<AnytimeOptions>,
+    /// The instrumented-impact analysis in the answer; `None`: none.
+    pub analysis: Option<AnalysisChoice>,
+    /// What the lab knows of the impact (the answer conditions on it and checks it).
+    pub known: Known,
+}
+
+/// The analysis an identification's answer carries.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AnalysisChoice {
+    /// Its options.
+    pub options: AnalysisOptions,
+    /// Whether the answer carries the histories (else they are left empty).
+    pub curves: bool,
 }
 
 /// The options of an identification as the record keeps them (and a re-identification
@@ -206,6 +356,8 @@ pub fn options_json(opts: &IdentifyOptions) -> serde_json::Value {
         "decide": if opts.anytime.is_some() { "anytime" } else { "window" },
         "anytime": opts.anytime,
         "input_warnings": opts.input_warnings,
+        "analysis": opts.analysis,
+        "known": opts.known,
     })
 }
 
@@ -221,6 +373,9 @@ impl IdentifyOptions {
             },
             input_warnings: Vec::new(),
             anytime: serde_json::from_value(get("anytime")).unwrap_or(None),
+            // Records made before the analysis have none.
+            analysis: serde_json::from_value(get("analysis")).unwrap_or(None),
+            known: serde_json::from_value(get("known")).unwrap_or_default(),
         }
     }
 }

@@ -66,6 +66,27 @@ pub struct StreamStart {
     /// Labels kept with every impact of this stream.
     #[serde(default)]
     pub labels: Option<Vec<String>>,
+    /// The instrumented-impact analysis of the samples up to the decision (default false: the stream decides before the contact ends).
+    #[serde(default)]
+    pub analysis: Option<bool>,
+    /// CFC filter (SAE J211-1 / ISO 6487) applied to the force before the analysis: `cfc60`, `cfc180`, `cfc600`, `cfc1000` (default none).
+    #[serde(default)]
+    pub analysis_cfc: Option<crate::analysis::cfc::Cfc>,
+    /// The analysis's histories (time, force, velocity, deflection, energy) in the answer (default false).
+    #[serde(default)]
+    pub analysis_curves: Option<bool>,
+    /// The striking mass as the lab knows it (kg, weighed): the answer conditions on it and checks the trace against it.
+    #[serde(default)]
+    pub known_mass_kg: Option<f64>,
+    /// Its one-sigma uncertainty (kg; default 0: exact).
+    #[serde(default)]
+    pub known_mass_sigma_kg: Option<f64>,
+    /// The contact velocity as the lab knows it (m/s, down positive; a light gate).
+    #[serde(default)]
+    pub known_velocity_m_s: Option<f64>,
+    /// Its one-sigma uncertainty (m/s; default 0: exact).
+    #[serde(default)]
+    pub known_velocity_sigma_m_s: Option<f64>,
 }
 
 impl StreamStart {
@@ -83,6 +104,13 @@ impl StreamStart {
             test_id: self.test_id.clone(),
             labels: self.labels.clone(),
             record: None,
+            analysis: self.analysis,
+            analysis_cfc: self.analysis_cfc,
+            analysis_curves: self.analysis_curves,
+            known_mass_kg: self.known_mass_kg,
+            known_mass_sigma_kg: self.known_mass_sigma_kg,
+            known_velocity_m_s: self.known_velocity_m_s,
+            known_velocity_sigma_m_s: self.known_velocity_sigma_m_s,
         }
     }
 }
@@ -136,6 +164,12 @@ pub enum StreamMessage {
         identification: Box<Identification>,
         /// The recommended valve strategy.
         valve_strategy: Option<Recommendation>,
+        /// The identification conditioned on what the start message stated.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        known: Option<crate::analysis::known::Conditioned>,
+        /// The analysis of the samples up to the decision, when asked for.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        analysis: Option<Box<crate::analysis::impact::ImpactAnalysis>>,
     },
     /// The impact could not be identified; the entrance renders the error as a problem.
     NotIdentified {
@@ -220,6 +254,8 @@ impl PendingDecision {
                     time_into_impact_s: self.sample_index as f64 / self.fs - onset,
                     identification: Box::new(out.identification.clone()),
                     valve_strategy: out.valve_strategy.clone(),
+                    known: out.known,
+                    analysis: out.analysis.clone().map(Box::new),
                 };
                 service.record(self.source, &self.how, self.trace, &out, compute_time_us);
                 message

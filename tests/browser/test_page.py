@@ -214,6 +214,11 @@ class Suite:
                   "fit verdict %r, API %r" % (p.get_attribute("#fit-verdict", "data-verdict"), fit.get("verdict")))
         # the pressure came from the file
         check(p.input_value("#pressure-input") == "150", "pressure control %r" % p.input_value("#pressure-input"))
+        # the analysis panel shows the answer's figures
+        shown = p.eval_on_selector_all("#analysis-table tr", "rs => rs.map(r => [r.dataset.quantity, Number(r.querySelector('.num').dataset.value)])")
+        check(len(shown) >= 8, "analysis rows %r" % shown)
+        for key, value in shown:
+            check(value == self.expected["analysis"][key]["value"], "analysis %s %r, API %r" % (key, value, self.expected["analysis"][key]))
 
     # 3
     def test_trace_plot_drawn(self):
@@ -606,6 +611,19 @@ class Suite:
         check(len(again) == len(after), "opening an impact does not record it again: %d then %d" % (len(after), len(again)))
         px = color_pixels(p, "#trace-plot", FORCE_RGB)
         check(px["n"] > 300, "the opened trace is drawn: %r" % px)
+        # Its report: the link opens the printable page, which prints to a PDF holding the figures.
+        href = p.get_attribute("#impacts-table tbody tr[data-impact-id='%d'] a.report-link" % older["id"], "href")
+        check(href == "/v1/impacts/%d/report" % older["id"], "report link %r" % href)
+        report = p.context.new_page()
+        errors = []
+        report.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        report.goto(self.base + href)
+        check("Impact report" in report.inner_text("body"), "the report page")
+        check(report.locator("svg").count() >= 3, "the report's figures")
+        pdf = report.pdf(format="A4")
+        check(pdf[:5] == b"%PDF-" and len(pdf) > 10000, "the report prints to a PDF (%d bytes)" % len(pdf))
+        check(not errors, "report console errors: %r" % errors)
+        report.close()
 
     # 15 (last: covers everything above)
     def test_console_clean(self):

@@ -159,8 +159,18 @@ async fn one_trace_gets_one_answer_through_every_door() {
             from_cli, from_http,
             "CLI and HTTP differ ({method}, {decide})"
         );
+        // A whole trace carries the impact analysis; the stream decides before the contact
+        // ends and analyses only when asked: the rest is the same.
+        assert!(
+            from_http["analysis"]["peak_force_n"]["value"]
+                .as_f64()
+                .unwrap()
+                > 0.0
+        );
+        let mut without_analysis = from_http.clone();
+        without_analysis.as_object_mut().unwrap().remove("analysis");
         assert_eq!(
-            from_http, from_ws,
+            without_analysis, from_ws,
             "HTTP and WebSocket differ ({method}, {decide})"
         );
         // The record holds the same answer from each door, with the maps it used.
@@ -178,8 +188,12 @@ async fn one_trace_gets_one_answer_through_every_door() {
         for s in &page {
             let d = records.get(s.id, true).unwrap().unwrap();
             assert_eq!(
-                d.result,
-                from_http,
+                &d.result,
+                if s.door.as_str() == "stream" {
+                    &without_analysis
+                } else {
+                    &from_http
+                },
                 "{test_id}: the {} record",
                 s.door.as_str()
             );
@@ -508,10 +522,22 @@ async fn fitting_and_misfitting_traces_get_one_answer_through_every_door() {
             } else {
                 assert_ne!(first["fit"]["verdict"], "mismatch", "{first}");
             }
+            assert!(
+                first["analysis"]["absorbed_energy_j"].is_object(),
+                "{first}"
+            );
+            let mut without_analysis = first.clone();
+            without_analysis.as_object_mut().unwrap().remove("analysis");
             for (door, answer) in &answers[1..] {
+                // The stream analyses only when asked (it decides before the contact ends).
+                let expected = if door == "the stream" {
+                    &without_analysis
+                } else {
+                    first
+                };
                 assert_eq!(
                     answer.to_string(),
-                    first.to_string(),
+                    expected.to_string(),
                     "{name}, {decide}: {door} differs from {first_door}"
                 );
             }

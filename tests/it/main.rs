@@ -4,6 +4,8 @@
 mod common;
 
 mod accuracy;
+#[cfg(feature = "server")]
+mod analysis_door;
 mod anytime;
 #[cfg(feature = "server")]
 mod api;

@@ -65,6 +65,8 @@ fn new_records(n: usize) -> Vec<NewRecord> {
                 options: impactometer::service::options_json(&opts),
                 identification: outcome.identification,
                 valve_strategy: outcome.valve_strategy,
+                known: outcome.known,
+                analysis: outcome.analysis,
                 trace,
                 compute_time_us: 20.0 + k as f64,
             }

@@ -52,6 +52,27 @@ pub struct IdentifyRequest {
     /// an impact already recorded, as the page does when it opens one).
     #[serde(default)]
     pub record: Option<bool>,
+    /// The instrumented-impact analysis in the answer (peak force, deflection, absorbed energy, restitution, ...): default true.
+    #[serde(default)]
+    pub analysis: Option<bool>,
+    /// CFC filter (SAE J211-1 / ISO 6487) applied to the force before the analysis: `cfc60`, `cfc180`, `cfc600`, `cfc1000` (default none).
+    #[serde(default)]
+    pub analysis_cfc: Option<crate::analysis::cfc::Cfc>,
+    /// The analysis's histories (time, force, velocity, deflection, energy) in the answer (default false).
+    #[serde(default)]
+    pub analysis_curves: Option<bool>,
+    /// The striking mass as the lab knows it (kg, weighed): the answer conditions on it and checks the trace against it.
+    #[serde(default)]
+    pub known_mass_kg: Option<f64>,
+    /// Its one-sigma uncertainty (kg; default 0: exact).
+    #[serde(default)]
+    pub known_mass_sigma_kg: Option<f64>,
+    /// The contact velocity as the lab knows it (m/s, down positive; a light gate).
+    #[serde(default)]
+    pub known_velocity_m_s: Option<f64>,
+    /// Its one-sigma uncertainty (m/s; default 0: exact).
+    #[serde(default)]
+    pub known_velocity_sigma_m_s: Option<f64>,
 }
 
 /// The identification, with the server's compute time and the valve recommendation.
@@ -65,6 +86,13 @@ pub struct IdentifyResponse {
     /// The recommended valve strategy (from the strategy map), null when no strategy map fits
     /// the map's rig.
     pub valve_strategy: Option<Recommendation>,
+    /// The identification conditioned on what the lab stated (`known_mass_kg`,
+    /// `known_velocity_m_s`) and whether the trace agrees; absent when nothing was stated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub known: Option<crate::analysis::known::Conditioned>,
+    /// The instrumented-impact analysis; absent with `analysis: false`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub analysis: Option<crate::analysis::impact::ImpactAnalysis>,
 }
 
 /// Query parameters of `POST /v1/identify` for CSV and UFF bodies (JSON bodies carry them inside).
@@ -109,6 +137,20 @@ pub struct IdentifyQuery {
     pub labels: Option<String>,
     /// Keep this identification in the impact record (default true).
     pub record: Option<bool>,
+    /// The instrumented-impact analysis in the answer (peak force, deflection, absorbed energy, restitution, ...): default true.
+    pub analysis: Option<bool>,
+    /// CFC filter (SAE J211-1 / ISO 6487) applied to the force before the analysis: `cfc60`, `cfc180`, `cfc600`, `cfc1000` (default none).
+    pub analysis_cfc: Option<crate::analysis::cfc::Cfc>,
+    /// The analysis's histories (time, force, velocity, deflection, energy) in the answer (default false).
+    pub analysis_curves: Option<bool>,
+    /// The striking mass as the lab knows it (kg, weighed): the answer conditions on it and checks the trace against it.
+    pub known_mass_kg: Option<f64>,
+    /// Its one-sigma uncertainty (kg; default 0: exact).
+    pub known_mass_sigma_kg: Option<f64>,
+    /// The contact velocity as the lab knows it (m/s, down positive; a light gate).
+    pub known_velocity_m_s: Option<f64>,
+    /// Its one-sigma uncertainty (m/s; default 0: exact).
+    pub known_velocity_sigma_m_s: Option<f64>,
 }
 
 impl IdentifyQuery {
@@ -140,6 +182,13 @@ impl IdentifyQuery {
             test_id: self.test_id.clone(),
             labels: self.labels.as_deref().map(Tags::split_labels),
             record: self.record,
+            analysis: self.analysis,
+            analysis_cfc: self.analysis_cfc,
+            analysis_curves: self.analysis_curves,
+            known_mass_kg: self.known_mass_kg,
+            known_mass_sigma_kg: self.known_mass_sigma_kg,
+            known_velocity_m_s: self.known_velocity_m_s,
+            known_velocity_sigma_m_s: self.known_velocity_sigma_m_s,
         }
     }
 
@@ -167,6 +216,13 @@ impl IdentifyRequest {
             test_id: self.test_id.clone(),
             labels: self.labels.clone(),
             record: self.record,
+            analysis: self.analysis,
+            analysis_cfc: self.analysis_cfc,
+            analysis_curves: self.analysis_curves,
+            known_mass_kg: self.known_mass_kg,
+            known_mass_sigma_kg: self.known_mass_sigma_kg,
+            known_velocity_m_s: self.known_velocity_m_s,
+            known_velocity_sigma_m_s: self.known_velocity_sigma_m_s,
         }
     }
 }
@@ -348,6 +404,8 @@ pub async fn identify(
         identification: outcome.identification,
         compute_time_us: micros,
         valve_strategy: outcome.valve_strategy,
+        known: outcome.known,
+        analysis: outcome.analysis,
     })
     .into_response();
     resp.headers_mut()
