@@ -32,7 +32,7 @@ pub struct Reidentification {
 }
 
 /// The filters of a listing: every one optional, combined with AND.
-const FILTERS: [&str; 12] = [
+const FILTERS: [&str; 16] = [
     "from",
     "to",
     "test_id",
@@ -43,6 +43,10 @@ const FILTERS: [&str; 12] = [
     "mass_max_kg",
     "velocity_min_m_s",
     "velocity_max_m_s",
+    "peak_force_min_n",
+    "peak_force_max_n",
+    "absorbed_energy_min_j",
+    "absorbed_energy_max_j",
     "limit",
     "cursor",
 ];
@@ -74,6 +78,14 @@ struct Filters {
     velocity_min_m_s: Option<f64>,
     /// Identified velocity (then) at most (m/s).
     velocity_max_m_s: Option<f64>,
+    /// The analysis's peak force at least (N); records without an analysis never match.
+    peak_force_min_n: Option<f64>,
+    /// The analysis's peak force at most (N).
+    peak_force_max_n: Option<f64>,
+    /// The analysis's absorbed energy at least (J).
+    absorbed_energy_min_j: Option<f64>,
+    /// The analysis's absorbed energy at most (J).
+    absorbed_energy_max_j: Option<f64>,
     /// The previous page's (or call's) `next_cursor`.
     cursor: Option<String>,
 }

@@ -153,6 +153,18 @@ pub struct FilterArgs {
     /// Velocity at most (m/s).
     #[arg(long)]
     pub velocity_max_m_s: Option<f64>,
+    /// The analysis's peak force at least (N).
+    #[arg(long)]
+    pub peak_force_min_n: Option<f64>,
+    /// The analysis's peak force at most (N).
+    #[arg(long)]
+    pub peak_force_max_n: Option<f64>,
+    /// The analysis's absorbed energy at least (J).
+    #[arg(long)]
+    pub absorbed_energy_min_j: Option<f64>,
+    /// The analysis's absorbed energy at most (J).
+    #[arg(long)]
+    pub absorbed_energy_max_j: Option<f64>,
     /// Records (default 100; CSV 10000).
     #[arg(long)]
     pub limit: Option<usize>,
@@ -187,6 +199,14 @@ impl FilterArgs {
             "velocity_max_m_s",
             self.velocity_max_m_s.map(|x| x.to_string()),
         );
+        for (k, v) in [
+            ("peak_force_min_n", self.peak_force_min_n),
+            ("peak_force_max_n", self.peak_force_max_n),
+            ("absorbed_energy_min_j", self.absorbed_energy_min_j),
+            ("absorbed_energy_max_j", self.absorbed_energy_max_j),
+        ] {
+            put(k, v.map(|x| x.to_string()));
+        }
         put("limit", self.limit.map(|x| x.to_string()));
         put("cursor", self.cursor.clone());
         Query::from_params(&p, "map_id", default_limit, max_limit)

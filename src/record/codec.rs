@@ -118,6 +118,14 @@ pub fn pack(rec: &NewRecord, settings: &Settings) -> Row {
         sample_rate_hz: t.sample_rate_hz,
         trace_samples: t.force_n.len() as i64,
         trace_stored: trace.is_some(),
+        peak_force_n: rec
+            .analysis
+            .as_ref()
+            .and_then(|a| finite(a.peak_force_n.value)),
+        absorbed_energy_j: rec
+            .analysis
+            .as_ref()
+            .and_then(|a| finite(a.absorbed_energy_j.value)),
     };
     Row {
         summary,

@@ -4,7 +4,7 @@
 use super::*;
 
 /// The CSV export's header.
-pub const CSV_HEADER: &str = "id,recorded_at,door,route,test_id,labels,map_id,map_checksum,strategy_map_id,method,mass_kg,velocity_m_s,mass_sigma_kg,velocity_sigma_m_s,fit_verdict,reduced_chi_square,decision_time_s,decision_rule,strategy,warnings,compute_time_us,sample_rate_hz,trace_samples,trace_stored";
+pub const CSV_HEADER: &str = "id,recorded_at,door,route,test_id,labels,map_id,map_checksum,strategy_map_id,method,mass_kg,velocity_m_s,mass_sigma_kg,velocity_sigma_m_s,fit_verdict,reduced_chi_square,decision_time_s,decision_rule,strategy,warnings,compute_time_us,sample_rate_hz,trace_samples,trace_stored,peak_force_n,absorbed_energy_j";
 
 pub(crate) fn csv_field(s: &str) -> String {
     // A leading =, +, - or @ would be a formula in a spreadsheet: quote it with a '.
@@ -49,6 +49,8 @@ pub fn csv_line(s: &Summary) -> String {
         s.sample_rate_hz.to_string(),
         s.trace_samples.to_string(),
         s.trace_stored.to_string(),
+        f(s.peak_force_n),
+        f(s.absorbed_energy_j),
     ]
     .join(",")
 }

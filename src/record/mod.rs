@@ -291,6 +291,12 @@ pub struct Summary {
     pub trace_samples: i64,
     /// Whether the trace is stored (it is not when over the size cap).
     pub trace_stored: bool,
+    /// The impact analysis's peak force (N), when the answer carried one.
+    #[serde(default)]
+    pub peak_force_n: Option<f64>,
+    /// The impact analysis's absorbed energy (J), when the answer carried one.
+    #[serde(default)]
+    pub absorbed_energy_j: Option<f64>,
 }
 
 /// A stored trace, in the shape `POST /v1/identify` takes.

@@ -29,6 +29,14 @@ pub struct Query {
     pub velocity_min_m_s: Option<f64>,
     /// Upper velocity (m/s).
     pub velocity_max_m_s: Option<f64>,
+    /// Peak force range (N), inclusive (records with an analysis only).
+    pub peak_force_min_n: Option<f64>,
+    /// Upper peak force (N).
+    pub peak_force_max_n: Option<f64>,
+    /// Absorbed energy range (J), inclusive (records with an analysis only).
+    pub absorbed_energy_min_j: Option<f64>,
+    /// Upper absorbed energy (J).
+    pub absorbed_energy_max_j: Option<f64>,
     /// Older than this cursor (from the previous page's `next_cursor`).
     pub before: Option<Cursor>,
     /// Records per page.
@@ -135,6 +143,10 @@ impl Query {
             mass_max_kg: number(p, "mass_max_kg")?,
             velocity_min_m_s: number(p, "velocity_min_m_s")?,
             velocity_max_m_s: number(p, "velocity_max_m_s")?,
+            peak_force_min_n: number(p, "peak_force_min_n")?,
+            peak_force_max_n: number(p, "peak_force_max_n")?,
+            absorbed_energy_min_j: number(p, "absorbed_energy_min_j")?,
+            absorbed_energy_max_j: number(p, "absorbed_energy_max_j")?,
             before: match p.get("cursor") {
                 None => None,
                 Some(c) => Some(Cursor::parse(c).ok_or_else(|| {
@@ -150,6 +162,12 @@ impl Query {
             (q.from_ms.map(|x| x as f64), q.to_ms.map(|x| x as f64), "to"),
             (q.mass_min_kg, q.mass_max_kg, "mass_max_kg"),
             (q.velocity_min_m_s, q.velocity_max_m_s, "velocity_max_m_s"),
+            (q.peak_force_min_n, q.peak_force_max_n, "peak_force_max_n"),
+            (
+                q.absorbed_energy_min_j,
+                q.absorbed_energy_max_j,
+                "absorbed_energy_max_j",
+            ),
         ] {
             if let (Some(a), Some(b)) = (lo, hi) {
                 if b < a {

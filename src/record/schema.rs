@@ -90,6 +90,16 @@ pub fn where_clause(q: &Query, ph: &dyn Fn(usize) -> String) -> (String, Vec<Par
             vec![Param::Float(v)],
         );
     }
+    for (v, cond) in [
+        (q.peak_force_min_n, "peak_force_n >= "),
+        (q.peak_force_max_n, "peak_force_n <= "),
+        (q.absorbed_energy_min_j, "absorbed_energy_j >= "),
+        (q.absorbed_energy_max_j, "absorbed_energy_j <= "),
+    ] {
+        if let Some(v) = v {
+            push(&|n| format!("{cond}{}", n[0]), vec![Param::Float(v)]);
+        }
+    }
     if let Some(c) = q.before {
         push(
             &|n| format!("(recorded_at_ms, id) < ({}, {})", n[0], n[1]),
@@ -104,10 +114,10 @@ pub fn where_clause(q: &Query, ph: &dyn Fn(usize) -> String) -> (String, Vec<Par
 }
 
 /// The summary columns, in [`Summary`]'s order after the id and time.
-pub const SUMMARY_COLUMNS: &str = "id, recorded_at_ms, door, route, test_id, labels, map_id, map_checksum, strategy_map_id, strategy_map_checksum, method, mass_kg, velocity_m_s, mass_sigma_kg, velocity_sigma_m_s, fit_verdict, reduced_chi_square, decision_time_s, decision_rule, strategy, warnings, compute_time_us, sample_rate_hz, trace_samples, trace IS NOT NULL";
+pub const SUMMARY_COLUMNS: &str = "id, recorded_at_ms, door, route, test_id, labels, map_id, map_checksum, strategy_map_id, strategy_map_checksum, method, mass_kg, velocity_m_s, mass_sigma_kg, velocity_sigma_m_s, fit_verdict, reduced_chi_square, decision_time_s, decision_rule, strategy, warnings, compute_time_us, sample_rate_hz, trace_samples, trace IS NOT NULL, peak_force_n, absorbed_energy_j";
 
 /// The columns of [`Row`] an insert writes, in order.
-pub const INSERT_COLUMNS: [&str; 32] = [
+pub const INSERT_COLUMNS: [&str; 34] = [
     "recorded_at_ms",
     "door",
     "route",
@@ -140,6 +150,8 @@ pub const INSERT_COLUMNS: [&str; 32] = [
     "trace_channels",
     "trace_encoding",
     "trace_note",
+    "peak_force_n",
+    "absorbed_energy_j",
 ];
 
 /// A nullable value of an insert.
@@ -198,6 +210,8 @@ impl Row {
                 Value::Null
             },
             t(&self.trace_note),
+            f(s.peak_force_n),
+            f(s.absorbed_energy_j),
         ]
     }
 }
@@ -214,10 +228,11 @@ pub struct Migration {
 }
 
 /// Every migration, oldest first.
-pub const MIGRATIONS: &[Migration] = &[Migration {
-    version: 1,
-    name: "impacts and labels",
-    sql: "CREATE TABLE impacts (
+pub const MIGRATIONS: &[Migration] = &[
+    Migration {
+        version: 1,
+        name: "impacts and labels",
+        sql: "CREATE TABLE impacts (
             id {id},
             recorded_at_ms BIGINT NOT NULL,
             door TEXT NOT NULL,
@@ -262,7 +277,14 @@ pub const MIGRATIONS: &[Migration] = &[Migration {
             PRIMARY KEY (label, impact_id)
         );
         CREATE INDEX impact_labels_impact ON impact_labels (impact_id)",
-}];
+    },
+    Migration {
+        version: 2,
+        name: "the impact analysis's peak force and absorbed energy",
+        sql: "ALTER TABLE impacts ADD COLUMN peak_force_n DOUBLE PRECISION;
+        ALTER TABLE impacts ADD COLUMN absorbed_energy_j DOUBLE PRECISION",
+    },
+];
 
 /// The latest schema version this binary writes.
 pub fn latest_version() -> i64 {
@@ -423,6 +445,8 @@ pub fn summary_of(r: &dyn Columns) -> Result<Summary, RecordError> {
         sample_rate_hz: r.float(22).map_err(e)?,
         trace_samples: r.int(23).map_err(e)?,
         trace_stored: r.flag(24).map_err(e)?,
+        peak_force_n: r.opt_float(25).map_err(e)?,
+        absorbed_energy_j: r.opt_float(26).map_err(e)?,
     })
 }
 
@@ -436,23 +460,23 @@ pub fn detail_columns(trace: &str) -> String {
 pub fn detail_from_row(r: &dyn Columns) -> Result<Detail, RecordError> {
     let e = RecordError::Database;
     let s = summary_of(r)?;
-    let trace = match r.opt_blob(34).map_err(e)? {
+    let trace = match r.opt_blob(36).map_err(e)? {
         Some(b) => Some((
-            r.opt_text(31).map_err(e)?,
-            r.int(32).map_err(e)?,
-            r.opt_float(33).map_err(e)?,
+            r.opt_text(33).map_err(e)?,
+            r.int(34).map_err(e)?,
+            r.opt_float(35).map_err(e)?,
             b,
         )),
         None => None,
     };
     detail_of(DetailColumns {
         summary: s,
-        request_id: r.opt_text(25).map_err(e)?,
-        client: r.opt_text(26).map_err(e)?,
-        stream_sample_index: r.opt_int(27).map_err(e)?,
-        options: r.text(28).map_err(e)?,
-        result: r.text(29).map_err(e)?,
-        trace_note: r.opt_text(30).map_err(e)?,
+        request_id: r.opt_text(27).map_err(e)?,
+        client: r.opt_text(28).map_err(e)?,
+        stream_sample_index: r.opt_int(29).map_err(e)?,
+        options: r.text(30).map_err(e)?,
+        result: r.text(31).map_err(e)?,
+        trace_note: r.opt_text(32).map_err(e)?,
         trace,
     })
 }

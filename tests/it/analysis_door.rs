@@ -209,6 +209,44 @@ async fn a_recorded_impact_has_a_report_and_curves_with_the_answers_figures() {
         .unwrap()[0]
         .id;
     let key = [("X-Api-Key", "k3y")];
+    // The record keeps the analysis: in the answer it stores and as columns to filter on.
+    let peak = a["analysis"]["peak_force_n"]["value"].as_f64().unwrap();
+    let absorbed = a["analysis"]["absorbed_energy_j"]["value"]
+        .as_f64()
+        .unwrap();
+    let one = send(srv.addr, "GET", &format!("/v1/impacts/{id}"), &key, b"")
+        .await
+        .json();
+    assert_eq!(one["result"]["analysis"], a["analysis"]);
+    assert_eq!(one["peak_force_n"].as_f64(), Some(peak));
+    for (q, n) in [
+        (format!("peak_force_min_n={}", peak - 1.0), 1),
+        (format!("peak_force_min_n={}", peak + 1.0), 0),
+        (
+            format!(
+                "absorbed_energy_min_j={}&absorbed_energy_max_j={}",
+                absorbed - 1.0,
+                absorbed + 1.0
+            ),
+            1,
+        ),
+        (format!("absorbed_energy_max_j={}", absorbed - 1.0), 0),
+    ] {
+        let page = send(srv.addr, "GET", &format!("/v1/impacts?{q}"), &key, b"")
+            .await
+            .json();
+        assert_eq!(page["impacts"].as_array().unwrap().len(), n, "{q}: {page}");
+    }
+    let csv = send(srv.addr, "GET", "/v1/impacts?format=csv", &key, b"").await;
+    let csv = String::from_utf8(csv.body).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let row: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = header
+        .iter()
+        .position(|h| *h == "absorbed_energy_j")
+        .unwrap();
+    assert_eq!(row[col].parse::<f64>().unwrap(), absorbed);
     let path = format!("/v1/impacts/{id}/report");
     assert_eq!(send(srv.addr, "GET", &path, &[], b"").await.status, 401);
     let r = send(srv.addr, "GET", &path, &key, b"").await;
