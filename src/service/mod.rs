@@ -341,6 +341,13 @@ impl Service {
         input: &TraceInput,
         opts: &IdentifyOptions,
     ) -> Result<IdentifyOutcome, ServiceError> {
+        let unit_warnings = identify::plausibility::check_trace(input, &map.map)?;
+        if let Some(v) = &opts.known.velocity_m_s {
+            identify::plausibility::check_known_velocity(v.value, &map.map)?;
+        }
+        if let Some(m) = &opts.known.mass_kg {
+            identify::plausibility::check_known_mass(m.value, &map.map)?;
+        }
         let mut identification = match &opts.anytime {
             Some(any) => {
                 Service::check_anytime(&opts.options, any)?;
@@ -368,6 +375,7 @@ impl Service {
                 ));
             }
         }
+        out.identification.warnings.extend(unit_warnings);
         if let Some(choice) = &opts.analysis {
             out.analysis = analysis::analysis(input, &mut out.identification, &joint, choice);
         }

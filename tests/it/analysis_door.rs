@@ -285,3 +285,40 @@ async fn a_recorded_impact_has_a_report_and_curves_with_the_answers_figures() {
     drop(srv.stop);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A force in kN sent as N and a light gate's velocity in mm/s: refused with 422 naming the
+/// likely unit, over HTTP and the CLI alike (never a silent "mismatch" answer).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn mis_scaled_channels_are_refused_naming_the_unit_at_every_door() {
+    let srv = start(Config::default()).await;
+    let mut kn = trace();
+    let f: Vec<f64> = kn["force_n"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap() / 1e3)
+        .collect();
+    kn["force_n"] = json!(f);
+    let p = post_json(srv.addr, "/v1/identify", &kn)
+        .await
+        .problem(422, "/problems/invalid-field");
+    assert!(p.to_string().contains("looks like kN"), "{p}");
+    let dir = std::env::temp_dir().join(format!("impactometer-units-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("kn.json");
+    std::fs::write(&file, serde_json::to_vec(&kn).unwrap()).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_impactometer"))
+        .args(["identify", file.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("looks like kN"));
+    let mut v = trace();
+    v["known_velocity_m_s"] = json!(1981.0);
+    let p = post_json(srv.addr, "/v1/identify", &v)
+        .await
+        .problem(422, "/problems/invalid-field");
+    assert!(p.to_string().contains("looks like mm/s"), "{p}");
+    std::fs::remove_dir_all(&dir).ok();
+    drop(srv.stop);
+}
