@@ -11,6 +11,17 @@ use impactometer::rig::Rig;
 use impactometer::study::identification::{measure, Impact, Measurement};
 use std::hint::black_box;
 
+/// The shipped strategy map of the reference rig.
+fn strategy_map() -> impactometer::strategy::map::StrategyMap {
+    let bytes = std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/maps/strategies/reference.json"
+    ))
+    .expect("strategy map");
+    impactometer::strategy::map::StrategyMap::from_bytes(&bytes, "strategy")
+        .expect("valid strategy map")
+}
+
 fn bench(c: &mut Criterion) {
     let bytes =
         std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/maps/reference.json")).expect("map");
@@ -48,14 +59,7 @@ fn bench(c: &mut Criterion) {
     // target: the analysis adds at most 20%), the valve recommendation in both.
     {
         use impactometer::service::{DefaultDecide, IdentifyParams, Limits, Service};
-        let sbytes = std::fs::read(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/maps/strategies/reference.json"
-        ))
-        .expect("strategy map");
-        let sm = impactometer::strategy::map::StrategyMap::from_bytes(&sbytes, "strategy")
-            .expect("valid strategy map");
-        let service = Service::new(vec![map.clone()], Some(sm), Limits::default());
+        let service = Service::new(vec![map.clone()], Some(strategy_map()), Limits::default());
         let input = impactometer::identify::TraceInput {
             initial_gauge_pressure_pa: Some(imp.pressure_pa),
             ..trace.clone()
@@ -165,13 +169,7 @@ fn bench(c: &mut Criterion) {
     g.finish();
 
     // A valve recommendation from the strategy map (issue target: <= 5 us median).
-    let sbytes = std::fs::read(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/maps/strategies/reference.json"
-    ))
-    .expect("strategy map");
-    let sm = impactometer::strategy::map::StrategyMap::from_bytes(&sbytes, "strategy")
-        .expect("valid strategy map");
+    let sm = strategy_map();
     let mut g = c.benchmark_group("strategy");
     g.bench_function("recommendation_from_strategy_map", |b| {
         b.iter(|| sm.recommend(black_box(123_000.0), black_box(41.3), black_box(2.37)))

@@ -111,7 +111,7 @@ pub fn render_report(input: &ReportInput) -> String {
         h.push_str("</section>\n");
     }
     h.push_str(
-        "<section>\n<h2>Method</h2>\n<p class=\"small\">v(t) = v0 + g t − (1/m) ∫F dt, δ(t) = ∫v dt, E(t) = m (v0² − v(t)²)/2 + m g δ(t) (ASTM D7136/D7136M Section 13; ISO 6603-2), t = 0 at first contact, down positive; cumulative trapezoidal integration. CFC filters per SAE J211-1 Appendix C / ISO 6487 Annex A (two-pole Butterworth forward and backward).</p>\n</section>\n</body>\n</html>\n",
+        "<section>\n<h2>Method</h2>\n<p class=\"small\">v(t) = v0 + g t − (1/m) ∫F dt, δ(t) = ∫v dt, E(t) = m (v0² − v(t)²)/2 + m g δ(t) (the drop-weight equations of ASTM D7136/D7136M and ISO 6603-2), t = 0 at first contact, down positive; cumulative trapezoidal integration. CFC filters per SAE J211-1 Appendix C / ISO 6487 Annex A (two-pole Butterworth forward and backward).</p>\n</section>\n</body>\n</html>\n",
     );
     h
 }

@@ -82,7 +82,8 @@ pub fn check_trace(input: &TraceInput, map: &ResponseMap) -> Result<Vec<String>,
     // A trace without a clear impact is the identification's to refuse, with its reasons
     // (the noise from a bounded stretch at the start: the pre-trigger where there is one).
     let head = &force[..force.len().min(2000)];
-    if !(peak > 8.0 * crate::identify::features::noise_rms(head)) {
+    let floor = 8.0 * crate::identify::features::noise_rms(head);
+    if peak.is_nan() || peak <= floor {
         return Ok(Vec::new());
     }
     let (lo_ok, hi_ok) = (lo / FORCE_SLACK, hi * FORCE_SLACK);

@@ -88,7 +88,7 @@ impl Service {
         let mut identification = Section {
             heading: "Identification".into(),
             rows: vec![
-                ("Method".into(), format!("{:?}", id.method).to_lowercase()),
+                ("Method".into(), crate::record::enum_name(&id.method)),
                 ("Map".into(), id.map_id.clone()),
                 (
                     "Striking mass".into(),

@@ -166,7 +166,7 @@ pub enum StreamMessage {
         valve_strategy: Option<Recommendation>,
         /// The identification conditioned on what the start message stated.
         #[serde(skip_serializing_if = "Option::is_none")]
-        known: Option<crate::analysis::known::Conditioned>,
+        known: Option<Box<crate::analysis::known::Conditioned>>,
         /// The analysis of the samples up to the decision, when asked for.
         #[serde(skip_serializing_if = "Option::is_none")]
         analysis: Option<Box<crate::analysis::impact::ImpactAnalysis>>,
@@ -254,7 +254,7 @@ impl PendingDecision {
                     time_into_impact_s: self.sample_index as f64 / self.fs - onset,
                     identification: Box::new(out.identification.clone()),
                     valve_strategy: out.valve_strategy.clone(),
-                    known: out.known,
+                    known: out.known.map(Box::new),
                     analysis: out.analysis.clone().map(Box::new),
                 };
                 service.record(self.source, &self.how, self.trace, &out, compute_time_us);
