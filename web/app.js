@@ -580,7 +580,10 @@ function renderAnalysis(a) {
     v.dataset.value = String(q.value);
     const pm = document.createElement("span");
     pm.className = "pm";
-    pm.textContent = q.sigma > 0 ? `± ${(q.sigma * scale).toFixed(digits)}` : "";
+    const sig = q.sigma * scale;
+    // A sigma below the value's last digit is shown to one significant digit, never as 0.
+    const sigText = Number(sig.toFixed(digits)) === 0 ? sig.toPrecision(1) : sig.toFixed(digits);
+    pm.textContent = q.sigma > 0 ? `± ${sigText}` : "";
     const u = document.createElement("span");
     u.className = "unit";
     u.textContent = `${unit}${q.basis === "measured" ? " (measured)" : ""}`;

@@ -248,22 +248,6 @@ pub fn noise_cov(j: usize) -> (f64, f64, f64) {
     (var_i, var_j, cov)
 }
 
-fn moving_average(x: &[f64], half: usize) -> Vec<f64> {
-    let n = x.len();
-    let mut prefix = Vec::with_capacity(n + 1);
-    prefix.push(0.0);
-    for v in x {
-        prefix.push(prefix[prefix.len() - 1] + v);
-    }
-    (0..n)
-        .map(|i| {
-            let a = i.saturating_sub(half);
-            let b = (i + half + 1).min(n);
-            (prefix[b] - prefix[a]) / (b - a) as f64
-        })
-        .collect()
-}
-
 fn mean_std(x: &[f64]) -> (f64, f64) {
     let k = x.len() as f64;
     let mean = x.iter().sum::<f64>() / k;
@@ -421,38 +405,26 @@ pub fn analyse(input: &AnalysisInput) -> Result<ImpactAnalysis, InvalidField> {
         sigma_b,
     } = baseline(input, force, nb, &mut warnings)?;
 
-    // Cumulative trapezoids from contact over the rest of the trace.
-    let len = n - k0;
-    let h = Histories::new(&force[k0..], offset, dt, m, v0);
-    let f = &h.f;
+    // One pass from contact: the cumulative trapezoids, the end of contact, the peak and
+    // the largest deflection.
+    let Scan {
+        h,
+        end,
+        threshold,
+        kp,
+        peak,
+        kd,
+    } = scan(&force[k0..], offset, dt, (m, v0), sigma_raw, fs)?;
     let t_of = |k: usize| h.t(k);
-
-    // End of contact.
-    let (end, threshold) = contact_end(&h, sigma_raw, fs)?;
     let contact_ended = end.is_some();
-    let ke = end.unwrap_or(len - 1);
+    let ke = end.unwrap_or(n - k0 - 1);
     if !contact_ended {
         warnings.push(
             "the contact does not end within the trace (no rebound seen): the quantities at the end of contact are at the last sample".into(),
         );
     }
-
-    // Peak (raw maximum of the force used, within the contact).
-    let (kp, peak) =
-        f[..=ke]
-            .iter()
-            .enumerate()
-            .fold((0usize, f64::NEG_INFINITY), |(bi, bv), (i, &v)| {
-                if v > bv {
-                    (i, v)
-                } else {
-                    (bi, bv)
-                }
-            });
-    // Largest deflection.
     let defl = |k: usize| h.defl(k);
     let energy = |k: usize| h.energy(k);
-    let kd = (0..=ke).fold(0usize, |b, k| if defl(k) > defl(b) { k } else { b });
 
     let prop = Propagator {
         sm: input.mass_kg.sigma,
@@ -633,8 +605,10 @@ fn baseline(
 /// The histories from the contact sample: the force less its offset, its cumulative
 /// trapezoid integrals `ii` (impulse) and `jj` (impulse's integral), and from them the
 /// velocity, deflection and energy (see the module docs for the equations).
-struct Histories {
-    f: Vec<f64>,
+struct Histories<'a> {
+    /// The force from contact on, before the offset is subtracted.
+    force: &'a [f64],
+    offset: f64,
     ii: Vec<f64>,
     jj: Vec<f64>,
     dt: f64,
@@ -642,25 +616,10 @@ struct Histories {
     v0: f64,
 }
 
-impl Histories {
-    /// The cumulative trapezoids of `force - offset` at step `dt`.
-    fn new(force: &[f64], offset: f64, dt: f64, m: f64, v0: f64) -> Self {
-        let len = force.len();
-        let f: Vec<f64> = force.iter().map(|v| v - offset).collect();
-        let mut ii = vec![0.0; len];
-        let mut jj = vec![0.0; len];
-        for k in 1..len {
-            ii[k] = ii[k - 1] + 0.5 * dt * (f[k - 1] + f[k]);
-            jj[k] = jj[k - 1] + 0.5 * dt * (ii[k - 1] + ii[k]);
-        }
-        Histories {
-            f,
-            ii,
-            jj,
-            dt,
-            m,
-            v0,
-        }
+impl Histories<'_> {
+    /// The force used at sample `k` (its offset subtracted).
+    fn f(&self, k: usize) -> f64 {
+        self.force[k] - self.offset
     }
 
     /// Time since contact of sample `k`.
@@ -708,22 +667,77 @@ impl Histories {
     }
 }
 
-/// The end of contact: the first sample after the running maximum of the smoothed force
-/// where it falls below the threshold (1 % of the maximum, at least 5 sigma) while the
-/// mass moves back; with the last threshold. An error when the force never rises above
-/// 8 sigma of its smoothed noise.
-fn contact_end(
-    h: &Histories,
+/// What the pass from contact finds.
+struct Scan<'a> {
+    /// The histories, filled up to the end of contact (or the last sample).
+    h: Histories<'a>,
+    /// The end of contact, if it is within the trace.
+    end: Option<usize>,
+    /// The last threshold of the end of contact (N).
+    threshold: f64,
+    /// The peak force's sample and value.
+    kp: usize,
+    peak: f64,
+    /// The largest deflection's sample.
+    kd: usize,
+}
+
+/// One pass over the force from contact (`force`, before its offset is subtracted): the
+/// cumulative trapezoids `ii` (impulse) and `jj` (its integral), the end of contact, the peak
+/// force and the largest deflection up to it. The end of contact is the first sample after
+/// the running maximum of the smoothed force (a moving average over +-0.1 ms) where it falls
+/// below the threshold (1 % of the maximum, at least 5 sigma of the smoothed noise) while the
+/// mass moves back; an error when the force never rises above 8 sigma of its smoothed noise.
+/// The pass stops there: nothing after the contact is read twice.
+fn scan<'a>(
+    force: &'a [f64],
+    offset: f64,
+    dt: f64,
+    (m, v0): (f64, f64),
     sigma_raw: f64,
     fs: f64,
-) -> Result<(Option<usize>, f64), InvalidField> {
+) -> Result<Scan<'a>, InvalidField> {
+    let len = force.len();
+    // Prefix sums of the force used, for the moving average.
+    let mut prefix = Vec::with_capacity(len + 1);
+    let mut acc = 0.0;
+    prefix.push(acc);
+    for &x in force {
+        acc += x - offset;
+        prefix.push(acc);
+    }
+    let mut h = Histories {
+        force,
+        offset,
+        ii: vec![0.0; len],
+        jj: vec![0.0; len],
+        dt,
+        m,
+        v0,
+    };
     let half = ((1e-4 * fs).round() as usize).max(1);
-    let s = moving_average(&h.f, half);
     let sigma_s = sigma_raw / ((2 * half + 1) as f64).sqrt();
     let (mut run_max, mut run_idx) = (f64::NEG_INFINITY, 0usize);
     let mut end = None;
     let mut threshold = 5.0 * sigma_s;
-    for (k, &sk) in s.iter().enumerate() {
+    let (mut kp, mut peak) = (0usize, f64::NEG_INFINITY);
+    let (mut kd, mut d_max) = (0usize, f64::NEG_INFINITY);
+    for k in 0..len {
+        let fk = force[k] - offset;
+        if k > 0 {
+            let (ii, jj) = (&mut h.ii, &mut h.jj);
+            ii[k] = ii[k - 1] + 0.5 * dt * ((force[k - 1] - offset) + fk);
+            jj[k] = jj[k - 1] + 0.5 * dt * (ii[k - 1] + ii[k]);
+        }
+        if fk > peak {
+            (kp, peak) = (k, fk);
+        }
+        let d = h.defl(k);
+        if d > d_max {
+            (kd, d_max) = (k, d);
+        }
+        let (a, b) = (k.saturating_sub(half), (k + half + 1).min(len));
+        let sk = (prefix[b] - prefix[a]) / (b - a) as f64;
         if sk > run_max {
             run_max = sk;
             run_idx = k;
@@ -743,7 +757,14 @@ fn contact_end(
             ),
         ));
     }
-    Ok((end, threshold))
+    Ok(Scan {
+        h,
+        end,
+        threshold,
+        kp,
+        peak,
+        kd,
+    })
 }
 
 /// The curves from contact to its end, strided to at most `max_curve_points` (unless full
@@ -751,7 +772,7 @@ fn contact_end(
 fn decimate(k0: usize, ke: usize, kp: usize, opts: &AnalysisOptions, h: &Histories) -> Curves {
     let (t, f, v, d, e) = (
         |k: usize| h.t(k),
-        |k: usize| h.f[k],
+        |k: usize| h.f(k),
         |k: usize| h.vel(k),
         |k: usize| h.defl(k),
         |k: usize| h.energy(k),

@@ -127,6 +127,7 @@ fn write_header(h: &mut String, input: &ReportInput) {
 <head>
 <meta charset="utf-8">
 <meta name="viewport" content="width=device-width, initial-scale=1">
+<link rel="icon" href="data:,">
 <title>{title} – {id}</title>
 <style>
 @page {{ size: A4; margin: 12mm; }}

@@ -389,6 +389,9 @@ pub async fn reidentify_batch(
     Ok(Json(summary))
 }
 
+/// What a report may load: its inline style and data: images, nothing from anywhere.
+const REPORT_CSP: &str = "default-src 'none'; style-src 'unsafe-inline'; img-src data:; base-uri 'none'; form-action 'none'; frame-ancestors 'none'";
+
 /// The printable report of one impact (HTML: the trace with onset and peak, force-deflection,
 /// velocity and energy histories, the quantities with their uncertainties, the identification,
 /// the valve recommendation and the provenance; print it to PDF from the browser), or the
@@ -476,5 +479,10 @@ pub async fn report(
     if let Ok(v) = HeaderValue::from_str(&disposition) {
         resp.headers_mut().insert(header::CONTENT_DISPOSITION, v);
     }
+    // The report is one document with its own inline style and figures: nothing else loads.
+    resp.headers_mut().insert(
+        header::CONTENT_SECURITY_POLICY,
+        HeaderValue::from_static(REPORT_CSP),
+    );
     Ok(resp)
 }

@@ -1,7 +1,8 @@
 //! Units that cannot be mistaken: each channel checked against what the map's rig can
-//! produce, before it is identified, so that a force in kN read as N, an acceleration in g
-//! read as m/s^2 or a velocity in mm/s read as m/s is refused naming the likely unit rather
-//! than answered wrongly.
+//! produce, so that a force in kN read as N or a velocity in mm/s read as m/s is refused
+//! naming the likely unit rather than answered wrongly. The door checks the trace when its
+//! answer is doubtful (no answer, a fit verdict of mismatch, an answer on the map's edge):
+//! a trace that fits its map pays nothing.
 //!
 //! - **Force**: the trace's largest force (less its baseline) against the range of the
 //!   map's own `max_force_n` feature over every node. Far outside it (more than

@@ -341,20 +341,32 @@ impl Service {
         input: &TraceInput,
         opts: &IdentifyOptions,
     ) -> Result<IdentifyOutcome, ServiceError> {
-        let unit_warnings = identify::plausibility::check_trace(input, &map.map)?;
         if let Some(v) = &opts.known.velocity_m_s {
             identify::plausibility::check_known_velocity(v.value, &map.map)?;
         }
         if let Some(m) = &opts.known.mass_kg {
             identify::plausibility::check_known_mass(m.value, &map.map)?;
         }
-        let mut identification = match &opts.anytime {
-            Some(any) => {
-                Service::check_anytime(&opts.options, any)?;
-                identify::anytime::identify(input, map, any)?
-            }
-            None => identify::identify(input, map, &opts.options)?,
+        if let Some(any) = &opts.anytime {
+            Service::check_anytime(&opts.options, any)?;
+        }
+        let identified = match &opts.anytime {
+            Some(any) => identify::anytime::identify(input, map, any),
+            None => identify::identify(input, map, &opts.options),
         };
+        // The units are checked when the answer is doubtful (no answer, a trace the map's rig
+        // does not explain, an answer on the map's edge): a mis-scaled channel then gets its
+        // likely unit named instead, and a trace that fits pays nothing for the check.
+        let doubtful = match &identified {
+            Err(_) => true,
+            Ok(id) => id.boundary.any() || id.fit.is_none_or(|f| f.verdict == FitVerdict::Mismatch),
+        };
+        let unit_warnings = if doubtful {
+            identify::plausibility::check_trace(input, &map.map)?
+        } else {
+            Vec::new()
+        };
+        let mut identification = identified?;
         let known = analysis::conditioned(&mut identification, &opts.known)?;
         let joint = analysis::best_joint(&identification, known.as_ref());
         let valve_strategy = self.recommend_at(&map.rig, &mut identification, &joint);

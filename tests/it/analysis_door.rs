@@ -252,6 +252,9 @@ async fn a_recorded_impact_has_a_report_and_curves_with_the_answers_figures() {
     let r = send(srv.addr, "GET", &path, &key, b"").await;
     assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
     assert!(r.header("content-type").unwrap().starts_with("text/html"));
+    assert!(r
+        .header("content-security-policy")
+        .is_some_and(|c| c.starts_with("default-src 'none'")));
     let html = String::from_utf8(r.body).unwrap();
     let q = |k: &str, scale: f64| {
         impactometer::analysis::report::format_quantity(
