@@ -17,4 +17,5 @@ pub mod cfc;
 pub mod impact;
 pub mod known;
 pub mod report;
+mod scan;
 pub mod svg;
