@@ -56,12 +56,10 @@
 use serde::{Deserialize, Serialize};
 
 use super::cfc::{self, Cfc, Convention};
+use super::scan::{scan, Histories, Scan};
 use crate::error::InvalidField;
 use crate::identify::features::noise_rms;
 use crate::identify::{MAX_TRACE_SAMPLES, TRACE_RATE_RANGE_HZ};
-use crate::rig::GRAVITY_M_S2;
-
-use super::scan::{scan, Histories, Scan};
 
 /// A value with its one-sigma uncertainty, as an input.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -642,6 +640,7 @@ fn decimate(k0: usize, ke: usize, kp: usize, opts: &AnalysisOptions, h: &Histori
 mod tests {
     use super::*;
     use crate::rig::Impact;
+    use crate::rig::GRAVITY_M_S2;
     use crate::signal::Noise;
     use crate::simulate::{simulate, Scenario};
     use rand::SeedableRng;
