@@ -15,7 +15,6 @@ type Job = Box<dyn FnOnce() + Send + 'static>;
 /// A fixed set of lowered-priority threads taking jobs in order.
 pub struct Background {
     tx: Mutex<mpsc::Sender<Job>>,
-    threads: usize,
 }
 
 /// A job that panicked.
@@ -47,15 +46,7 @@ impl Background {
                     }
                 })?;
         }
-        Ok(Background {
-            tx: Mutex::new(tx),
-            threads,
-        })
-    }
-
-    /// How many threads run jobs.
-    pub fn threads(&self) -> usize {
-        self.threads
+        Ok(Background { tx: Mutex::new(tx) })
     }
 
     /// Runs `f` on one of the threads; its result (or that it panicked) arrives on the
