@@ -55,33 +55,6 @@ fn bench(c: &mut Criterion) {
             b.iter(|| identify::identify(black_box(&trace), &map, &opts).expect("identifies"))
         });
     }
-    // The door's identification with and without the instrumented-impact analysis (issue
-    // target: the analysis adds at most 20%), the valve recommendation in both.
-    {
-        use impactometer::service::{DefaultDecide, IdentifyParams, Limits, Service};
-        let service = Service::new(vec![map.clone()], Some(strategy_map()), Limits::default());
-        let input = impactometer::identify::TraceInput {
-            initial_gauge_pressure_pa: Some(imp.pressure_pa),
-            ..trace.clone()
-        };
-        for (name, analysis) in [("without_analysis", false), ("with_analysis", true)] {
-            let p = IdentifyParams {
-                analysis: Some(analysis),
-                ..IdentifyParams::default()
-            };
-            let opts = service
-                .resolve(&p, DefaultDecide::Window, Vec::new())
-                .expect("options")
-                .options;
-            g.bench_function(format!("door_{name}_50ms_50kHz"), |b| {
-                b.iter(|| {
-                    service
-                        .identify(black_box(&input), &opts)
-                        .expect("identifies")
-                })
-            });
-        }
-    }
     let p2p = Options {
         method: Method::PeakToPeak,
         ..Options::default()

@@ -147,6 +147,9 @@ pub struct AnalysisInput<'a> {
     pub mass_velocity_correlation: f64,
     /// Options.
     pub options: AnalysisOptions,
+    /// Whether to return the histories ([`ImpactAnalysis::curves`]); left empty otherwise,
+    /// which saves their evaluation.
+    pub curves: bool,
 }
 
 /// The histories over the contact, sampled at `index`.
@@ -414,7 +417,15 @@ pub fn analyse(input: &AnalysisInput) -> Result<ImpactAnalysis, InvalidField> {
         kp,
         peak,
         kd,
-    } = scan(&force[k0..], offset, dt, (m, v0), sigma_raw, fs)?;
+    } = scan(
+        &force[k0..],
+        offset,
+        dt,
+        (m, v0),
+        sigma_raw,
+        fs,
+        input.curves,
+    )?;
     let t_of = |k: usize| h.t(k);
     let contact_ended = end.is_some();
     let ke = end.unwrap_or(n - k0 - 1);
@@ -450,7 +461,11 @@ pub fn analyse(input: &AnalysisInput) -> Result<ImpactAnalysis, InvalidField> {
         impulse,
     } = end_quantities(&prop, &h, ke);
 
-    let curves = decimate(k0, ke, kp, &opts, &h);
+    let curves = if input.curves {
+        decimate(k0, ke, kp, &opts, &h)
+    } else {
+        Curves::default()
+    };
 
     Ok(ImpactAnalysis {
         sample_rate_hz: fs,
@@ -494,7 +509,7 @@ struct EndQuantities {
 
 /// The [`EndQuantities`] at the end of contact `ke`.
 fn end_quantities(prop: &Propagator, h: &Histories, ke: usize) -> EndQuantities {
-    let (m, v0, ii) = (h.m, h.v0, &h.ii);
+    let (m, v0, i_end) = (h.m, h.v0, h.impulse(ke));
     let zero = Grad {
         m: 0.0,
         v0: 0.0,
@@ -516,7 +531,7 @@ fn end_quantities(prop: &Propagator, h: &Histories, ke: usize) -> EndQuantities 
     let rebound = prop.quantity(
         -v_end,
         Grad {
-            m: -ii[ke] / (m * m),
+            m: -i_end / (m * m),
             v0: -1.0,
             i: 1.0 / m,
             j: 0.0,
@@ -527,7 +542,7 @@ fn end_quantities(prop: &Propagator, h: &Histories, ke: usize) -> EndQuantities 
     let cor = prop.quantity(
         -v_end / v0,
         Grad {
-            m: -ii[ke] / (m * m * v0),
+            m: -i_end / (m * m * v0),
             v0: (v_end - v0) / (v0 * v0),
             i: 1.0 / (m * v0),
             j: 0.0,
@@ -535,7 +550,7 @@ fn end_quantities(prop: &Propagator, h: &Histories, ke: usize) -> EndQuantities 
         ke,
         id,
     );
-    let impulse = prop.quantity(ii[ke], Grad { i: 1.0, ..zero }, ke, Basis::Measured);
+    let impulse = prop.quantity(i_end, Grad { i: 1.0, ..zero }, ke, Basis::Measured);
 
     EndQuantities {
         impact_energy,
@@ -664,6 +679,7 @@ mod tests {
             velocity_m_s: v,
             mass_velocity_correlation: 0.0,
             options: AnalysisOptions::default(),
+            curves: true,
         }
     }
 

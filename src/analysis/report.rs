@@ -472,6 +472,7 @@ mod tests {
                 filter: Some(crate::analysis::cfc::Cfc::Cfc1000),
                 ..AnalysisOptions::default()
             },
+            curves: true,
         })
         .expect("analysis");
         (tr.contact_force_n, a)

@@ -3,7 +3,7 @@
 //! against it, and the instrumented-impact analysis of the force with the best mass and
 //! velocity there are.
 
-use crate::analysis::impact::{analyse, AnalysisInput, Curves, ImpactAnalysis};
+use crate::analysis::impact::{analyse, AnalysisInput, ImpactAnalysis};
 use crate::analysis::known::{condition, Conditioned, Joint, Known};
 use crate::error::InvalidField;
 use crate::identify::{Identification, TraceInput};
@@ -66,14 +66,10 @@ pub(super) fn analysis(
         velocity_m_s: joint.velocity_m_s,
         mass_velocity_correlation: joint.correlation,
         options: choice.options,
+        curves: choice.curves,
     });
     match made {
-        Ok(mut a) => {
-            if !choice.curves {
-                a.curves = Curves::default();
-            }
-            Some(a)
-        }
+        Ok(a) => Some(a),
         Err(e) => {
             identification
                 .warnings

@@ -48,6 +48,7 @@ async fn the_answer_carries_the_librarys_analysis_and_the_cli_the_same() {
             max_curve_points: 16,
             ..AnalysisOptions::default()
         },
+        curves: true,
     })
     .unwrap();
     for k in [
