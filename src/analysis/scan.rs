@@ -34,7 +34,20 @@ pub(super) struct Histories<'a> {
     kept: Vec<Sums>,
 }
 
-impl Histories<'_> {
+impl<'a> Histories<'a> {
+    /// No sums kept yet; room for every sample's when `curves`.
+    fn new(force: &'a [f64], offset: f64, dt: f64, (m, v0): (f64, f64), curves: bool) -> Self {
+        Histories {
+            force,
+            offset,
+            dt,
+            m,
+            v0,
+            every: Vec::with_capacity(if curves { force.len() } else { 0 }),
+            kept: Vec::with_capacity(3),
+        }
+    }
+
     /// The trapezoid integrals (I_k, J_k) of the force less its offset, from the running
     /// sums: with S_k = X_k - (k + 1) o and f_i = x_i - o, I_k = c (2 S_k - f_0 - f_k) and
     /// J_k = c (2 Q_k - I_k), Q_k = I_0 + ... + I_k = c (2 (S_0 + ... + S_k) - (k + 1) f_0 - S_k),
@@ -165,19 +178,7 @@ pub(super) fn scan<'a>(
     let sigma_s = sigma_raw / (width as f64).sqrt();
     let floor = 5.0 * sigma_s;
     let o = offset;
-    let mut h = Histories {
-        force,
-        offset,
-        dt,
-        m,
-        v0,
-        every: if curves {
-            Vec::with_capacity(len)
-        } else {
-            Vec::new()
-        },
-        kept: Vec::with_capacity(3),
-    };
+    let mut h = Histories::new(force, offset, dt, (m, v0), curves);
     // v_k = v0 + g k dt - I_k / m with I_k = (dt / 2)(2 X_k - x_k - x_0 - 2 k o).
     let b = 0.5 * dt / m;
     let (slope, intercept) = (GRAVITY_M_S2 * dt + 2.0 * b * o, v0 + b * force[0]);
