@@ -9,8 +9,11 @@
 //!   [`FORCE_SLACK`] times) and inside it once scaled by a unit factor (kN, lbf, mN, daN,
 //!   kgf), the likely unit is named and the trace refused; far outside with no unit that
 //!   fits, refused as not an impact of this rig.
-//! - **Acceleration**: not checked yet (see [`check_trace`]): an acceleration in g read as
-//!   m/s^2 still reaches peak-to-peak unnoticed.
+//! - **Acceleration**: the piston mass that the force and the acceleration imply together
+//!   (Eq. 2: the slope of the force's changes against the acceleration's while the piston is
+//!   off its stop) against the rig's M2 ([`check_acceleration`]); 9.8x off is g read as
+//!   m/s^2 (or m/s^2 scaled as g), 1000x off mm/s^2. The ratio of the peaks does not tell:
+//!   it spreads 0.5-6 over the map's range (the gas preload holds the piston on its stop).
 //! - **A stated velocity** (`known_velocity_m_s`): against the map's velocity range; in mm/s
 //!   (1000x) or km/h (3.6x off) it is refused naming the unit.
 //!
@@ -20,13 +23,43 @@
 use crate::error::InvalidField;
 use crate::identify::features::F_MAX;
 use crate::identify::TraceInput;
-use crate::rig::GRAVITY_M_S2;
+use crate::rig::{Rig, GRAVITY_M_S2};
 
 use super::response_map::ResponseMap;
 
 /// How far (as a factor) the largest force may lie outside the map's range of maximum
 /// forces before the trace is refused.
 pub const FORCE_SLACK: f64 = 10.0;
+
+/// Smoothing and difference span of the acceleration check (s).
+const SMOOTH_S: f64 = 2e-4;
+/// The stretch after the trigger the acceleration check reads (s).
+const CONTACT_WINDOW_S: f64 = 0.03;
+/// Above the gas preload by this fraction of the rest of the peak, the piston is off its stop.
+const STOP_MARGIN: f64 = 0.2;
+/// How far (as a factor) the apparent piston mass may lie from the rig's before the
+/// acceleration's unit is questioned: simulated impacts over the reference map's range, 1-3%
+/// noise, 10-100 kHz, give 0.8-1.02 of M2 (the lowest at 10 kHz; tests below); a unit mistake is a factor of 9.8.
+pub const ACCEL_BAND: f64 = 1.6;
+/// Acceleration unit mistakes: (what the samples look like, the apparent piston mass's factor,
+/// the fix).
+const ACCEL_UNITS: [(&str, f64, &str); 3] = [
+    (
+        "g read as m/s^2",
+        GRAVITY_M_S2,
+        "state the unit g, or send m/s^2",
+    ),
+    (
+        "m/s^2 scaled as if in g",
+        1.0 / GRAVITY_M_S2,
+        "state the unit m/s^2",
+    ),
+    (
+        "mm/s^2 read as m/s^2",
+        1e-3,
+        "state the unit mm/s^2, or send m/s^2",
+    ),
+];
 
 /// Force unit factors to SI tried when a trace is out of range: (unit, N per unit).
 const FORCE_UNITS: [(&str, f64); 5] = [
@@ -107,10 +140,103 @@ pub fn check_trace(input: &TraceInput, map: &ResponseMap) -> Result<Vec<String>,
             },
         ));
     }
-    // The piston acceleration is not checked: its peak over the force per piston mass
-    // spreads over more than a factor of g across the map's range (the bumper's ringing and
-    // the gas preload), so an acceleration in g cannot be told from one in m/s^2 that way.
     Ok(Vec::new())
+}
+
+/// The piston's mass as the acceleration channel sees it (kg): the least-squares slope of the
+/// contact force's changes against the acceleration's changes over the first
+/// [`CONTACT_WINDOW_S`] of contact, where the force is above the gas preload (the piston off
+/// its top stop). Eq. 2 gives M2 d2u2/dt2 = F_C - F_p - F_f + M2 g: over a fraction of a
+/// millisecond the gas and seal forces change little, the bumper's ringing much, so the
+/// slope is M2. `None` without an acceleration or without such a stretch of contact.
+pub fn apparent_piston_mass(input: &TraceInput, rig: &Rig) -> Option<f64> {
+    let acc = input.piston_acceleration_m_s2.as_deref()?;
+    let force = &input.force_n;
+    let n = force.len().min(acc.len());
+    if n < 64 || force[..n].iter().chain(&acc[..n]).any(|v| !v.is_finite()) {
+        return None;
+    }
+    let fs = input.sample_rate_hz;
+    // The baseline before the trigger; a pre-trigger too short for the trigger's baseline
+    // (a few samples at a low rate) has its level from the median of its first samples.
+    let (f0, trig) = match crate::identify::features::trigger(&force[..n]) {
+        (base, Some(trig)) if trig > base => {
+            let head = &force[base..trig];
+            (head.iter().sum::<f64>() / head.len() as f64, trig)
+        }
+        _ => {
+            let mut head = force[..8].to_vec();
+            head.sort_unstable_by(f64::total_cmp);
+            (head[4], 0)
+        }
+    };
+    // Smoothed over `w` samples, changes over `w` samples: the bumper's ringing (a few
+    // hundred Hz) stays, the sensors' noise mostly goes.
+    let w = ((fs * SMOOTH_S).round() as usize).max(1);
+    let end = n.min(trig + (fs * CONTACT_WINDOW_S) as usize);
+    if end < trig + 4 * w {
+        return None;
+    }
+    let prefix = |x: &[f64]| {
+        let mut c = Vec::with_capacity(end - trig + 1);
+        c.push(0.0);
+        let mut s = 0.0;
+        for v in &x[trig..end] {
+            s += v;
+            c.push(s);
+        }
+        c
+    };
+    let (cf, ca) = (prefix(force), prefix(acc));
+    let mean = |c: &[f64], i: usize| (c[i + w] - c[i]) / w as f64;
+    let gauge = input
+        .initial_gauge_pressure_pa
+        .unwrap_or(rig.initial_gauge_pressure_pa);
+    let preload = (gauge * rig.lower_area_m2() - rig.piston_mass_kg * GRAVITY_M_S2).max(0.0);
+    let peak = force[trig..end].iter().fold(0.0f64, |m, &v| m.max(v - f0));
+    let floor = preload + STOP_MARGIN * (peak - preload).max(0.0);
+    let (mut sfa, mut saa) = (0.0, 0.0);
+    for i in 0..=(end - trig - 2 * w) {
+        let (fa, fb) = (mean(&cf, i) - f0, mean(&cf, i + w) - f0);
+        if fa.min(fb) > floor {
+            let da = mean(&ca, i + w) - mean(&ca, i);
+            sfa += (fb - fa) * da;
+            saa += da * da;
+        }
+    }
+    (saa > 0.0 && sfa != 0.0).then(|| (sfa / saa).abs())
+}
+
+/// Checks the piston acceleration's unit against the map's rig: the piston mass the channel
+/// implies ([`apparent_piston_mass`]) against the rig's M2. Outside [`ACCEL_BAND`] of it, the
+/// unit whose factor brings it back (an acceleration in g read as m/s^2, one in m/s^2 scaled
+/// as g, one in mm/s^2) is named; with none, the channel is said not to fit the rig. `None`
+/// when the channel fits, or when the trace says too little to tell.
+pub fn check_acceleration(input: &TraceInput, rig: &Rig) -> Option<InvalidField> {
+    let m = apparent_piston_mass(input, rig)?;
+    let m2 = rig.piston_mass_kg;
+    let r = m / m2;
+    if (1.0 / ACCEL_BAND..=ACCEL_BAND).contains(&r) {
+        return None;
+    }
+    let field = "piston_acceleration_m_s2";
+    let implied = format!(
+        "the force and the piston acceleration together imply a piston of {m:.3} kg where the map's rig has {m2} kg (Eq. 2)"
+    );
+    let unit = ACCEL_UNITS
+        .iter()
+        .find(|(_, f, _)| (1.0 / ACCEL_BAND..=ACCEL_BAND).contains(&(r / f)));
+    Some(InvalidField::new(
+        field,
+        match unit {
+            Some((u, _, fix)) => format!(
+                "{implied}: the acceleration looks like {u}; {fix} (a CSV header Acceleration (UNIT), columns=accel=COLUMN:UNIT, or the file's unit property)"
+            ),
+            None => format!(
+                "{implied}, and no acceleration unit explains it: a different rig, or a channel that is not the piston's acceleration"
+            ),
+        },
+    ))
 }
 
 /// Checks a velocity the lab states against the map's velocity range.
@@ -212,6 +338,63 @@ mod tests {
             check_known_mass(imp.mass_kg, &map.map).unwrap();
             let e = check_known_mass(imp.mass_kg * 1e3, &map.map).unwrap_err();
             assert!(e.message.contains("looks like g"), "{}", e.message);
+            // The acceleration in g read as m/s^2, and the other way.
+            assert_accel_units(&t, &map.rig, &format!("{imp:?}"));
+        }
+    }
+
+    /// The acceleration channel: the native trace is never flagged; divided by g_n (in g,
+    /// read as m/s^2) it is named g, multiplied by g_n (m/s^2 converted as if in g) named
+    /// m/s^2, divided by 1000 as mm/s^2.
+    fn assert_accel_units(t: &TraceInput, rig: &Rig, what: &str) -> f64 {
+        const G_N: f64 = 9.806_65;
+        let m = apparent_piston_mass(t, rig).unwrap_or_else(|| panic!("{what}: no estimate"));
+        assert!(
+            check_acceleration(t, rig).is_none(),
+            "{what}: {m} kg flagged"
+        );
+        let scaled = |k: f64| TraceInput {
+            piston_acceleration_m_s2: t
+                .piston_acceleration_m_s2
+                .as_ref()
+                .map(|a| a.iter().map(|v| v * k).collect()),
+            ..t.clone()
+        };
+        for (k, says) in [
+            (1.0 / G_N, "looks like g read as m/s^2"),
+            (G_N, "looks like m/s^2 scaled as if in g"),
+            (1e3, "looks like mm/s^2 read as m/s^2"),
+        ] {
+            let e = check_acceleration(&scaled(k), rig)
+                .unwrap_or_else(|| panic!("{what}: x{k} not flagged"));
+            assert_eq!(e.field, "piston_acceleration_m_s2");
+            assert!(e.message.contains(says), "{what}: x{k}: {}", e.message);
+        }
+        m / rig.piston_mass_kg
+    }
+
+    /// A second seeded set, at other noise levels and sampling rates (none of it seen when
+    /// the band was set): the apparent piston mass stays within 25% of M2.
+    #[test]
+    fn the_acceleration_unit_is_named_at_every_noise_and_rate() {
+        let map = reference();
+        let impacts = default_impacts(60, 7_070_707);
+        for (noise, rate) in [(0.01, 10_000.0), (0.03, 50_000.0), (0.02, 100_000.0)] {
+            let (mut lo, mut hi) = (f64::INFINITY, 0.0f64);
+            let meas = Measurement {
+                sample_rate_hz: rate,
+                force_noise: noise,
+                acceleration_noise: noise,
+                seed: 5,
+                ..Measurement::default()
+            };
+            for (k, imp) in impacts.iter().enumerate() {
+                let t = measure(&map.rig, imp, &meas, k).unwrap();
+                let r = assert_accel_units(&t, &map.rig, &format!("{imp:?} {noise} {rate}"));
+                (lo, hi) = (lo.min(r), hi.max(r));
+            }
+            eprintln!("noise {noise}, {rate} Hz: apparent piston mass / M2 {lo:.3}-{hi:.3}");
+            assert!(lo > 0.75 && hi < 1.25, "{lo} {hi}");
         }
     }
 

@@ -366,6 +366,19 @@ impl Service {
         } else {
             Vec::new()
         };
+        // The acceleration's unit is checked whenever the channel is sent (a pass over the
+        // first 30 ms of contact): refused when the answer rests on it (peak-to-peak, or no
+        // answer), a warning when the response map answered from the force alone.
+        let mut unit_warnings = unit_warnings;
+        if let Some(e) = identify::plausibility::check_acceleration(input, &map.rig) {
+            match &identified {
+                Ok(id) if id.method != identify::Method::PeakToPeak => unit_warnings.push(format!(
+                    "{}: {} (the response map used only the force)",
+                    e.field, e.message
+                )),
+                _ => return Err(e.into()),
+            }
+        }
         let mut identification = identified?;
         let known = analysis::conditioned(&mut identification, &opts.known)?;
         let joint = analysis::best_joint(&identification, known.as_ref());

@@ -37,3 +37,4 @@ mod record_crash;
 mod shards;
 mod strategy;
 mod stream;
+mod units;
