@@ -31,6 +31,12 @@ if [ ! -f "$dir/data/PG_VERSION" ]; then
   [ "$(id -u)" = 0 ] && chown postgres "$dir"
   run "$bin/initdb -D $dir/data -A trust -U postgres" >/dev/null
 fi
+# The server outlives its caller: it must not keep what the caller holds open (a test run's
+# descriptors, the machine's `flock` on the build lock, which would block every build until the
+# server stops). Every descriptor past stderr is closed before it starts.
+for fd in $(ls /proc/$$/fd); do
+  if [ "$fd" -gt 2 ]; then eval "exec $fd>&-" 2>/dev/null || true; fi
+done
 if ! run "$bin/pg_ctl -D $dir/data status" >/dev/null 2>&1; then
   run "$bin/pg_ctl -D $dir/data -l $dir/log -w -o '-p $port -k $dir -c listen_addresses=127.0.0.1' start" >/dev/null
 fi
