@@ -1,7 +1,7 @@
 // impactometer page: the trace in, the identification, the map, the valve strategy, a live
 // replay over the WebSocket and the loaded maps. Uses only the public API of the same origin.
 
-import { parseTrace, detectFormat, CONTENT_TYPES, TraceParseError } from "./traces.js";
+import { readTrace, detectFormat, CONTENT_TYPES } from "./traces.js";
 import { TracePlot, StrategyPlot, COLORS, drawMap } from "./charts.js";
 import { LiveReplay, decimalsForSigma } from "./live.js";
 import { ImpactList } from "./record.js";
@@ -257,7 +257,7 @@ function applyFileOptions(trace, examplePressure) {
   markFromFile("feature", !!f.feature_set);
   const rate = $("rate-input");
   rate.placeholder = trace && trace.format !== "csv" ? "from the file"
-    : trace && trace.rateFromFile ? `from time_s (${trace.sampleRate} Hz)` : "needed: no time_s";
+    : trace && trace.rateFromFile ? `from the time stamps (${trace.sampleRate} Hz)` : "needed without time stamps";
 }
 
 /** The pressure to send (Pa), or null for the map default. */
@@ -297,33 +297,34 @@ function fileInfo() {
     add("Format", t.formatLabel);
     add("Samples", `${t.force.length.toLocaleString("en")} at ${t.sampleRate.toLocaleString("en")} Hz (${(t.force.length / t.sampleRate * 1000).toFixed(1)} ms)`);
     add("Channels", t.accel ? "contact force, piston acceleration" : "contact force");
-    if (t.records) add("UFF records", t.records.join("; "));
+    if (t.channels.length) add("Channels read", t.channels.join("; "));
+    if (t.warnings.length) add("Reading", t.warnings.join(" "));
   } else {
-    add("Format", `${f.format.toUpperCase()} (not readable here: sent to the server as is)`);
+    add("Format", `${f.format.toUpperCase()} (the server could not read it: see the problem)`);
   }
   box.appendChild(dl);
 }
 
-function parseLocally() {
+/** Reads the file's samples on the server (POST /v1/read: the identification's own reader). */
+async function readOnServer() {
   const f = state.file;
   clear($("trace-note"));
   try {
-    state.trace = parseTrace(f.name, f.buffer, options().rate);
+    state.trace = await readTrace(api, f.name, f.buffer, options().rate);
   } catch (e) {
     state.trace = null;
     const note = document.createElement("p");
     note.className = "note";
-    note.textContent = e instanceof TraceParseError
-      ? `The page could not read the samples of this file for plotting (${e.message}). The identification still comes from the server, which reads the file itself.`
-      : `Could not read the file for plotting: ${e.message}`;
+    const p = e.problem || { title: e.message };
+    note.textContent = `The server could not read the samples of this file (${p.title}${p.detail ? `: ${p.detail}` : ""}).`;
     $("trace-note").appendChild(note);
   }
 }
 
 async function loadFile(name, buffer, source, examplePressure) {
   live.reset();
-  state.file = { name, buffer, format: detectFormat(name, new Uint8Array(buffer)), source };
-  parseLocally();
+  state.file = { name, buffer, format: detectFormat(name), source };
+  await readOnServer();
   applyFileOptions(state.trace, examplePressure);
   fileInfo();
   if (state.trace) {
@@ -417,7 +418,7 @@ function resetResults() {
 async function identify() {
   if (!state.file) return;
   if (state.file.format === "csv" && !(state.trace && state.trace.rateFromFile)) {
-    parseLocally(); // the sample rate may have been given since
+    await readOnServer(); // the sample rate may have been given since
     if (state.trace) { tracePlot.show(state.trace); live.setTrace(state.trace, state.file.name); fileInfo(); }
   }
   const gen = ++state.generation;

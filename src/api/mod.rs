@@ -600,6 +600,7 @@ pub fn app(state: Arc<AppState>) -> Router {
     };
     let api = Router::new()
         .route("/v1/identify", post(handlers::identify))
+        .route("/v1/read", post(handlers::read_trace))
         .route("/v1/simulate", post(handlers::simulate))
         .route("/v1/strategy", post(handlers::strategy))
         .route("/v1/stream", get(stream::stream))

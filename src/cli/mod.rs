@@ -330,7 +330,8 @@ pub fn read_trace_file_with(
             .map_err(|e| format!("{}: {e}", trace.display()))?;
         return Ok((input, md.warnings));
     }
-    let bytes = std::fs::read(trace).map_err(|e| format!("{}: {e}", trace.display()))?;
+    let bytes = LabFile::open(trace).map_err(|e| format!("{}: {e}", trace.display()))?;
+    let bytes: &[u8] = &bytes;
     let format = match ext.as_str() {
         "json" => None,
         e => Format::from_name(e).or_else(|| Format::sniff(&bytes)),
@@ -351,6 +352,47 @@ pub fn read_trace_file_with(
         .validate()
         .map_err(|e| format!("{}: {e}", trace.display()))?;
     Ok((input, warnings))
+}
+
+/// A lab file's bytes: read whole when small, memory-mapped from [`LabFile::MAP_FROM`] bytes
+/// on, so that a reader touches only the bytes it reads (a TDMS file's segment headers and
+/// its chosen channels) and the process never holds a copy of a large file.
+pub enum LabFile {
+    /// Read into memory.
+    Read(Vec<u8>),
+    /// Mapped read-only.
+    Mapped(memmap2::Mmap),
+}
+
+impl LabFile {
+    /// Files from this size on are mapped.
+    pub const MAP_FROM: u64 = 16 << 20;
+
+    /// Opens `path`.
+    pub fn open(path: &std::path::Path) -> std::io::Result<LabFile> {
+        let file = std::fs::File::open(path)?;
+        if file.metadata()?.len() < Self::MAP_FROM {
+            let mut v = Vec::new();
+            std::io::Read::read_to_end(&mut &file, &mut v)?;
+            return Ok(LabFile::Read(v));
+        }
+        // SAFETY: the map is read-only and lives no longer than this value; the readers take
+        // it as a `&[u8]`. A file truncated by another process while it is read ends the
+        // process with SIGBUS, as it would a DAQ tool reading it: the lab's files are not
+        // written while they are identified.
+        let map = unsafe { memmap2::Mmap::map(&file)? };
+        Ok(LabFile::Mapped(map))
+    }
+}
+
+impl std::ops::Deref for LabFile {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match self {
+            LabFile::Read(v) => v,
+            LabFile::Mapped(m) => m,
+        }
+    }
 }
 
 /// The reading options of the flags (the same fields HTTP takes in its query).

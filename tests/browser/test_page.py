@@ -30,6 +30,11 @@ ROOT = os.path.abspath(os.path.join(HERE, "..", ".."))
 FIXTURES = os.path.join(ROOT, "tests", "fixtures")
 JSON_FIXTURE = os.path.join(FIXTURES, "trace-30kg-0.2m-150kPa.json")
 UFF58B_FIXTURE = os.path.join(FIXTURES, "trace-30kg-0.2m-150kPa-58b.uff")
+LAB_CSV_FIXTURE = os.path.join(FIXTURES, "lab", "trace-30kg-0.2m-150kPa-lab.csv")
+LAB_BINARY_FIXTURES = [
+    (os.path.join(FIXTURES, "lab", "trace-30kg-0.2m-150kPa.tdms"), "application/x-tdms"),
+    (os.path.join(FIXTURES, "lab", "trace-30kg-0.2m-150kPa-v7.mat"), "application/x-matlab-data"),
+]
 
 CHROMIUM_ARGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -354,7 +359,8 @@ class Suite:
             f.write(data)
         status, prob = post(self.base, "/v1/identify", data, ctype)
         check(status >= 400 and "title" in prob, "POST said %s %r" % (status, prob))
-        self.console.expect_http_errors += 1
+        # The page asks the server to read the file (POST /v1/read), then to identify it.
+        self.console.expect_http_errors += 2
         p.set_input_files("#file-input", path)
         shown = problem_shown(p, "#input-problem")
         check(shown["title"] == prob["title"], "title %r, API %r" % (shown["title"], prob["title"]))
@@ -388,6 +394,43 @@ class Suite:
         check("58b" in p.inner_text("#file-info"), "file info %r" % p.inner_text("#file-info"))
         px = color_pixels(p, "#trace-plot", FORCE_RGB)
         check(px["n"] > 300, "58b trace plot: %d pixels" % px["n"])
+
+    # 10a
+    def test_lab_files_read_by_the_server(self):
+        """A lab's CSV (preamble, `;`, decimal commas, units in the header: ms, N, g) and its
+        binary files (TDMS, MAT v7) through the file input: the page draws the samples
+        the server read (POST /v1/read) and shows the identification of POST /v1/identify."""
+        p = self.page
+        for path, ctype in [(LAB_CSV_FIXTURE, "text/csv")] + LAB_BINARY_FIXTURES:
+            with open(path, "rb") as f:
+                body = f.read()
+            status, read = post(self.base, "/v1/read", body, ctype)
+            check(status == 200, "POST /v1/read %s: %s %r" % (path, status, read))
+            status, want = post(self.base, "/v1/identify", body, ctype)
+            check(status == 200, "POST /v1/identify %s: %s %r" % (path, status, want))
+            gen = stamp(p)
+            p.fill("#pressure-input", "")
+            p.set_input_files("#file-input", path)
+            wait_new_identification(p, gen)
+            compare_identification(p, want)
+            info = squash(p.inner_text("#file-info"))
+            n = "{:,}".format(len(read["force_n"]))
+            check(("%s at" % n) in info, "%s: file info %r, the server read %s samples" % (path, info, n))
+            for c in read["channels"]:
+                check(c["unit"] in info, "%s: channel %r not listed in %r" % (path, c, info))
+            if read.get("initial_gauge_pressure_pa") is not None:
+                check(p.input_value("#pressure-input") == "%g" % (read["initial_gauge_pressure_pa"] / 1000),
+                      "%s: pressure from the file %r" % (path, p.input_value("#pressure-input")))
+            px = color_pixels(p, "#trace-plot", FORCE_RGB)
+            check(px["n"] > 300, "%s: trace plot %d pixels" % (path, px["n"]))
+            if path == LAB_CSV_FIXTURE:
+                check("g" in [c["unit"] for c in read["channels"]], "the lab CSV's acceleration in g: %r" % read["channels"])
+                if self.a.screenshot_dir:
+                    os.makedirs(self.a.screenshot_dir, exist_ok=True)
+                    p.screenshot(path=os.path.join(self.a.screenshot_dir, "lab-csv.png"), full_page=True)
+            else:
+                if self.a.screenshot_dir:
+                    p.screenshot(path=os.path.join(self.a.screenshot_dir, "lab-%s.png" % os.path.basename(path)), full_page=True)
 
     # 10b
     def test_drop_file(self):
@@ -655,7 +698,8 @@ class Console:
             self.csp.append(text)
         if msg.type == "error":
             entry = {"text": text, "url": loc.get("url", "")}
-            if text.startswith("Failed to load resource") and "/v1/identify" in entry["url"]:
+            if text.startswith("Failed to load resource") and (
+                    "/v1/identify" in entry["url"] or "/v1/read" in entry["url"]):
                 self.http_errors.append(entry)
             else:
                 self.errors.append(entry)

@@ -667,7 +667,48 @@ async fn lab_files_of_every_format_get_the_json_traces_answer_through_every_door
                 from_cli.to_string(),
                 "{name}: HTTP ({ct}) and the CLI differ"
             );
+            // What the page draws: the samples `POST /v1/read` returns are the JSON trace's.
+            let read = http(
+                srv.addr,
+                &format!(
+                    "/v1/read?initial_gauge_pressure_pa={pressure}{}",
+                    channel
+                        .map(|c| format!("&force_channel={c}"))
+                        .unwrap_or_default()
+                ),
+                ct,
+                &std::fs::read(&path).unwrap(),
+            )
+            .await;
+            assert_same_samples(name, &read);
         }
     }
     drop(srv.stop);
+}
+
+/// The samples of `POST /v1/read` against the JSON trace's (accelerations stored as f32
+/// in some files).
+fn assert_same_samples(name: &str, read: &Value) {
+    let want: Value = serde_json::from_slice(&std::fs::read(FIXTURE).unwrap()).unwrap();
+    assert_eq!(read["sample_rate_hz"], want["sample_rate_hz"], "{name}");
+    assert_eq!(
+        read["initial_gauge_pressure_pa"].as_f64(),
+        Some(150e3),
+        "{name}"
+    );
+    for (k, tol) in [("force_n", 1e-12), ("piston_acceleration_m_s2", 1e-6)] {
+        let (a, b) = (read[k].as_array().unwrap(), want[k].as_array().unwrap());
+        assert_eq!(a.len(), b.len(), "{name}: {k}");
+        for (x, y) in a.iter().zip(b) {
+            let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+            assert!(
+                (x - y).abs() <= tol * (1.0 + y.abs()),
+                "{name}: {k} {x} {y}"
+            );
+        }
+    }
+    assert!(
+        read["channels"].as_array().unwrap().len() >= 2,
+        "{name}: {read}"
+    );
 }

@@ -227,6 +227,34 @@ impl IdentifyRequest {
     }
 }
 
+/// The file format a body's content type names (`None`: JSON, the API's own trace).
+pub fn file_format(mime: &str) -> Option<crate::ingest::Format> {
+    use crate::ingest::Format;
+    match mime {
+        "text/csv" => Some(Format::Csv),
+        "application/x-uff" => Some(Format::Uff),
+        "application/x-tdms" => Some(Format::Tdms),
+        "application/x-matlab-data" => Some(Format::Mat),
+        "application/x-mdf" | "application/mf4" => Some(Format::Mdf4),
+        // Told by its first bytes (UFF 58b when none matches).
+        "application/octet-stream" => Some(Format::Uff),
+        _ => None,
+    }
+}
+
+/// The format of a file body: its content type's, or for `application/octet-stream` its
+/// first bytes' (UFF 58b when none matches).
+pub fn body_format(mime: &str, bytes: &[u8]) -> crate::ingest::Format {
+    use crate::ingest::Format;
+    match file_format(mime) {
+        Some(Format::Uff) if mime == "application/octet-stream" => {
+            Format::sniff(bytes).unwrap_or(Format::Uff)
+        }
+        Some(f) => f,
+        None => Format::Uff,
+    }
+}
+
 /// The identify body in any accepted format: the trace, the options for the door, and the room
 /// the body holds in the server's body budget until the answer is sent.
 pub struct TraceBody {
@@ -257,16 +285,7 @@ impl axum::extract::FromRequest<Arc<AppState>> for TraceBody {
         let names = IdentifyQuery::names();
         let names: Vec<&str> = names.iter().map(String::as_str).collect();
         let q: IdentifyQuery = query_params(req.uri(), &names)?;
-        let file_format = match mime.as_str() {
-            "text/csv" => Some(crate::ingest::Format::Csv),
-            "application/x-uff" => Some(crate::ingest::Format::Uff),
-            "application/x-tdms" => Some(crate::ingest::Format::Tdms),
-            "application/x-matlab-data" => Some(crate::ingest::Format::Mat),
-            "application/x-mdf" | "application/mf4" => Some(crate::ingest::Format::Mdf4),
-            // Told by its first bytes (UFF 58b when none matches).
-            "application/octet-stream" => Some(crate::ingest::Format::Uff),
-            _ => None,
-        };
+        let file_format = file_format(&mime);
         let (input, params, warnings, room) = if file_format.is_none() {
             if let Some(f) = [
                 ("force_units", q.force_units.is_some()),
@@ -307,13 +326,7 @@ impl axum::extract::FromRequest<Arc<AppState>> for TraceBody {
         } else {
             let (bytes, room) = crate::api::error::read_body(req, state).await?;
             let opts = q.read_params().options()?;
-            let format = match file_format {
-                Some(crate::ingest::Format::Uff) if mime == "application/octet-stream" => {
-                    crate::ingest::Format::sniff(&bytes).unwrap_or(crate::ingest::Format::Uff)
-                }
-                Some(f) => f,
-                None => crate::ingest::Format::Uff,
-            };
+            let format = body_format(&mime, &bytes);
             let (input, md) = crate::ingest::read(format, &bytes, &opts)?;
             drop(bytes);
             let mut params = q.params();

@@ -20,9 +20,11 @@ use crate::rig::Rig;
 use crate::service::{DefaultDecide, IdentifyParams, Resolved};
 mod identification;
 mod map_routes;
+mod read;
 
 pub use identification::*;
 pub use map_routes::*;
+pub use read::*;
 
 pub use crate::service::{
     AxisInfo, BuildMapRequest, Histories, MapInfo, MapSource, StrategyRequest, StrategyResponse,
@@ -298,7 +300,7 @@ pub async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {
         description = "On-line impact load identification for an instrumented pneumatic absorber: the striking mass and velocity from the first milliseconds of contact force, simulations of the rig, response maps. Errors are RFC 9457 problem+json.",
         license(name = "MIT OR Apache-2.0")
     ),
-    paths(identify, super::stream::stream, simulate, strategy, list_maps, get_map, get_map_file, post_map, delete_map, post_calibration, super::impacts::list, super::impacts::get_one, super::impacts::delete_one, super::impacts::reidentify_one, super::impacts::report, super::impacts::reidentify_batch, get_rig, healthz, readyz, metrics, openapi_json),
+    paths(identify, read_trace, super::stream::stream, simulate, strategy, list_maps, get_map, get_map_file, post_map, delete_map, post_calibration, super::impacts::list, super::impacts::get_one, super::impacts::delete_one, super::impacts::reidentify_one, super::impacts::report, super::impacts::reidentify_batch, get_rig, healthz, readyz, metrics, openapi_json),
     components(schemas(Problem, super::stream::StreamStart, crate::record::Page, super::impacts::Reidentification, crate::record::Summary, crate::record::Detail, crate::record::StoredTrace, crate::record::Comparison, crate::record::ComparisonSummary, crate::record::Verdict, crate::record::Door)),
     tags(
         (name = "identification", description = "Mass and velocity from a measured trace"),
