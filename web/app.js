@@ -309,8 +309,9 @@ function fileInfo() {
 async function readOnServer() {
   const f = state.file;
   clear($("trace-note"));
+  f.readRate = options().rate;
   try {
-    state.trace = await readTrace(api, f.name, f.buffer, options().rate);
+    state.trace = await readTrace(api, f.name, f.buffer, f.readRate);
   } catch (e) {
     state.trace = null;
     const note = document.createElement("p");
@@ -417,8 +418,9 @@ function resetResults() {
 
 async function identify() {
   if (!state.file) return;
-  if (state.file.format === "csv" && !(state.trace && state.trace.rateFromFile)) {
-    await readOnServer(); // the sample rate may have been given since
+  if (state.file.format === "csv" && !(state.trace && state.trace.rateFromFile)
+      && options().rate !== state.file.readRate) {
+    await readOnServer(); // the sample rate was given since
     if (state.trace) { tracePlot.show(state.trace); live.setTrace(state.trace, state.file.name); fileInfo(); }
   }
   const gen = ++state.generation;

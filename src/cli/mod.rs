@@ -330,18 +330,18 @@ pub fn read_trace_file_with(
             .map_err(|e| format!("{}: {e}", trace.display()))?;
         return Ok((input, md.warnings));
     }
-    let bytes = LabFile::open(trace).map_err(|e| format!("{}: {e}", trace.display()))?;
-    let bytes: &[u8] = &bytes;
+    let file = LabFile::open(trace).map_err(|e| format!("{}: {e}", trace.display()))?;
+    let bytes: &[u8] = &file;
     let format = match ext.as_str() {
         "json" => None,
-        e => Format::from_name(e).or_else(|| Format::sniff(&bytes)),
+        e => Format::from_name(e).or_else(|| Format::sniff(bytes)),
     };
     let mut input: TraceInput = match format {
-        Some(f) => ingest::read(f, &bytes, &opts).map(|(t, md)| {
+        Some(f) => ingest::read(f, bytes, &opts).map(|(t, md)| {
             warnings = md.warnings;
             t
         }),
-        None => serde_json::from_slice(&bytes)
+        None => serde_json::from_slice(bytes)
             .map_err(|e| impactometer::InvalidField::new("file", e.to_string())),
     }
     .map_err(|e| format!("{}: {e}", trace.display()))?;

@@ -41,13 +41,13 @@ fn mentions_accel(w: &[String]) -> bool {
     w.iter().any(|w| w.contains(ACCEL))
 }
 
-/// The seeded set (seed 2_026_0423, never used to set a band), corners of the map's range
+/// The seeded set (seed 20_260_423, never used to set a band), corners of the map's range
 /// included: every mistake flagged, no correct trace flagged.
 #[test]
 fn every_unit_mistake_in_a_seeded_set_is_named_and_no_correct_trace_is() {
     let map = reference();
     let service = Service::new(vec![map.clone()], None, Limits::local());
-    let mut impacts = default_impacts(80, 2_026_0423);
+    let mut impacts = default_impacts(80, 20_260_423);
     for (m, h, p) in [
         (10.5, 0.055, 0.0),
         (54.5, 0.495, 400e3),
