@@ -325,6 +325,9 @@ async function readOnServer() {
 async function loadFile(name, buffer, source, examplePressure) {
   live.reset();
   state.file = { name, buffer, format: detectFormat(name), source };
+  // The last file's problems go now: the read below waits for the server.
+  clear($("input-problem"));
+  clear($("result-problem"));
   await readOnServer();
   applyFileOptions(state.trace, examplePressure);
   fileInfo();
