@@ -53,6 +53,13 @@ pub struct IdentifyArgs {
     /// The instrumented-impact analysis and what the lab knows.
     #[command(flatten)]
     pub analysis: AnalysisArgs,
+    /// The file is a recording of several impacts (a test series, a stream saved to disk):
+    /// each impact is found and identified in its own window, one JSON line per impact
+    /// (index, onset_s, trigger_s, window_start_s, window_end_s, decided_s, identification or
+    /// error). With --record each is recorded, its test id suffixed `#N` when there are
+    /// several.
+    #[arg(long)]
+    pub recording: bool,
     /// Keep the identification in the impact record: an SQLite file or a postgres:// URL
     /// (what `serve --record` takes).
     #[cfg(feature = "record")]
@@ -147,6 +154,7 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         velocity_tolerance,
         deadline_s,
         analysis,
+        recording,
         #[cfg(feature = "record")]
         record,
         #[cfg(feature = "record")]
@@ -213,6 +221,13 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         )
         .map_err(as_flag_error)?;
     let how = resolved.options;
+    if recording {
+        #[cfg(feature = "record")]
+        let at = record;
+        #[cfg(not(feature = "record"))]
+        let at: Option<String> = None;
+        return run_recording(&service, input, &how, resolved.tags, at);
+    }
     let t0 = std::time::Instant::now();
     let r = service.identify(&input, &how).map_err(|e| e.to_string())?;
     #[cfg(feature = "record")]
@@ -225,6 +240,91 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
     let mut s = serde_json::to_string_pretty(&r).map_err(|e| e.to_string())?;
     s.push('\n');
     write_out(&None, &s)
+}
+
+/// `identify --recording`: every impact of the recording, one JSON line each, recorded at
+/// `at` when given.
+fn run_recording(
+    service: &impactometer::service::Service,
+    input: impactometer::identify::TraceInput,
+    how: &impactometer::service::IdentifyOptions,
+    tags: impactometer::record::Tags,
+    at: Option<String>,
+) -> Result<(), String> {
+    use impactometer::service::{IdentifyOutcome, ImpactError};
+    let t0 = std::time::Instant::now();
+    let impacts = service
+        .identify_recording(&input, how)
+        .map_err(|e| e.to_string())?;
+    let micros = t0.elapsed().as_secs_f64() * 1e6;
+    let mut s = String::new();
+    let mut failed = 0;
+    for imp in &impacts {
+        let view = match &imp.result {
+            Ok(out) => imp.view::<IdentifyOutcome, ImpactError>(Some(out), None),
+            Err(e) => {
+                failed += 1;
+                imp.view(None, Some(ImpactError::from(e)))
+            }
+        };
+        s.push_str(&serde_json::to_string(&view).map_err(|e| e.to_string())?);
+        s.push('\n');
+    }
+    write_out(&None, &s)?;
+    if failed > 0 {
+        eprintln!("{failed} of {} impacts not identified", impacts.len());
+    }
+    #[cfg(feature = "record")]
+    if let Some(at) = at {
+        record_many(service, &at, tags, how, impacts, micros)?;
+    }
+    #[cfg(not(feature = "record"))]
+    let _ = (at, tags, micros);
+    Ok(())
+}
+
+/// Keeps every identified impact of a recording in the record at `at`, and waits until they
+/// are written.
+#[cfg(feature = "record")]
+fn record_many(
+    service: &impactometer::service::Service,
+    at: &str,
+    tags: impactometer::record::Tags,
+    how: &impactometer::service::IdentifyOptions,
+    impacts: Vec<impactometer::service::RecordingImpact>,
+    micros: f64,
+) -> Result<(), String> {
+    use impactometer::record::{writer, Door, Source};
+    let want = impacts.iter().filter(|i| i.result.is_ok()).count();
+    // A queue that holds them all: a command waits for its record, it never drops.
+    let settings = impactometer::record::Settings {
+        queue: want.max(impactometer::record::Settings::default().queue),
+        ..Default::default()
+    };
+    let records = std::sync::Arc::new(
+        writer::Records::open(writer::Location::parse(at), settings)
+            .map_err(|e| format!("--record: {e}"))?,
+    );
+    service.set_record_sink(Some(records.clone()));
+    let source = Source {
+        door: Door::Cli,
+        route: "impactometer identify --recording".into(),
+        request_id: None,
+        client: Some(format!("impactometer {}", env!("CARGO_PKG_VERSION"))),
+        stream_sample_index: None,
+        tags,
+    };
+    service.record_recording(&source, how, impacts, micros);
+    let s = records.close();
+    if s.written as usize != want {
+        return Err(format!(
+            "--record: {} of {want} identifications recorded ({})",
+            s.written,
+            records.last_error().unwrap_or_else(|| "dropped".into())
+        ));
+    }
+    eprintln!("recorded {want} impacts in {}", records.describe());
+    Ok(())
 }
 
 /// A door error as the command line says it: the field named by its flag.

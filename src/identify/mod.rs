@@ -13,6 +13,7 @@ pub mod anytime;
 pub mod features;
 pub mod peak_to_peak;
 pub mod plausibility;
+pub mod recording;
 pub mod response_map;
 pub mod stream;
 

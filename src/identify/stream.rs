@@ -141,6 +141,12 @@ impl StreamIdentifier {
         self.start
     }
 
+    /// Stream index of the current impact's trigger, once it has fired (until the stream
+    /// re-arms).
+    pub fn trigger_at(&self) -> Option<u64> {
+        self.trigger.map(|t| self.start + t as u64)
+    }
+
     /// The buffered samples as a trace (allocates; call once per impact, on `Ready`).
     pub fn trace(&self, initial_gauge_pressure_pa: Option<f64>) -> TraceInput {
         TraceInput {

@@ -33,12 +33,14 @@ mod analysis;
 mod catalogue;
 mod dto;
 mod params;
+mod recording;
 mod report;
 pub mod stream;
 mod work;
 
 pub use dto::*;
 pub use params::*;
+pub use recording::{ImpactError, RecordingImpact, RecordingImpactView};
 pub use report::Analysed;
 
 /// Caps of one service. The defaults are the HTTP server's; the CLI uses [`Limits::local`].
