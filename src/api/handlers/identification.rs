@@ -151,6 +151,11 @@ pub struct IdentifyQuery {
     pub known_velocity_m_s: Option<f64>,
     /// Its one-sigma uncertainty (m/s; default 0: exact).
     pub known_velocity_sigma_m_s: Option<f64>,
+    /// The body is a recording of several impacts (a test series, a stream saved to disk):
+    /// each impact is found and identified in its own window, and the answer is
+    /// `{"impacts": [...]}` (a `RecordingResponse`), one identification per impact; each
+    /// is recorded, its test id suffixed `#N` when there are several (default false).
+    pub recording: Option<bool>,
 }
 
 impl IdentifyQuery {
@@ -236,6 +241,8 @@ pub struct TraceBody {
     pub resolved: Resolved,
     /// Room in the body budget.
     pub room: Option<crate::api::memory::BodyRoom>,
+    /// The body is a recording of several impacts (`?recording=true`).
+    pub recording: bool,
 }
 
 impl axum::extract::FromRequest<Arc<AppState>> for TraceBody {
@@ -257,6 +264,7 @@ impl axum::extract::FromRequest<Arc<AppState>> for TraceBody {
         let names = IdentifyQuery::names();
         let names: Vec<&str> = names.iter().map(String::as_str).collect();
         let q: IdentifyQuery = query_params(req.uri(), &names)?;
+        let recording = q.recording.unwrap_or(false);
         let file_format = match mime.as_str() {
             "text/csv" => Some(crate::ingest::Format::Csv),
             "application/x-uff" => Some(crate::ingest::Format::Uff),
@@ -331,6 +339,7 @@ impl axum::extract::FromRequest<Arc<AppState>> for TraceBody {
             input,
             resolved,
             room,
+            recording,
         })
     }
 }
@@ -345,7 +354,7 @@ impl axum::extract::FromRequest<Arc<AppState>> for TraceBody {
         content((IdentifyRequest = "application/json"), (String = "text/csv"), (String = "application/x-uff"), (String = "application/x-tdms"), (String = "application/x-matlab-data"), (String = "application/x-mdf"), (String = "application/octet-stream"))
     ),
     responses(
-        (status = 200, description = "The identified impact", body = IdentifyResponse,
+        (status = 200, description = "The identified impact (an `IdentifyResponse`); with `recording=true`, one per impact of the recording (a `RecordingResponse`)", body = IdentifyAnswer,
             headers(("x-impact-record" = String, description = "What the impact record did with this identification: `accepted` (queued for the record), `dropped` (the record's queue was full; counted), `skipped` (`record: false`) or `off` (the server keeps no record)"))),
         (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
@@ -359,6 +368,9 @@ pub async fn identify(
     headers: HeaderMap,
     body: TraceBody,
 ) -> Result<Response, ApiError> {
+    if body.recording {
+        return super::recording::identify_recording(state, headers, body).await;
+    }
     let TraceBody {
         input,
         resolved:
@@ -368,6 +380,7 @@ pub async fn identify(
                 record,
             },
         room: _room,
+        recording: _,
     } = body;
     let source = Source {
         door: Door::Http,

@@ -20,9 +20,11 @@ use crate::rig::Rig;
 use crate::service::{DefaultDecide, IdentifyParams, Resolved};
 mod identification;
 mod map_routes;
+mod recording;
 
 pub use identification::*;
 pub use map_routes::*;
+pub use recording::*;
 
 pub use crate::service::{
     AxisInfo, BuildMapRequest, Histories, MapInfo, MapSource, StrategyRequest, StrategyResponse,
@@ -299,7 +301,7 @@ pub async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {
         license(name = "MIT OR Apache-2.0")
     ),
     paths(identify, super::stream::stream, simulate, strategy, list_maps, get_map, get_map_file, post_map, delete_map, post_calibration, super::impacts::list, super::impacts::get_one, super::impacts::delete_one, super::impacts::reidentify_one, super::impacts::report, super::impacts::reidentify_batch, get_rig, healthz, readyz, metrics, openapi_json),
-    components(schemas(Problem, super::stream::StreamStart, crate::record::Page, super::impacts::Reidentification, crate::record::Summary, crate::record::Detail, crate::record::StoredTrace, crate::record::Comparison, crate::record::ComparisonSummary, crate::record::Verdict, crate::record::Door)),
+    components(schemas(Problem, RecordingResponse, super::stream::StreamStart, crate::record::Page, super::impacts::Reidentification, crate::record::Summary, crate::record::Detail, crate::record::StoredTrace, crate::record::Comparison, crate::record::ComparisonSummary, crate::record::Verdict, crate::record::Door)),
     tags(
         (name = "identification", description = "Mass and velocity from a measured trace"),
         (name = "simulation", description = "The rig's simulator"),
