@@ -34,6 +34,8 @@ mod physics;
 mod record;
 #[cfg(feature = "server")]
 mod record_crash;
+#[cfg(feature = "server")]
+mod recording;
 mod shards;
 mod strategy;
 mod stream;
