@@ -36,7 +36,14 @@ pub struct Metrics {
     shed: [AtomicU64; SHED_KINDS.len()],
     /// Computations cancelled, by reason.
     cancelled: [AtomicU64; CANCEL_REASONS.len()],
+    /// Inbox files by outcome.
+    inbox_files: [AtomicU64; INBOX_OUTCOMES.len()],
+    /// Impacts identified from inbox files.
+    inbox_impacts: AtomicU64,
 }
+
+/// What became of an inbox file.
+const INBOX_OUTCOMES: [&str; 2] = ["done", "failed"];
 
 /// Budgets whose exhaustion sheds a request.
 const SHED_KINDS: [&str; 4] = ["identify", "heavy", "body", "stream"];
@@ -81,6 +88,15 @@ impl Metrics {
         if let Some(i) = CANCEL_REASONS.iter().position(|k| *k == reason) {
             self.cancelled[i].fetch_add(1, Ordering::Relaxed);
         }
+    }
+
+    /// Counts one inbox file (`done` or `failed`) and the impacts identified from it.
+    pub fn inbox(&self, outcome: &str, impacts: usize) {
+        if let Some(i) = INBOX_OUTCOMES.iter().position(|k| *k == outcome) {
+            self.inbox_files[i].fetch_add(1, Ordering::Relaxed);
+        }
+        self.inbox_impacts
+            .fetch_add(impacts as u64, Ordering::Relaxed);
     }
 
     /// Sets the number of map files that did not load at the last look at the folder.
@@ -143,6 +159,28 @@ impl Metrics {
             s,
             "impactometer_identifications_total{{method=\"peak_to_peak\"}} {}",
             self.identify_peak_to_peak.load(Ordering::Relaxed)
+        );
+        let _ = writeln!(
+            s,
+            "# HELP impactometer_inbox_files_total Files of the inbox folder identified (done) or not (failed)."
+        );
+        let _ = writeln!(s, "# TYPE impactometer_inbox_files_total counter");
+        for (k, n) in INBOX_OUTCOMES.iter().zip(&self.inbox_files) {
+            let _ = writeln!(
+                s,
+                "impactometer_inbox_files_total{{outcome=\"{k}\"}} {}",
+                n.load(Ordering::Relaxed)
+            );
+        }
+        let _ = writeln!(
+            s,
+            "# HELP impactometer_inbox_impacts_total Impacts identified from inbox files."
+        );
+        let _ = writeln!(s, "# TYPE impactometer_inbox_impacts_total counter");
+        let _ = writeln!(
+            s,
+            "impactometer_inbox_impacts_total {}",
+            self.inbox_impacts.load(Ordering::Relaxed)
         );
         let _ = writeln!(
             s,

@@ -11,6 +11,7 @@ pub mod background;
 pub mod error;
 pub mod handlers;
 pub mod impacts;
+pub mod inbox;
 pub mod maps_dir;
 pub mod memory;
 pub mod metrics;

@@ -7,6 +7,8 @@ mod calibrate_cmd;
 mod identify_cmd;
 #[cfg(feature = "record")]
 mod impacts_cmd;
+#[cfg(feature = "server")]
+mod inbox_args;
 mod maps_cmd;
 mod serve_cmd;
 mod simulate_cmd;

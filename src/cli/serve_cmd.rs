@@ -202,6 +202,9 @@ pub struct ServeArgs {
     /// The impact record.
     #[command(flatten)]
     pub record: super::impacts_cmd::RecordArgs,
+    /// The inbox folder.
+    #[command(flatten)]
+    pub inbox: super::inbox_args::InboxArgs,
 }
 
 #[cfg(feature = "server")]
@@ -212,6 +215,7 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
     let record_at = args.record.location(Some(&args.maps));
     let (loaded, store) = open_maps(&args.maps, args.maps_lenient, args.max_map_file_bytes)?;
     let config = server_config(&args);
+    let inbox = args.inbox.config()?;
     let strategies = load_strategy_maps(&args.maps)?;
     for m in &strategies {
         tracing::info!(id = %m.id, checksum = %m.checksum, "strategy map loaded");
@@ -219,7 +223,7 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
     let state = impactometer::api::AppState::with_store(loaded, strategies, config, store);
     let asked = args.record.record.is_some();
     let records = open_record(record_at, record_settings, asked, &state)?;
-    run_server(&args.addr, state, records)
+    run_server(&args.addr, state, records, inbox)
 }
 
 /// Logs to stderr, human-readable or as JSON lines, filtered by `RUST_LOG` (default `info`).
@@ -354,6 +358,7 @@ fn run_server(
     addr: &str,
     state: std::sync::Arc<impactometer::api::AppState>,
     records: Option<std::sync::Arc<impactometer::record::writer::Records>>,
+    inbox: Option<impactometer::api::inbox::InboxConfig>,
 ) -> Result<(), String> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -371,6 +376,10 @@ fn run_server(
         let config = state.config.clone();
         if let Some(every) = config.maps_watch.filter(|_| state.maps_dir.is_some()) {
             impactometer::api::maps_dir::spawn_watcher(state.clone(), every);
+        }
+        if let Some(inbox) = inbox {
+            tracing::info!(inbox = %inbox.dir.display(), "watching the inbox");
+            impactometer::api::inbox::spawn(state.clone(), inbox);
         }
         let app = impactometer::api::app(state.clone());
         let streams_of = state.clone();

@@ -77,6 +77,8 @@ pub enum Door {
     Stream,
     /// `impactometer identify --record`.
     Cli,
+    /// A file of the server's inbox folder (`serve --inbox`).
+    Inbox,
 }
 
 impl Door {
@@ -86,6 +88,7 @@ impl Door {
             Door::Http => "http",
             Door::Stream => "stream",
             Door::Cli => "cli",
+            Door::Inbox => "inbox",
         }
     }
 
@@ -95,6 +98,7 @@ impl Door {
             "http" => Some(Door::Http),
             "stream" => Some(Door::Stream),
             "cli" => Some(Door::Cli),
+            "inbox" => Some(Door::Inbox),
             _ => None,
         }
     }

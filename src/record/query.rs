@@ -136,7 +136,10 @@ impl Query {
             door: match p.get("door") {
                 None => None,
                 Some(v) => Some(Door::parse(v).ok_or_else(|| {
-                    InvalidField::new("door", format!("got {v:?}, accepted: http, stream, cli"))
+                    InvalidField::new(
+                        "door",
+                        format!("got {v:?}, accepted: http, stream, cli, inbox"),
+                    )
                 })?),
             },
             mass_min_kg: number(p, "mass_min_kg")?,

@@ -25,6 +25,8 @@ mod fit_guard;
 #[cfg(feature = "server")]
 mod hostile;
 mod identification;
+#[cfg(feature = "server")]
+mod inbox;
 mod ingest;
 #[cfg(feature = "server")]
 mod maps_dir;

@@ -208,7 +208,7 @@ impl IdentifyQuery {
 
 impl IdentifyRequest {
     /// The body's identification options.
-    fn params(&self) -> IdentifyParams {
+    pub(crate) fn params(&self) -> IdentifyParams {
         IdentifyParams {
             map_id: self.map_id.clone(),
             method: self.method,

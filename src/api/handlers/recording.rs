@@ -117,7 +117,7 @@ pub async fn identify_recording(
 }
 
 /// The door's impacts as the answer renders them.
-fn answer(
+pub(crate) fn answer(
     impacts: &[crate::service::RecordingImpact],
     micros: f64,
 ) -> Vec<RecordingImpactResponse> {
