@@ -42,7 +42,7 @@ pub struct RecordingImpactResponse {
 #[serde(untagged)]
 pub enum IdentifyAnswer {
     /// One impact.
-    Single(IdentifyResponse),
+    Single(Box<IdentifyResponse>),
     /// A recording's impacts.
     Recording(RecordingResponse),
 }
