@@ -129,6 +129,26 @@ impl StreamIdentifier {
     /// window completed): the stream watches the rest of the impact, as after `Ready`.
     pub fn decide_now(&mut self) {
         self.decided = true;
+        self.peak = self.buffered_peak();
+    }
+
+    /// The largest buffered force since the trigger (offset removed) and its stream index:
+    /// where the watch after the decision starts from, so that an impact whose contact is
+    /// over before the decision still ends (and reports its peak).
+    fn buffered_peak(&self) -> (f64, u64) {
+        let from = self.trigger.unwrap_or(self.force.len());
+        self.force
+            .iter()
+            .enumerate()
+            .skip(from)
+            .fold((f64::NEG_INFINITY, 0), |best, (i, &v)| {
+                let f = v - self.baseline_mean;
+                if f > best.0 {
+                    (f, self.start + i as u64)
+                } else {
+                    best
+                }
+            })
     }
 
     /// Samples buffered for the current impact.
@@ -285,6 +305,7 @@ impl StreamIdentifier {
         if !self.decided {
             if n >= self.needed {
                 self.decided = true;
+                self.peak = self.buffered_peak();
                 return Event::Ready {
                     sample_index: index,
                 };
