@@ -25,6 +25,8 @@ mod fit_guard;
 #[cfg(feature = "server")]
 mod hostile;
 mod identification;
+#[cfg(feature = "server")]
+mod inbox;
 mod ingest;
 #[cfg(feature = "server")]
 mod maps_dir;
@@ -34,6 +36,8 @@ mod physics;
 mod record;
 #[cfg(feature = "server")]
 mod record_crash;
+#[cfg(feature = "server")]
+mod recording;
 mod shards;
 mod strategy;
 mod stream;
