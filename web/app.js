@@ -448,7 +448,12 @@ async function identify() {
     renderMarkers(r);
     renderMap(r, gen);
     runStrategy(r, gen);
-    if (state.file.source !== "the impact record") impacts.load();
+    if (state.file.source !== "the impact record") {
+      // The record is written behind the answer: read the list now and once more a moment
+      // later, so the new impact shows even when its row lands after the first read.
+      impacts.load();
+      setTimeout(() => impacts.load(), 1500);
+    }
   } catch (e) {
     if (gen !== state.generation) return;
     state.ident = null;
