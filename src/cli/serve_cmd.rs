@@ -40,30 +40,39 @@ pub async fn replay(
     let t0 = std::time::Instant::now();
     let reader = tokio::spawn(async move {
         let mut n = 0usize;
+        let mut lags = Vec::new();
+        let mut closed = None;
         while let Some(Ok(m)) = rx.next().await {
             match m {
                 Message::Text(t) => {
                     let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap_or_default();
                     let at = t0.elapsed().as_secs_f64();
-                    let lag = v["sample_index"].as_f64().map(|i| at - (i + 1.0) / fs);
+                    // From the due time of the message's triggering sample (paced replays).
+                    let lag = v["sample_index"]
+                        .as_f64()
+                        .map(|i| at - (i + 1.0) / fs)
+                        .filter(|_| realtime);
+                    lags.extend(lag);
                     println!(
                         "{:9.3} ms  {}{}",
                         at * 1e3,
                         t,
-                        lag.filter(|_| realtime)
-                            .map(|l| format!("  (+{:.3} ms after its sample)", l * 1e3))
+                        lag.map(|l| format!("  (+{:.3} ms after its sample)", l * 1e3))
                             .unwrap_or_default()
                     );
                     n += 1;
                 }
                 Message::Close(c) => {
-                    println!("closed: {c:?}");
+                    closed = Some(match c {
+                        Some(f) => format!("{} {}", u16::from(f.code), f.reason),
+                        None => "without a code".into(),
+                    });
                     break;
                 }
                 _ => {}
             }
         }
-        n
+        (n, lags, closed)
     });
     let n = input.force_n.len();
     let mut k = 0usize;
@@ -97,13 +106,40 @@ pub async fn replay(
         tx.send(msg).await.map_err(|e| e.to_string())?;
         k = end;
     }
+    let sent_ms = t0.elapsed().as_secs_f64() * 1e3;
+    // The answers to the last blocks, then a normal close; the server's close frame ends the
+    // reader (or 2 s without one).
     tokio::time::sleep(std::time::Duration::from_millis(200)).await;
-    let _ = tx.send(Message::Close(None)).await;
-    let got = reader.await.map_err(|e| e.to_string())?;
+    let _ = tx
+        .send(Message::Close(Some(
+            tokio_tungstenite::tungstenite::protocol::CloseFrame {
+                code: tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode::Normal,
+                reason: "end of trace".into(),
+            },
+        )))
+        .await;
+    let (got, mut lags, closed) =
+        match tokio::time::timeout(std::time::Duration::from_secs(2), reader).await {
+            Ok(r) => r.map_err(|e| e.to_string())?,
+            Err(_) => return Err("the server did not close the stream within 2 s".into()),
+        };
     eprintln!(
-        "sent {n} samples in {:.1} ms, received {got} messages",
-        t0.elapsed().as_secs_f64() * 1e3
+        "sent {n} samples in {sent_ms:.1} ms ({:.1} ms of trace), received {got} messages; closed by the server: {}",
+        n as f64 / fs * 1e3,
+        closed.as_deref().unwrap_or("no close frame")
     );
+    if !lags.is_empty() {
+        lags.sort_by(f64::total_cmp);
+        let q = |p: f64| lags[((lags.len() - 1) as f64 * p).round() as usize] * 1e3;
+        eprintln!(
+            "latency from the triggering sample's due time ({} messages, blocks of {:.2} ms): median {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+            lags.len(),
+            block as f64 / fs * 1e3,
+            q(0.5),
+            q(0.99),
+            q(1.0)
+        );
+    }
     Ok(())
 }
 

@@ -2,6 +2,8 @@
 
 use std::process::Command;
 
+use crate::common::{free_port, stop, wait_ready};
+
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_impactometer"))
 }
@@ -188,4 +190,61 @@ fn identify_works_from_anywhere_with_the_embedded_map() {
         String::from_utf8_lossy(&out.stderr)
     );
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `replay --realtime` paces the shipped example by the clock, reports each message's latency
+/// from its triggering sample's due time and a summary, and ends with the server's normal
+/// close (issue: "closed: None" before).
+#[tokio::test]
+async fn replay_in_real_time_reports_latencies_and_closes_normally() {
+    let port = free_port();
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_impactometer"))
+        .args([
+            "serve",
+            "--addr",
+            &format!("127.0.0.1:{port}"),
+            "--record",
+            "off",
+        ])
+        .args([
+            "--maps",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/maps"),
+            "--maps-watch-s",
+            "0",
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_ready(([127, 0, 0, 1], port).into()).await;
+    let out = bin()
+        .args([
+            "replay",
+            concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/tests/fixtures/trace-30kg-0.2m-150kPa.json"
+            ),
+        ])
+        .args(["--url", &format!("ws://127.0.0.1:{port}/v1/stream")])
+        .args(["--realtime", "--binary", "--block-samples", "500"])
+        .output()
+        .unwrap();
+    stop(child);
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stderr}");
+    assert!(stdout.contains("\"type\":\"identification\""), "{stdout}");
+    assert!(stdout.contains("ms after its sample)"), "{stdout}");
+    assert!(stderr.contains("closed by the server: 1000"), "{stderr}");
+    assert!(stderr.contains("53.0 ms of trace"), "{stderr}");
+    let summary = stderr
+        .lines()
+        .find(|l| l.starts_with("latency from the triggering sample's due time"))
+        .unwrap_or_else(|| panic!("no latency summary: {stderr}"));
+    assert!(
+        summary.contains("blocks of 10.00 ms") && summary.contains("p99"),
+        "{summary}"
+    );
 }

@@ -29,37 +29,6 @@ fn serve(inbox: &Path, db: &Path, port: u16, log: &Path) -> Child {
         .unwrap()
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-async fn wait_ready(addr: std::net::SocketAddr) {
-    for _ in 0..400 {
-        if tokio::net::TcpStream::connect(addr).await.is_ok()
-            && send(addr, "GET", "/readyz", &[], b"").await.status == 200
-        {
-            return;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    panic!("the server did not come up");
-}
-
-fn stop(mut child: Child) {
-    assert!(Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status()
-        .unwrap()
-        .success());
-    child.wait().unwrap();
-}
-
-/// The fixtures of every format the inbox reads by extension (the MDF4 ones hold the force
-/// twice and need a channel named, which a dropped file cannot say).
 fn sources() -> Vec<(&'static str, Vec<u8>)> {
     vec![
         ("json", fixture("trace-30kg-0.2m-150kPa.json")),

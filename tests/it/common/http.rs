@@ -183,3 +183,35 @@ pub fn postgres_url() -> Option<String> {
     eprintln!("PostgreSQL is not installed and IMPACTOMETER_TEST_POSTGRES_URL is not set: the PostgreSQL half is skipped (.ci/run runs it)");
     None
 }
+
+/// A port free on the loopback now (for a server started as a child process).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Waits (at most 20 s) until the server at `addr` answers `/readyz` with 200.
+pub async fn wait_ready(addr: std::net::SocketAddr) {
+    for _ in 0..400 {
+        if tokio::net::TcpStream::connect(addr).await.is_ok()
+            && send(addr, "GET", "/readyz", &[], b"").await.status == 200
+        {
+            return;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    panic!("the server did not come up");
+}
+
+/// Stops a server started as a child process with SIGTERM and waits for it.
+pub fn stop(mut child: std::process::Child) {
+    assert!(std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success());
+    child.wait().unwrap();
+}
