@@ -247,6 +247,19 @@ pub fn file_format(mime: &str) -> Option<crate::ingest::Format> {
     }
 }
 
+/// Where an HTTP identification came from, for the record: the route, the request id and the
+/// client the headers name.
+pub(super) fn http_source(headers: &HeaderMap, route: &str, tags: crate::record::Tags) -> Source {
+    Source {
+        door: Door::Http,
+        route: route.into(),
+        request_id: header_text(headers, "x-request-id"),
+        client: header_text(headers, "x-client").or_else(|| header_text(headers, "user-agent")),
+        stream_sample_index: None,
+        tags,
+    }
+}
+
 /// The format of a file body: its content type's, or for `application/octet-stream` its
 /// first bytes' (UFF 58b when none matches).
 pub fn body_format(mime: &str, bytes: &[u8]) -> crate::ingest::Format {
@@ -395,14 +408,7 @@ pub async fn identify(
         room: _room,
         recording: _,
     } = body;
-    let source = Source {
-        door: Door::Http,
-        route: "POST /v1/identify".into(),
-        request_id: header_text(&headers, "x-request-id"),
-        client: header_text(&headers, "x-client").or_else(|| header_text(&headers, "user-agent")),
-        stream_sample_index: None,
-        tags,
-    };
+    let source = http_source(&headers, "POST /v1/identify", tags);
     let st = state.clone();
     let (result, micros, kept) = state
         .compute(Work::Identify, move || {

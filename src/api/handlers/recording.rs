@@ -65,14 +65,8 @@ pub async fn identify_recording(
         room: _room,
         recording: _,
     } = body;
-    let source = Source {
-        door: Door::Http,
-        route: "POST /v1/identify?recording=true".into(),
-        request_id: header_text(&headers, "x-request-id"),
-        client: header_text(&headers, "x-client").or_else(|| header_text(&headers, "user-agent")),
-        stream_sample_index: None,
-        tags,
-    };
+    let source =
+        super::identification::http_source(&headers, "POST /v1/identify?recording=true", tags);
     let st = state.clone();
     let (result, micros, kept) = state
         .compute(Work::Identify, move || {
