@@ -19,6 +19,9 @@ pub enum StudyName {
     /// Deciding early vs. deciding well: peak-force reduction against the decision instant,
     /// and what the anytime identification knows then.
     Decision,
+    /// The earliest decision the samples allow (the Cramér-Rao bound) against the anytime
+    /// decision, at 1% and 3% noise.
+    DecisionLimit,
     /// All of the above.
     All,
 }
@@ -104,6 +107,16 @@ pub fn run(args: StudyArgs) -> Result<(), String> {
             &fine,
             impacts.max(200),
         ));
+    }
+    if want(StudyName::DecisionLimit) {
+        for noise in [0.01, 0.03] {
+            tables.push(impactometer::study::decision_limit::study(
+                &map,
+                impacts.min(200),
+                noise,
+                25,
+            ));
+        }
     }
     if want(StudyName::ImpactParameters) {
         let many = impactometer::study::identification::default_impacts(impacts * 2, 12);
