@@ -107,8 +107,7 @@ pub async fn replay(
         k = end;
     }
     let sent_ms = t0.elapsed().as_secs_f64() * 1e3;
-    // The answers to the last blocks, then a normal close; the server's close frame ends the
-    // reader (or 2 s without one).
+    // The answers to the last blocks, then a normal close; the server's close ends the reader.
     tokio::time::sleep(std::time::Duration::from_millis(200)).await;
     let _ = tx
         .send(Message::Close(Some(
@@ -128,18 +127,7 @@ pub async fn replay(
         n as f64 / fs * 1e3,
         closed.as_deref().unwrap_or("no close frame")
     );
-    if !lags.is_empty() {
-        lags.sort_by(f64::total_cmp);
-        let q = |p: f64| lags[((lags.len() - 1) as f64 * p).round() as usize] * 1e3;
-        eprintln!(
-            "latency from the triggering sample's due time ({} messages, blocks of {:.2} ms): median {:.3} ms, p99 {:.3} ms, max {:.3} ms",
-            lags.len(),
-            block as f64 / fs * 1e3,
-            q(0.5),
-            q(0.99),
-            q(1.0)
-        );
-    }
+    print_latencies(&mut lags, block as f64 / fs);
     Ok(())
 }
 
@@ -482,6 +470,24 @@ pub fn healthcheck(args: HealthcheckArgs) -> Result<(), String> {
             String::from_utf8_lossy(&head)
         ))
     }
+}
+
+/// The latencies' summary of a paced replay (ms): median, p99, largest.
+#[cfg(feature = "server")]
+fn print_latencies(lags: &mut [f64], block_s: f64) {
+    if lags.is_empty() {
+        return;
+    }
+    lags.sort_by(f64::total_cmp);
+    let q = |p: f64| lags[((lags.len() - 1) as f64 * p).round() as usize] * 1e3;
+    eprintln!(
+        "latency from the triggering sample's due time ({} messages, blocks of {:.2} ms): median {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+        lags.len(),
+        block_s * 1e3,
+        q(0.5),
+        q(0.99),
+        q(1.0)
+    );
 }
 
 #[cfg(feature = "server")]

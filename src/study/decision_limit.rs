@@ -104,7 +104,7 @@ fn inverse_if_informed(fisher: &DMatrix<f64>) -> Option<DMatrix<f64>> {
     let (lo, hi) = eig
         .iter()
         .fold((f64::INFINITY, 0.0f64), |(l, h), &e| (l.min(e), h.max(e)));
-    if !(lo > 1e-12 * hi) {
+    if lo.is_nan() || lo <= 1e-12 * hi {
         return None;
     }
     let inv = scaled.try_inverse()?;
