@@ -10,6 +10,7 @@
 //! not depend on that one).
 
 pub mod anytime;
+pub mod clipping;
 pub mod features;
 pub mod peak_to_peak;
 pub mod plausibility;

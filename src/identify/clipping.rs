@@ -1,0 +1,269 @@
+//! Over-range channels: a converter or amplifier driven past its range holds its extreme
+//! value while the signal is beyond it, so the trace shows a flat run at its maximum (or
+//! minimum). A smooth pulse's top is sharp: the samples within a small tolerance of its
+//! largest value are few, and how few follows from the top's curvature. The detector compares
+//! the run of samples within the tolerance of the extreme with the run a parabolic top of the
+//! same width would give; a clipped top is far longer.
+//!
+//! - **Tolerance**: the larger of twice the white-noise RMS (from the second differences) and
+//!   the channel's resolution (its smallest non-zero step between neighbouring samples: one
+//!   code of a quantised converter), so that equal neighbouring codes at the top of a slow
+//!   peak are expected, not flagged.
+//! - **Curvature**: read from the run of samples within `D` of the extreme, `D` a few percent
+//!   of the pulse's height (at least [`DEPTH_TOLERANCES`] tolerances): a parabolic top of
+//!   half-width `w` at depth `D` is `w sqrt(tol / D)` wide at depth `tol`.
+//! - **Verdict**: clipped when the run at the tolerance holds at least [`MIN_RUN`] samples and
+//!   more than [`RUN_FACTOR`] times (plus [`RUN_SLOP`] samples) what the curvature gives.
+//!
+//! Pure: no I/O. The door ([`crate::service::Service::identify_on`]) decides what a clipped
+//! channel means for the answer.
+
+use super::features::{noise_rms, TRIGGER_BASELINE};
+
+/// Fewest samples of a flat run called clipped.
+pub const MIN_RUN: usize = 5;
+/// How many times longer than a parabolic top's the run must be.
+pub const RUN_FACTOR: f64 = 2.5;
+/// Samples of slack on the expected run (quantisation and the run's ends).
+pub const RUN_SLOP: f64 = 3.0;
+/// The curvature depth, in tolerances (at least).
+pub const DEPTH_TOLERANCES: f64 = 20.0;
+/// The curvature depth, as a fraction of the pulse's height (at least).
+pub const DEPTH_FRACTION: f64 = 0.05;
+
+/// A flat run at a channel's extreme.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Clip {
+    /// First sample of the run.
+    pub first: usize,
+    /// Last sample of the run (inclusive).
+    pub last: usize,
+    /// The level the channel holds (the extreme, in the channel's unit).
+    pub level: f64,
+    /// `true` at the maximum, `false` at the minimum.
+    pub high: bool,
+    /// The run a smooth top of the same curvature would give (samples).
+    pub expected_run: f64,
+}
+
+impl Clip {
+    /// Samples in the run.
+    pub fn len(&self) -> usize {
+        self.last - self.first + 1
+    }
+
+    /// Never empty (a run holds its extreme).
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    /// The run as the door words it: samples, times at `fs` and the level.
+    pub fn describe(&self, fs: f64, unit: &str) -> String {
+        format!(
+            "clipped: {} samples {}..{} ({:.6}-{:.6} s) hold its {} {:.6} {unit} (a smooth top would hold it for about {:.0}): the channel was over-ranged",
+            self.len(),
+            self.first,
+            self.last,
+            self.first as f64 / fs,
+            self.last as f64 / fs,
+            if self.high { "maximum" } else { "minimum" },
+            self.level,
+            self.expected_run.max(1.0),
+        )
+    }
+}
+
+/// The channel's resolution: the code step of a quantised channel (its smallest non-zero
+/// step between neighbouring samples, when every step is a whole number of it), else 0.
+fn resolution(x: &[f64]) -> f64 {
+    let steps = || {
+        x.windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .filter(|d| *d > 0.0)
+    };
+    let q = steps().fold(f64::INFINITY, f64::min);
+    if !q.is_finite() {
+        return 0.0;
+    }
+    let whole = steps().all(|d| {
+        let k = d / q;
+        (k - k.round()).abs() < 1e-6 * k.max(1.0)
+    });
+    if whole {
+        q
+    } else {
+        0.0
+    }
+}
+
+/// The longest run of consecutive samples at or above `level`, of those containing a sample
+/// equal to `top` (first, last).
+fn run_at(x: &[f64], level: f64, top: f64) -> Option<(usize, usize)> {
+    let mut best: Option<(usize, usize)> = None;
+    let mut i = 0;
+    while i < x.len() {
+        if x[i] < level {
+            i += 1;
+            continue;
+        }
+        let start = i;
+        let mut has_top = false;
+        while i < x.len() && x[i] >= level {
+            has_top |= x[i] == top;
+            i += 1;
+        }
+        if has_top && best.is_none_or(|(a, b)| i - start > b - a + 1) {
+            best = Some((start, i - 1));
+        }
+    }
+    best
+}
+
+/// The flat run at the maximum of `x`, if it is longer than its top's curvature and the
+/// noise allow (see the module docs). `baseline` is the channel's resting level (the pulse's
+/// height is read from it).
+fn clipped_top(x: &[f64], baseline: f64, sigma: f64, res: f64) -> Option<Clip> {
+    let top = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let height = top - baseline;
+    let tol = (2.0 * sigma)
+        .max(res * (1.0 + 1e-9))
+        .max(1e-12 * top.abs().max(1.0));
+    if !(height.is_finite() && height > 10.0 * tol) {
+        return None;
+    }
+    let depth = (DEPTH_TOLERANCES * tol).max(DEPTH_FRACTION * height);
+    if depth >= 0.5 * height {
+        return None;
+    }
+    let (first, last) = run_at(x, top - tol, top)?;
+    let run = (last - first + 1) as f64;
+    if run < MIN_RUN as f64 {
+        return None;
+    }
+    let (a, b) = run_at(x, top - depth, top)?;
+    let wide = (b - a + 1) as f64;
+    let expected = wide * (tol / depth).sqrt();
+    (run > RUN_FACTOR * expected + RUN_SLOP).then_some(Clip {
+        first,
+        last,
+        level: top,
+        high: true,
+        expected_run: expected,
+    })
+}
+
+/// The median of the first [`TRIGGER_BASELINE`] samples: the resting level before the pulse
+/// (the trigger's own baseline).
+fn baseline(x: &[f64]) -> f64 {
+    let mut b = x[..TRIGGER_BASELINE.min(x.len())].to_vec();
+    b.sort_unstable_by(f64::total_cmp);
+    b[b.len() / 2]
+}
+
+/// A clipped channel's flat run at its maximum (and at its minimum too when `both_sides`):
+/// `None` for a channel whose extremes are as sharp as a smooth signal's. Non-finite samples
+/// or fewer than 16 samples: `None` (the trace's validation names those).
+pub fn detect(x: &[f64], both_sides: bool) -> Option<Clip> {
+    if x.len() < 16 || x.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    let sigma = noise_rms(x);
+    let res = resolution(x);
+    let base = baseline(x);
+    let high = clipped_top(x, base, sigma, res);
+    if high.is_some() || !both_sides {
+        return high;
+    }
+    let neg: Vec<f64> = x.iter().map(|v| -v).collect();
+    clipped_top(&neg, -base, sigma, res).map(|c| Clip {
+        level: -c.level,
+        high: false,
+        ..c
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// A half-sine pulse of `peak` over `width` samples after `pre` samples of baseline, with
+    /// Gaussian-ish noise of `noise` (RMS) and quantised to `lsb` when it is positive.
+    fn pulse(peak: f64, width: usize, noise: f64, lsb: f64, seed: u64) -> Vec<f64> {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        let pre = 200;
+        (0..pre + 2 * width)
+            .map(|i| {
+                let s = if (pre..pre + width).contains(&i) {
+                    peak * (std::f64::consts::PI * (i - pre) as f64 / width as f64).sin()
+                } else {
+                    0.0
+                };
+                let n: f64 = (0..4).map(|_| rng.random_range(-1.0..1.0)).sum::<f64>() * 0.866;
+                let v = s + noise * n;
+                if lsb > 0.0 {
+                    (v / lsb).round() * lsb
+                } else {
+                    v
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn smooth_pulses_are_not_clipped_noisy_or_quantised() {
+        for seed in 0..40u64 {
+            for width in [50, 200, 1000, 4000] {
+                for (noise, lsb) in [(10.0, 0.0), (0.0, 0.0), (0.0, 12.0), (3.0, 12.0), (0.0, 2.5)]
+                {
+                    let x = pulse(5000.0, width, noise, lsb, seed);
+                    assert_eq!(detect(&x, true), None, "w {width} n {noise} lsb {lsb}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn clipped_pulses_are_found_with_their_run() {
+        for seed in 0..40u64 {
+            for width in [50, 200, 1000, 4000] {
+                for frac in [0.6, 0.75, 0.9] {
+                    for (noise, lsb) in [(10.0, 0.0), (0.0, 0.0), (0.0, 12.0), (3.0, 12.0)] {
+                        let mut x = pulse(5000.0, width, noise, lsb, seed);
+                        let level = 5000.0 * frac;
+                        x.iter_mut().for_each(|v| *v = v.min(level));
+                        let c = detect(&x, false)
+                            .unwrap_or_else(|| panic!("w {width} f {frac} n {noise} lsb {lsb}"));
+                        assert!(c.high && c.level == level);
+                        // The run covers where the sine is above the level (within noise).
+                        let half = (width as f64 / std::f64::consts::PI) * frac.acos();
+                        assert!((c.len() as f64 - 2.0 * half).abs() < 0.2 * 2.0 * half + 4.0);
+                        assert!(c.first >= 200 && c.last < 200 + width);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_minimum_is_checked_when_asked_and_not_otherwise() {
+        let mut x: Vec<f64> = pulse(5000.0, 400, 5.0, 0.0, 7)
+            .iter()
+            .map(|v| -v)
+            .collect();
+        x.iter_mut().for_each(|v| *v = v.max(-3500.0));
+        let c = detect(&x, true).expect("clipped at the minimum");
+        assert!(!c.high && c.level == -3500.0);
+        assert_eq!(detect(&x, false), None);
+        assert!(c.describe(1e4, "m/s^2").contains("clipped"));
+    }
+
+    #[test]
+    fn flat_or_short_or_non_finite_channels_are_not_judged() {
+        assert_eq!(detect(&[1.0; 100], true), None);
+        assert_eq!(detect(&[1.0; 8], true), None);
+        let mut x = pulse(5000.0, 200, 10.0, 0.0, 1);
+        x[10] = f64::NAN;
+        assert_eq!(detect(&x, true), None);
+    }
+}
