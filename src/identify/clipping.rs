@@ -18,7 +18,9 @@
 //! Pure: no I/O. The door ([`crate::service::Service::identify_on`]) decides what a clipped
 //! channel means for the answer.
 
-use super::features::{noise_rms, TRIGGER_BASELINE};
+use super::features::{self, noise_rms, FeatureConfig, TRIGGER_BASELINE};
+use super::TraceInput;
+use crate::error::InvalidField;
 
 /// Fewest samples of a flat run called clipped.
 pub const MIN_RUN: usize = 5;
@@ -182,6 +184,82 @@ pub fn detect(x: &[f64], both_sides: bool) -> Option<Clip> {
     })
 }
 
+/// The force field's name (what the errors name).
+pub const FORCE_FIELD: &str = "force_n";
+/// The acceleration field's name.
+pub const ACCEL_FIELD: &str = "piston_acceleration_m_s2";
+
+/// What the trace's clipped channels mean for its identification ([`check_trace`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ClipCheck {
+    /// Runs past what the identification reads: excluded, each named.
+    pub warnings: Vec<String>,
+    /// Identify from the samples before this one (the first excluded run's start).
+    pub keep: Option<usize>,
+    /// The acceleration is clipped where the identification reads it: an error when the
+    /// answer rests on the acceleration (the door decides).
+    pub acceleration: Option<InvalidField>,
+}
+
+/// The sample the identification of `force` reads up to: the feature window's end after the
+/// trigger, over the second peak's horizon (peak-to-peak reads that far), plus the margin of
+/// [`features::samples_needed`]. The whole trace without a trigger.
+pub fn read_until(force: &[f64], fs: f64, cfg: &FeatureConfig) -> usize {
+    match features::trigger_index(force) {
+        Some(t) => features::samples_needed(t, fs, &features::second_peak_config(cfg)),
+        None => force.len(),
+    }
+}
+
+/// Checks the force (at its maximum) and the acceleration (at both extremes) for a clipped
+/// run ([`detect`]). A clipped force where the identification reads it is refused, naming
+/// the channel, the samples, their times and the level; a run after what the identification
+/// reads is excluded (the trace cut before it) and named in a warning.
+pub fn check_trace(input: &TraceInput, cfg: &FeatureConfig) -> Result<ClipCheck, InvalidField> {
+    let fs = input.sample_rate_hz;
+    let end = read_until(&input.force_n, fs, cfg);
+    let mut out = ClipCheck::default();
+    let excluded = |field: &str, c: &Clip, unit: &str| {
+        format!(
+            "{field}: {}; it lies after the {end} samples the identification reads, so samples {}.. were excluded",
+            c.describe(fs, unit),
+            c.first
+        )
+    };
+    if let Some(c) = detect(&input.force_n, false) {
+        if c.first < end {
+            return Err(InvalidField::new(
+                FORCE_FIELD,
+                format!(
+                    "{} inside the {end} samples the identification reads: the mass and velocity cannot be read from a clipped force (record within the force channel's range)",
+                    c.describe(fs, "N")
+                ),
+            ));
+        }
+        out.warnings.push(excluded(FORCE_FIELD, &c, "N"));
+        out.keep = Some(c.first);
+    }
+    if let Some(c) = input
+        .piston_acceleration_m_s2
+        .as_deref()
+        .and_then(|a| detect(a, true))
+    {
+        if c.first < end {
+            out.acceleration = Some(InvalidField::new(
+                ACCEL_FIELD,
+                format!(
+                    "{} inside the {end} samples the identification reads (record within the accelerometer's range)",
+                    c.describe(fs, "m/s^2")
+                ),
+            ));
+        } else {
+            out.warnings.push(excluded(ACCEL_FIELD, &c, "m/s^2"));
+            out.keep = Some(out.keep.map_or(c.first, |k| k.min(c.first)));
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -214,8 +292,13 @@ mod tests {
     fn smooth_pulses_are_not_clipped_noisy_or_quantised() {
         for seed in 0..40u64 {
             for width in [50, 200, 1000, 4000] {
-                for (noise, lsb) in [(10.0, 0.0), (0.0, 0.0), (0.0, 12.0), (3.0, 12.0), (0.0, 2.5)]
-                {
+                for (noise, lsb) in [
+                    (10.0, 0.0),
+                    (0.0, 0.0),
+                    (0.0, 12.0),
+                    (3.0, 12.0),
+                    (0.0, 2.5),
+                ] {
                     let x = pulse(5000.0, width, noise, lsb, seed);
                     assert_eq!(detect(&x, true), None, "w {width} n {noise} lsb {lsb}");
                 }
@@ -247,10 +330,7 @@ mod tests {
 
     #[test]
     fn the_minimum_is_checked_when_asked_and_not_otherwise() {
-        let mut x: Vec<f64> = pulse(5000.0, 400, 5.0, 0.0, 7)
-            .iter()
-            .map(|v| -v)
-            .collect();
+        let mut x: Vec<f64> = pulse(5000.0, 400, 5.0, 0.0, 7).iter().map(|v| -v).collect();
         x.iter_mut().for_each(|v| *v = v.max(-3500.0));
         let c = detect(&x, true).expect("clipped at the minimum");
         assert!(!c.high && c.level == -3500.0);

@@ -352,6 +352,30 @@ impl Service {
         if let Some(any) = &opts.anytime {
             Service::check_anytime(&opts.options, any)?;
         }
+        // A clipped channel is never answered as if it were whole: a force clipped where the
+        // identification reads it is refused naming the samples; a run after that is cut off
+        // and named (see `identify::clipping`).
+        let clips = if input.validate().is_ok() {
+            identify::clipping::check_trace(input, &map.features)?
+        } else {
+            identify::clipping::ClipCheck::default()
+        };
+        let cut;
+        let input = match clips.keep {
+            Some(k) => {
+                cut = TraceInput {
+                    sample_rate_hz: input.sample_rate_hz,
+                    force_n: input.force_n[..k].to_vec(),
+                    piston_acceleration_m_s2: input
+                        .piston_acceleration_m_s2
+                        .as_ref()
+                        .map(|a| a[..k.min(a.len())].to_vec()),
+                    initial_gauge_pressure_pa: input.initial_gauge_pressure_pa,
+                };
+                &cut
+            }
+            None => input,
+        };
         let identified = match &opts.anytime {
             Some(any) => identify::anytime::identify(input, map, any),
             None => identify::identify(input, map, &opts.options),
@@ -372,7 +396,11 @@ impl Service {
         // first 30 ms of contact): refused when the answer rests on it (peak-to-peak, or no
         // answer), a warning when the response map answered from the force alone.
         let mut unit_warnings = unit_warnings;
-        if let Some(e) = identify::plausibility::check_acceleration(input, &map.rig) {
+        unit_warnings.extend(clips.warnings);
+        let accel_doubt = clips
+            .acceleration
+            .or_else(|| identify::plausibility::check_acceleration(input, &map.rig));
+        if let Some(e) = accel_doubt {
             match &identified {
                 Ok(id) if id.method != identify::Method::PeakToPeak => unit_warnings.push(format!(
                     "{}: {} (the response map used only the force)",

@@ -15,6 +15,7 @@ mod calibrate_cli;
 mod calibration;
 mod calibration_api;
 mod cli;
+mod clipping;
 mod coverage;
 #[cfg(feature = "server")]
 mod deploy;
