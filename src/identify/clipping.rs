@@ -346,4 +346,41 @@ mod tests {
         x[10] = f64::NAN;
         assert_eq!(detect(&x, true), None);
     }
+
+    fn trace(force: Vec<f64>) -> TraceInput {
+        TraceInput {
+            sample_rate_hz: 50_000.0,
+            force_n: force,
+            piston_acceleration_m_s2: None,
+            initial_gauge_pressure_pa: None,
+        }
+    }
+
+    #[test]
+    fn a_clipped_force_in_the_read_window_is_refused_and_one_after_it_cut_off() {
+        let cfg = FeatureConfig::default();
+        let fs = 50_000.0;
+        // A clipped pulse where the identification reads: refused naming the field.
+        let mut x = pulse(5000.0, 400, 5.0, 0.0, 3);
+        x.iter_mut().for_each(|v| *v = v.min(4000.0));
+        let e = check_trace(&trace(x), &cfg).unwrap_err();
+        assert_eq!(e.field, FORCE_FIELD);
+        assert!(e.message.contains("clipped: ") && e.message.contains("4000"));
+        // A smooth first pulse, then a larger one clipped long after the window.
+        let mut x = pulse(3000.0, 400, 5.0, 0.0, 4);
+        let end = read_until(&x, fs, &cfg);
+        x.resize(end + 3000, 0.0);
+        let second = pulse(6000.0, 400, 5.0, 0.0, 5);
+        for (k, v) in second.iter().enumerate().skip(200).take(400) {
+            x[end + 1000 + k - 200] += v.min(4500.0);
+        }
+        let c = check_trace(&trace(x), &cfg).unwrap();
+        let keep = c.keep.expect("cut before the clipped run");
+        assert!(keep >= end && keep < end + 1400, "{keep} {end}");
+        assert!(c.warnings[0].starts_with(FORCE_FIELD) && c.warnings[0].contains("excluded"));
+        assert!(c.acceleration.is_none());
+        // Whole: nothing to say.
+        let c = check_trace(&trace(pulse(5000.0, 400, 5.0, 0.0, 6)), &cfg).unwrap();
+        assert_eq!(c, ClipCheck::default());
+    }
 }
