@@ -98,20 +98,20 @@ fn resolution(x: &[f64]) -> f64 {
     }
 }
 
-/// The longest run of consecutive samples at or above `level`, of those containing a sample
-/// equal to `top` (first, last).
-fn run_at(x: &[f64], level: f64, top: f64) -> Option<(usize, usize)> {
+/// The longest run of consecutive samples with `sign * x` at or above `level`, of those
+/// containing a sample equal to `top` (first, last).
+fn run_at(x: &[f64], sign: f64, level: f64, top: f64) -> Option<(usize, usize)> {
     let mut best: Option<(usize, usize)> = None;
     let mut i = 0;
     while i < x.len() {
-        if x[i] < level {
+        if sign * x[i] < level {
             i += 1;
             continue;
         }
         let start = i;
         let mut has_top = false;
-        while i < x.len() && x[i] >= level {
-            has_top |= x[i] == top;
+        while i < x.len() && sign * x[i] >= level {
+            has_top |= sign * x[i] == top;
             i += 1;
         }
         if has_top && best.is_none_or(|(a, b)| i - start > b - a + 1) {
@@ -121,11 +121,11 @@ fn run_at(x: &[f64], level: f64, top: f64) -> Option<(usize, usize)> {
     best
 }
 
-/// The flat run at the maximum of `x`, if it is longer than its top's curvature and the
-/// noise allow (see the module docs). `baseline` is the channel's resting level (the pulse's
-/// height is read from it).
-fn clipped_top(x: &[f64], baseline: f64, sigma: f64, res: f64) -> Option<Clip> {
-    let top = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+/// The flat run at the maximum of `sign * x` (`sign` 1 for the maximum of `x`, -1 for its
+/// minimum), if it is longer than its top's curvature and the noise allow (see the module
+/// docs). `baseline` is the resting level of `sign * x` (the pulse's height is read from it).
+fn clipped_top(x: &[f64], sign: f64, baseline: f64, sigma: f64, res: f64) -> Option<Clip> {
+    let top = x.iter().map(|v| sign * v).fold(f64::NEG_INFINITY, f64::max);
     let height = top - baseline;
     let tol = (2.0 * sigma)
         .max(res * (1.0 + 1e-9))
@@ -137,12 +137,12 @@ fn clipped_top(x: &[f64], baseline: f64, sigma: f64, res: f64) -> Option<Clip> {
     if depth >= 0.5 * height {
         return None;
     }
-    let (first, last) = run_at(x, top - tol, top)?;
+    let (first, last) = run_at(x, sign, top - tol, top)?;
     let run = (last - first + 1) as f64;
     if run < MIN_RUN as f64 {
         return None;
     }
-    let (a, b) = run_at(x, top - depth, top)?;
+    let (a, b) = run_at(x, sign, top - depth, top)?;
     let wide = (b - a + 1) as f64;
     let expected = wide * (tol / depth).sqrt();
     (run > RUN_FACTOR * expected + RUN_SLOP).then_some(Clip {
@@ -172,12 +172,11 @@ pub fn detect(x: &[f64], both_sides: bool) -> Option<Clip> {
     let sigma = noise_rms(x);
     let res = resolution(x);
     let base = baseline(x);
-    let high = clipped_top(x, base, sigma, res);
+    let high = clipped_top(x, 1.0, base, sigma, res);
     if high.is_some() || !both_sides {
         return high;
     }
-    let neg: Vec<f64> = x.iter().map(|v| -v).collect();
-    clipped_top(&neg, -base, sigma, res).map(|c| Clip {
+    clipped_top(x, -1.0, -base, sigma, res).map(|c| Clip {
         level: -c.level,
         high: false,
         ..c
