@@ -42,23 +42,36 @@
 //!
 //! dF/dM1 and dF/dV0 are forward differences of two more simulations (step 1e-3 of the
 //! value), dF/dt0 the model's own slope; the simulator samples at four times the trace's rate
-//! (at least 100 kHz), is filtered there (from 2 ms before contact) and read between its
-//! samples by cubics (Catmull-Rom).
+//! (at least 100 kHz) and is read at the trace's own instants by cubics (Catmull-Rom).
+//!
+//! Like with like: the model is filtered as the trace is, on the trace's grid from its first
+//! sample to its last, with the same filter at the same rate and the same extended ends (not
+//! at the simulator's rate: the bilinear filter's response differs with the rate, and the
+//! trace's end is extended by reflection where the model goes on). The last
+//! [`END_MARGIN_S`] is left out of the fit: the backward pass starts there from the
+//! reflection about the last sample, so one sample's noise moves a millisecond of the
+//! filtered trace. On noise-free traces of 120 held-out impacts (the velocity exact) the
+//! fitted mass is then within 0.005% of the truth (mean 0.001%); filtered at the
+//! simulator's rate it was off by up to 0.35% (mean 0.04%), a bias of a sigma at 1% noise.
 //!
 //! The covariance is the inverse of the normal matrix with s^2 the white-noise variance that
 //! the filtered residual amounts to (never below the baseline's): the filter passes the
 //! model's derivatives whole, so their information is that of the raw samples, and the
-//! stated sigma grows with what the model does not explain.
+//! stated sigma grows with what the model does not explain. Where the cost along the valley
+//! (the hops, the contact instant and offset re-fitted at each: the profile of the lead
+//! quantity) rises slower than the curvature at the minimum says, the profile's width is the
+//! sigma (a rise of 1 at one sigma), the others keeping their regression on it: a strongly
+//! nonlinear response (a violent stroke) ripples the cost, and the curvature alone then
+//! stated 0.014-0.03% where the error was 0.1-0.3%.
 //!
 //! Measured (`analysis::known` tests, 60 held-out impacts per seed at 1% noise, a 0.3% light
-//! gate): mass error mean 0.15% / 0.14% against the identification's 1.00% / 0.89% (6.9x,
-//! 6.4x), 2-sigma coverage 92% / 85%. The misses are impacts whose stroke is violent (a low
-//! charge, a heavy fast mass): the model's response to the mass is then so steep that its
-//! linearisation states a sigma of 0.03-0.04% where the error is 0.4-1%.
+//! gate): mass error mean 0.16% / 0.14% / 0.17% against the identification's 1.00% / 0.89% /
+//! 0.81% (6.1x, 6.2x, 4.6x), 2-sigma coverage 95% / 92% / 93% (seeds 20,261,217, the one
+//! it was developed on, 4,712,026 and 88,172,635); an exact velocity: 0.13%, coverage 92%.
 //!
 //! Limits: the fit is the rig's model's answer, so it is as right as the map's rig is for the
 //! lab's (the fit verdict says so); the valve is taken closed throughout the trace; the cost
-//! is 60-100 simulations of the trace (about 0.1 s in a release build for a 50 ms trace at
+//! is 90-140 simulations of the trace (about 0.15 s in a release build for a 50 ms trace at
 //! 50 kHz; [`WaveformFit::simulations`] counts them), paid only when a quantity is known.
 
 use nalgebra::{DMatrix, DVector};
@@ -76,6 +89,10 @@ pub const MAX_WINDOW_S: f64 = 0.15;
 pub const MAX_ITERATIONS: usize = 25;
 /// The filter applied to the trace and the model alike (see the module docs).
 const LOWPASS: Cfc = Cfc::Cfc1000;
+/// The last stretch of the filtered trace left out of the fit (s): there the filter's
+/// backward pass starts from the trace's end, extended by reflection about its last sample,
+/// so one sample's noise moves a whole millisecond of the filtered trace.
+const END_MARGIN_S: f64 = 2e-3;
 /// Zeros before contact in the model, so that the filter's response before contact is there.
 const PRE_S: f64 = 2e-3;
 /// Relative hops along the valley tried after the descent (see [`fit`]), each way.
@@ -191,6 +208,7 @@ struct Problem<'a> {
     /// The window [i0, i1) fitted, and the trace's samples [0, i_end) filtered.
     i0: usize,
     i1: usize,
+    i_end: usize,
     y: Vec<f64>,
     /// The model's sampling rate (Hz) and duration from contact (s).
     fine: f64,
@@ -205,6 +223,37 @@ struct Problem<'a> {
     simulations: std::cell::Cell<usize>,
 }
 
+/// The cost along the valley around a point: the lead quantity (0 mass, 1 velocity; `None`
+/// when neither is fitted), the cost at the point, and per hop its distance in the lead
+/// quantity, the point reached and its cost.
+struct Profile {
+    lead: Option<usize>,
+    at: f64,
+    hops: Vec<(f64, [f64; 4], f64)>,
+}
+
+impl Profile {
+    /// The lowest hop, when it is lower than the point.
+    fn lower(&self) -> Option<[f64; 4]> {
+        self.hops
+            .iter()
+            .filter(|h| h.2 < self.at)
+            .min_by(|a, b| a.2.total_cmp(&b.2))
+            .map(|h| h.1)
+    }
+
+    /// The lead quantity's 1-sigma as the profile's envelope says it: the widest of
+    /// h / sqrt(cost rise) over the hops (a rise of 1 at one sigma, Wilks), a rise below 1
+    /// counted as 1. For a quadratic cost every hop gives the linearised sigma; where the
+    /// cost is rippled or flat beyond the curvature at the minimum, wider.
+    fn sigma(&self) -> Option<f64> {
+        self.hops
+            .iter()
+            .map(|(h, _, c)| h / (c - self.at).max(1.0).sqrt())
+            .reduce(f64::max)
+    }
+}
+
 /// Which of (m, v, t0, c) are fitted, and their current values.
 struct State {
     theta: [f64; 4],
@@ -212,20 +261,27 @@ struct State {
 }
 
 impl Problem<'_> {
-    /// The model's force at the model's own sampling, from PRE_S before contact, filtered
-    /// there.
+    /// The model's force at the model's own sampling, from PRE_S before contact (unfiltered:
+    /// [`Problem::predict`] samples it on the trace's grid and filters it there, as the trace).
     fn model(&self, m: f64, v: f64) -> Result<Vec<f64>, String> {
         self.simulations.set(self.simulations.get() + 1);
         let mut x = vec![0.0; (PRE_S * self.fine).round() as usize];
         x.extend(model_force(self.rig, m, v, self.fine, self.dur)?);
-        cfc::filter(&x, self.fine, LOWPASS).map_err(|e| e.message)
+        Ok(x)
     }
 
-    /// The filtered model at the window's sample instants for contact at t0, and its slope.
+    /// The model as the trace's chain delivers it for contact at t0, and its slope, at the
+    /// window's samples: the model read at the trace's instants from its first sample to the
+    /// last one filtered (`i_end`), filtered there with the trace's own filter (the same
+    /// rate, the same ends), then cut to the window. Like with like: the filter's response
+    /// at the trace's rate and its end effects are the trace's.
     fn predict(&self, model: &[f64], t0: f64) -> Result<(Vec<f64>, Vec<f64>), String> {
-        Ok((self.i0..self.i1)
+        let (f, d): (Vec<f64>, Vec<f64>) = (0..self.i_end)
             .map(|i| read(model, self.fine, i as f64 / self.fs - t0 + PRE_S))
-            .unzip())
+            .unzip();
+        let lf = |x: &[f64]| cfc::filter(x, self.fs, LOWPASS).map_err(|e| e.message);
+        let (f, d) = (lf(&f)?, lf(&d)?);
+        Ok((f[self.i0..self.i1].to_vec(), d[self.i0..self.i1].to_vec()))
     }
 
     /// A stated quantity with a sigma (an exact one is held, not weighed).
@@ -325,28 +381,28 @@ impl Problem<'_> {
         Ok((th, self.cost(&th, model)?))
     }
 
-    /// A point of lower cost than `st`'s among the hops along the valley of the fitted
-    /// quantities (the mass, or the velocity when the mass is held; the other one moved along
-    /// their regression in the covariance `normal`^-1), each with the contact instant and
-    /// offset re-fitted; `None` when no hop is lower.
-    fn hop(
-        &self,
-        st: &State,
-        normal: &DMatrix<f64>,
-        base: &[f64],
-    ) -> Result<Option<[f64; 4]>, String> {
+    /// The hops along the valley of the fitted quantities from `st` (the mass, or the
+    /// velocity when the mass is held; the other one moved along their regression in the
+    /// covariance `normal`^-1), each with the contact instant and offset re-fitted.
+    fn hop(&self, st: &State, normal: &DMatrix<f64>, base: &[f64]) -> Result<Profile, String> {
         let pos = |j: usize| st.free.iter().position(|&f| f == j);
         let (lead, other) = match (pos(0), pos(1)) {
             (Some(a), b) => (0, b.map(|b| (1, a, b))),
             (None, Some(_)) => (1, None),
-            (None, None) => return Ok(None),
+            (None, None) => {
+                return Ok(Profile {
+                    lead: None,
+                    at: self.cost(&st.theta, base)?,
+                    hops: Vec::new(),
+                })
+            }
         };
         let cov = normal.clone().try_inverse();
         let slope = match (other, &cov) {
             (Some((_, a, b)), Some(c)) if c[(a, a)] > 0.0 => c[(b, a)] / c[(a, a)],
             _ => 0.0,
         };
-        let mut best = (self.cost(&st.theta, base)?, None);
+        let mut hops = Vec::with_capacity(2 * HOPS.len());
         for h in HOPS {
             for sign in [-1.0, 1.0] {
                 let mut th = st.theta;
@@ -359,12 +415,14 @@ impl Problem<'_> {
                     continue;
                 }
                 let (th, c) = self.align(th, &self.model(th[0], th[1])?)?;
-                if c < best.0 {
-                    best = (c, Some(th));
-                }
+                hops.push((dx.abs(), th, c));
             }
         }
-        Ok(best.1)
+        Ok(Profile {
+            lead: Some(lead),
+            at: self.cost(&st.theta, base)?,
+            hops,
+        })
     }
 
     /// The Gauss-Newton normal equations at `st` (sample weights 1/noise2, the priors added).
@@ -415,14 +473,16 @@ pub fn fit(input: &TraceInput, rig: &Rig, start: &FitStart) -> Result<WaveformFi
     let fs = input.sample_rate_hz;
     let i0 = ((start.onset_s - 1e-3) * fs).max(0.0).floor() as usize;
     let i_end = (i0 + (MAX_WINDOW_S * fs) as usize).min(input.force_n.len());
-    if i_end < i0 + 20 {
+    let i_last = i_end.saturating_sub((END_MARGIN_S * fs).ceil() as usize);
+    if i_last < i0 + 20 {
         return Err("fewer than 20 samples after the onset".into());
     }
     let mut pb = Problem {
         rig,
         fs,
         i0,
-        i1: i_end,
+        i1: i_last,
+        i_end,
         y: cfc::filter(&input.force_n[..i_end], fs, LOWPASS).map_err(|e| e.message)?,
         fine: (4.0 * fs).clamp(100_000.0, 1_000_000.0),
         dur: i_end as f64 / fs - (start.onset_s - 2e-3).max(0.0),
@@ -455,24 +515,27 @@ pub fn fit(input: &TraceInput, rig: &Rig, start: &FitStart) -> Result<WaveformFi
     let mut window = FIRST_WINDOW_S;
     let mut iterations = 0;
     let (mut normal, mut base) = loop {
-        pb.i1 = (i0 + ((window + 1e-3) * fs) as usize).min(i_end);
+        pb.i1 = (i0 + ((window + 1e-3) * fs) as usize).min(i_last);
         let (k, normal, base) = pb.descend(&mut st)?;
         iterations += k;
-        if pb.i1 >= i_end {
+        if pb.i1 >= i_last {
             break (normal, base);
         }
         window *= 2.0;
     };
     // Neighbouring minima: hop along the valley and descend again from a lower cost.
-    for _ in 0..HOP_ROUNDS {
-        let Some(theta) = pb.hop(&st, &normal, &base)? else {
-            break;
+    let mut rounds = 0;
+    let profile = loop {
+        let profile = pb.hop(&st, &normal, &base)?;
+        let Some(theta) = profile.lower().filter(|_| rounds < HOP_ROUNDS) else {
+            break profile;
         };
+        rounds += 1;
         st.theta = theta;
         let (k, n, b) = pb.descend(&mut st)?;
         iterations += k;
         (normal, base) = (n, b);
-    }
+    };
     let rss = pb.rss(&st.theta, &base)?;
     let n = (pb.i1 - i0) as f64;
     // The filtered residual's variance, as the white noise that would leave it (the filter
@@ -487,10 +550,29 @@ pub fn fit(input: &TraceInput, rig: &Rig, start: &FitStart) -> Result<WaveformFi
             info[(k, k)] += (1.0 - pb.noise2 / s2) / p.sigma.powi(2);
         }
     }
-    let cov = info
+    let mut cov = info
         .try_inverse()
         .ok_or("the fit's information matrix is singular")?;
     let pos = |j: usize| st.free.iter().position(|&f| f == j);
+    // Where the profile along the valley is wider than the curvature at the minimum says,
+    // its width is the lead quantity's sigma; the others keep their regression on it (a
+    // rank-one widening of the covariance along the valley).
+    let scale = pb.noise2 / s2;
+    let widened = Profile {
+        hops: profile
+            .hops
+            .iter()
+            .map(|&(h, th, c)| (h, th, profile.at + (c - profile.at) * scale))
+            .collect(),
+        ..profile
+    };
+    if let (Some(l), Some(sl)) = (widened.lead.and_then(pos), widened.sigma()) {
+        let cll = cov[(l, l)];
+        if cll > 0.0 && sl * sl > cll {
+            let b = cov.column(l) / cll;
+            cov += (sl * sl - cll) * &b * b.transpose();
+        }
+    }
     let var = |j: usize| pos(j).map_or(0.0, |k| cov[(k, k)].max(0.0));
     let (sm, sv) = (var(0).sqrt(), var(1).sqrt());
     let cross = match (pos(0), pos(1)) {
