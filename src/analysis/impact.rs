@@ -418,7 +418,15 @@ pub fn analyse(input: &AnalysisInput) -> Result<ImpactAnalysis, InvalidField> {
         kp,
         peak,
         kd,
-    } = scan(&force[k0..], offset, dt, (m, v0), sigma_raw, fs)?;
+    } = scan(
+        &force[k0..],
+        offset,
+        dt,
+        (m, v0),
+        sigma_raw,
+        fs,
+        input.curves,
+    )?;
     let t_of = |k: usize| h.t(k);
     let contact_ended = end.is_some();
     let ke = end.unwrap_or(n - k0 - 1);

@@ -20,7 +20,10 @@ pub(super) struct Histories<'a> {
     /// The running sums of the force as given (before its offset is subtracted):
     /// X_k = x_0 + ... + x_k and Y_k = X_0 + ... + X_k, up to the last sample read.
     xs: Vec<f64>,
+    /// Y at every sample up to the last read (the curves wanted), else only at the samples
+    /// the scan reports (sample, Y).
     ys: Vec<f64>,
+    kept: Vec<(usize, f64)>,
 }
 
 impl Histories<'_> {
@@ -29,7 +32,21 @@ impl Histories<'_> {
     /// J_k = c (2 Q_k - I_k), Q_k = I_0 + ... + I_k = c (2 (S_0 + ... + S_k) - (k + 1) f_0 - S_k),
     /// where S_0 + ... + S_k = Y_k - o (k + 1)(k + 2) / 2 and c = dt / 2.
     pub(super) fn integrals(&self, k: usize) -> (f64, f64) {
-        let (x, y) = (self.xs[k], self.ys[k]);
+        let y = match self.ys.get(k) {
+            Some(&y) => y,
+            None => {
+                self.kept
+                    .iter()
+                    .find(|s| s.0 == k)
+                    .expect("the scan keeps Y at every sample it reports")
+                    .1
+            }
+        };
+        self.integrals_xy(k, self.xs[k], y)
+    }
+
+    /// [`Histories::integrals`] from X_k and Y_k.
+    fn integrals_xy(&self, k: usize, x: f64, y: f64) -> (f64, f64) {
         let (o, c, kf) = (self.offset, 0.5 * self.dt, k as f64);
         let (f0, fk) = (self.force[0] - o, self.force[k] - o);
         let s = x - (kf + 1.0) * o;
@@ -37,6 +54,12 @@ impl Histories<'_> {
         let sum_s = y - o * (kf + 1.0) * (kf + 2.0) / 2.0;
         let q = c * (2.0 * sum_s - (kf + 1.0) * f0 - s);
         (i, c * (2.0 * q - i))
+    }
+
+    /// The deflection at sample `k` with Y_k given (the scan's own, before it keeps it).
+    fn defl_with(&self, k: usize, y: f64) -> f64 {
+        let (g, t) = (GRAVITY_M_S2, self.t(k));
+        self.v0 * t + 0.5 * g * t * t - self.integrals_xy(k, self.xs[k], y).1 / self.m
     }
 
     /// The impulse I_k at sample `k`.
@@ -110,6 +133,55 @@ pub(super) struct Scan<'a> {
     pub(super) kd: usize,
 }
 
+/// The running sums X_k = x_0 + ... + x_k of `x`, four samples a step: within a step the
+/// partial sums are independent of the chain, so the chain of additions carries one addition
+/// per four samples (the rounding differs from the sample-by-sample sums by a few ulps).
+fn running_sums(x: &[f64]) -> Vec<f64> {
+    let mut xs = Vec::with_capacity(x.len());
+    let mut cx = 0.0;
+    let mut blocks = x.chunks_exact(4);
+    for b in &mut blocks {
+        let s2 = b[0] + b[1];
+        let s3 = s2 + b[2];
+        let s4 = s3 + b[3];
+        xs.extend_from_slice(&[cx + b[0], cx + s2, cx + s3, cx + s4]);
+        cx += s4;
+    }
+    for &v in blocks.remainder() {
+        cx += v;
+        xs.push(cx);
+    }
+    xs
+}
+
+/// The sum of `x`, four running sums (Y_k from the X's: Y_k = X_0 + ... + X_k).
+fn four_lane_sum(x: &[f64]) -> f64 {
+    let mut s = [0.0; 4];
+    let mut blocks = x.chunks_exact(4);
+    for b in &mut blocks {
+        for j in 0..4 {
+            s[j] += b[j];
+        }
+    }
+    (s[0] + s[1]) + (s[2] + s[3]) + blocks.remainder().iter().sum::<f64>()
+}
+
+/// The largest of `x` (not empty, finite): four running maxima, so that no chain of
+/// comparisons runs through every sample.
+fn largest(x: &[f64]) -> f64 {
+    let mut m = [f64::NEG_INFINITY; 4];
+    let mut blocks = x.chunks_exact(4);
+    for b in &mut blocks {
+        for j in 0..4 {
+            m[j] = if b[j] > m[j] { b[j] } else { m[j] };
+        }
+    }
+    let tail = blocks.remainder().iter().copied();
+    m.into_iter()
+        .chain(tail)
+        .fold(f64::NEG_INFINITY, |a, b| if b > a { b } else { a })
+}
+
 /// The pass over the force from contact (`force`, before its offset is subtracted): the end
 /// of contact, the peak force and the largest deflection up to it. First the two running
 /// sums (X_k and Y_k, [`Histories`]) over the whole stretch, two independent chains of
@@ -120,8 +192,7 @@ pub(super) struct Scan<'a> {
 /// smoothed noise. The largest deflection is looked for where the deflection stops rising: its
 /// step from sample k - 1 to k is exactly (dt / 2)(v_{k-1} + v_k) (the trapezoids), so only
 /// where that sum changes sign is the deflection evaluated. Nothing after the end of contact
-/// is reported. `curves` is not needed here (every sample's sums are kept); it is the
-/// caller's.
+/// is reported. Y is kept at every sample read when `curves`, else where it is reported.
 pub(super) fn scan<'a>(
     force: &'a [f64],
     offset: f64,
@@ -129,6 +200,7 @@ pub(super) fn scan<'a>(
     (m, v0): (f64, f64),
     sigma_raw: f64,
     fs: f64,
+    curves: bool,
 ) -> Result<Scan<'a>, InvalidField> {
     let len = force.len();
     let half = ((1e-4 * fs).round() as usize).max(1);
@@ -136,59 +208,62 @@ pub(super) fn scan<'a>(
     let sigma_s = sigma_raw / (width as f64).sqrt();
     let floor = 5.0 * sigma_s;
     let o = offset;
-    let (mut xs, mut ys) = (Vec::with_capacity(len), Vec::with_capacity(len));
-    let (mut x, mut y) = (0.0, 0.0);
-    for &xk in force {
-        x += xk;
-        y += x;
-        xs.push(x);
-        ys.push(y);
-    }
-    let h = Histories {
+    let xs = running_sums(force);
+    let mut h = Histories {
         force,
         offset,
         dt,
         m,
         v0,
         xs,
-        ys,
+        ys: Vec::with_capacity(if curves { len } else { 0 }),
+        kept: Vec::with_capacity(4),
     };
-    let xs = &h.xs;
+    let xs = &h.xs[..];
     // v_k = v0 + g k dt - I_k / m with I_k = (dt / 2)(2 X_k - x_k - x_0 - 2 k o).
     let b = 0.5 * dt / m;
     let (slope, intercept) = (GRAVITY_M_S2 * dt + 2.0 * b * o, v0 + b * force[0]);
     let vel = |k: usize| intercept + k as f64 * slope - b * (2.0 * xs[k] - force[k]);
-    // The smoothed force in the units of the force as given (its offset added back), so the
-    // comparisons need no subtraction per sample: the window [k - half, k + half] cut to the
-    // trace, its sum a difference of two X's.
-    let mean = |k: usize| {
+    // The end of contact. The smoothed force in the units of the force as given (its offset
+    // added back), so the comparisons need no subtraction per sample: the window
+    // [k - half, k + half] cut to the trace, its sum a difference of two X's; inside the
+    // trace a division saved.
+    let cut = |k: usize| {
         let hi = (k + half).min(len - 1);
         let sum = xs[hi] - if k > half { xs[k - half - 1] } else { 0.0 };
         sum / (hi + 1 - k.saturating_sub(half)) as f64
     };
+    let inv_width = 1.0 / width as f64;
+    let inner = (half + 1)..len.saturating_sub(half).max(half + 1);
     let rises_raw = 8.0 * sigma_s + o;
     let (mut run_max, mut threshold_raw) = (f64::NEG_INFINITY, floor + o);
-    let (mut peak_raw, mut kp) = (f64::NEG_INFINITY, 0);
-    let (mut d_max, mut kd) = (0.0, 0); // d_0
-    let (mut v_prev, mut rising) = (v0, true);
+    // The largest deflection, in the same walk: where the step (dt / 2)(v_{k-1} + v_k)
+    // turns from rising to not (a local maximum at k - 1), and the last sample read if still
+    // rising there. Y runs along (kept where it is reported).
+    let (mut d_max, mut kd, mut y_kd) = (0.0, 0, 0.0); // d_0
+    let (mut v_prev, mut rising, mut y) = (v0, true, 0.0);
     let mut end = None;
-    for (k, &xk) in force.iter().enumerate() {
-        let better = xk > peak_raw;
-        peak_raw = if better { xk } else { peak_raw };
-        kp = if better { k } else { kp };
-        let v = vel(k);
-        if k > 0 {
-            // The deflection rose into sample k - 1 and does not into k: a local maximum.
-            let up = v_prev + v > 0.0;
-            if rising && !up {
-                let d = h.defl(k - 1);
-                if d > d_max {
-                    (d_max, kd) = (d, k - 1);
-                }
-            }
-            rising = up;
+    let mut ys = std::mem::take(&mut h.ys);
+    for k in 0..len {
+        let y_prev = y;
+        y += xs[k];
+        if curves {
+            ys.push(y);
         }
-        let mean = mean(k);
+        let mean = if inner.contains(&k) {
+            (xs[k + half] - xs[k - half - 1]) * inv_width
+        } else {
+            cut(k)
+        };
+        let v = vel(k);
+        let up = v_prev + v > 0.0;
+        if rising && !up && k > 0 {
+            let d = h.defl_with(k - 1, y_prev);
+            if d > d_max {
+                (d_max, kd, y_kd) = (d, k - 1, y_prev);
+            }
+        }
+        (rising, v_prev) = (up || k == 0, v);
         if mean > run_max {
             run_max = mean;
             threshold_raw = (0.01 * (mean - o)).max(floor) + o;
@@ -196,13 +271,18 @@ pub(super) fn scan<'a>(
             end = Some(k);
             break;
         }
-        v_prev = v;
     }
     let last = end.unwrap_or(len - 1);
-    // Still rising at the last sample read: it is a candidate too.
-    if rising && last > 0 && h.defl(last) > d_max {
-        kd = last;
+    // The peak up to the end of contact: the first sample of the largest force.
+    let read = &force[..=last];
+    let peak_raw = largest(read);
+    let kp = read.iter().position(|&f| f == peak_raw).unwrap_or(0);
+    if rising && last > 0 && h.defl_with(last, y) > d_max {
+        (kd, y_kd) = (last, y);
     }
+    let y_kp = four_lane_sum(&h.xs[..=kp]);
+    h.ys = ys;
+    h.kept.extend([(kd, y_kd), (last, y), (kp, y_kp)]);
     if !(run_max > rises_raw && run_max - o > 0.0) {
         return Err(InvalidField::new(
             "force_n",
@@ -220,4 +300,39 @@ pub(super) fn scan<'a>(
         peak: peak_raw - o,
         kd,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The four-a-step sums equal the sample-by-sample ones to rounding, for every length
+    /// around the step (the remainder); the largest is the first maximum's value.
+    #[test]
+    fn running_sums_and_largest_equal_the_plain_loops() {
+        let mut state = 12_345u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1);
+            (state >> 11) as f64 / (1u64 << 53) as f64 * 2000.0 - 500.0
+        };
+        for n in 1..40 {
+            let x: Vec<f64> = (0..n).map(|_| next()).collect();
+            let xs = running_sums(&x);
+            let (mut cx, mut cy) = (0.0, 0.0);
+            for k in 0..n {
+                cx += x[k];
+                cy += cx;
+                assert!(
+                    (xs[k] - cx).abs() <= 1e-12 * (1.0 + cx.abs()),
+                    "X_{k} of {n}"
+                );
+                let y = four_lane_sum(&xs[..=k]);
+                assert!((y - cy).abs() <= 1e-11 * (1.0 + cy.abs()), "Y_{k} of {n}");
+            }
+            let plain = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            assert_eq!(largest(&x), plain, "{n}");
+        }
+    }
 }
