@@ -49,9 +49,15 @@ pub struct Metrics {
     mqtt: [AtomicU64; MQTT_EVENTS.len()],
 }
 
-/// What the broker entrance counts: connections made, connections lost or refused, messages
+/// What the broker entrance counts: connections made, connections lost or refused (of which
+/// `tls_errors` for a TLS cause: unknown CA, name mismatch, certificate required), messages
 /// not published because the client's queue was full.
-const MQTT_EVENTS: [&str; 3] = ["connected", "connection_errors", "dropped_out"];
+const MQTT_EVENTS: [&str; 4] = [
+    "connected",
+    "connection_errors",
+    "tls_errors",
+    "dropped_out",
+];
 
 /// What became of a valve command given to the webhook (`retried` counts attempts after a
 /// command's first).
@@ -323,7 +329,7 @@ impl Metrics {
         }
         let _ = writeln!(
             s,
-            "# HELP impactometer_mqtt_events_total The broker entrance: connections made, connections lost or refused, messages dropped because the client's queue was full."
+            "# HELP impactometer_mqtt_events_total The broker entrance: connections made, connections lost or refused (tls_errors: of which TLS was the cause), messages dropped because the client's queue was full."
         );
         let _ = writeln!(s, "# TYPE impactometer_mqtt_events_total counter");
         for (k, n) in MQTT_EVENTS.iter().zip(&self.mqtt) {

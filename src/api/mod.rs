@@ -20,6 +20,7 @@ pub mod mqtt;
 pub mod request;
 pub mod serve;
 pub mod stream;
+pub mod tls;
 pub mod valve_webhook;
 pub mod web;
 

@@ -17,6 +17,12 @@
 //! least once: the valve command's id makes a duplicate harmless), estimates and contact
 //! events at 0 (the next estimate supersedes them).
 //!
+//! TLS: `mqtts://` connects through rustls (ring provider), the broker's certificate checked
+//! against the CA the CLI read (`--mqtt-ca`, else the system's bundle) and its name against the
+//! URL's host; a client certificate is shown when given (`--mqtt-cert`, `--mqtt-key`). A
+//! handshake that fails is a connection error like any other (logged with its cause, counted
+//! as `connection_errors` and `tls_errors`), retried with the same backoff.
+//!
 //! The broker going away does not stop the service: the event loop reconnects with
 //! exponential backoff (100 ms doubling to 5 s) and subscribes again; streams keep their
 //! state while it does, and a publisher that re-publishes its start message (retained) starts
@@ -29,7 +35,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
-use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
+use rumqttc::{AsyncClient, ConnectionError, Event, MqttOptions, Packet, QoS};
 use tokio::sync::mpsc;
 
 use super::error::ApiError;
@@ -65,21 +71,25 @@ pub struct MqttConfig {
     pub prefix: String,
     /// MQTT keep-alive.
     pub keep_alive: Duration,
+    /// `mqtts://`: the connection is TLS, with [`Self::tls`].
+    pub secure: bool,
+    /// The TLS client (trusted CA, client certificate), built by the CLI from its files.
+    pub tls: Option<Arc<rustls::ClientConfig>>,
 }
 
 impl MqttConfig {
-    /// `mqtt://[user[:password]@]host[:port]` (`tcp://` too); `mqtts://` is refused: this build
-    /// has no TLS client.
+    /// `mqtt://[user[:password]@]host[:port]` (`tcp://` too, port 1883) or `mqtts://` (`ssl://`,
+    /// port 8883: TLS, [`Self::tls`] to be set).
     pub fn parse(url: &str) -> Result<Self, String> {
         let bad = |why: &str| format!("--mqtt {url}: {why}");
-        let rest = match url.split_once("://") {
-            Some(("mqtt" | "tcp", rest)) => rest,
-            Some(("mqtts" | "ssl", _)) => {
+        let (secure, rest) = match url.split_once("://") {
+            Some(("mqtt" | "tcp", rest)) => (false, rest),
+            Some(("mqtts" | "ssl", rest)) => (true, rest),
+            _ => {
                 return Err(bad(
-                    "TLS is not built in: run the broker's TLS listener for the DAQ side and a plain listener on the loopback for the service",
+                    "accepted mqtt://[user[:password]@]host[:port] or mqtts://... (TLS)",
                 ))
             }
-            _ => return Err(bad("accepted mqtt://[user[:password]@]host[:port]")),
         };
         let rest = rest.trim_end_matches('/');
         let (auth, hostport) = match rest.rsplit_once('@') {
@@ -92,7 +102,7 @@ impl MqttConfig {
                 p.parse::<u16>()
                     .map_err(|_| bad("the port is not a number in [0, 65535]"))?,
             ),
-            None => (hostport, 1883),
+            None => (hostport, if secure { 8883 } else { 1883 }),
         };
         if host.is_empty() || host.contains('/') {
             return Err(bad("no host"));
@@ -112,6 +122,8 @@ impl MqttConfig {
             client_id: format!("impactometer-{}", std::process::id()),
             prefix: "impactometer".into(),
             keep_alive: Duration::from_secs(5),
+            secure,
+            tls: None,
         })
     }
 
@@ -125,7 +137,25 @@ impl MqttConfig {
         if let Some(u) = &self.user {
             o.set_credentials(u.clone(), self.password.clone().unwrap_or_default());
         }
+        if let (true, Some(tls)) = (self.secure, &self.tls) {
+            o.set_transport(rumqttc::Transport::tls_with_config(
+                rumqttc::TlsConfiguration::Rustls(tls.clone()),
+            ));
+        }
         o
+    }
+}
+
+/// The TLS cause of a lost or refused connection, if TLS is the cause (an unknown CA, a name
+/// the certificate does not carry, the broker's alert that a client certificate is required).
+fn tls_cause(e: &ConnectionError) -> Option<String> {
+    use rumqttc::TlsError;
+    match e {
+        ConnectionError::Tls(TlsError::Io(io)) | ConnectionError::Io(io) => {
+            super::tls::cause(io).map(|t| t.to_string())
+        }
+        ConnectionError::Tls(t) => Some(t.to_string()),
+        _ => None,
     }
 }
 
@@ -187,6 +217,11 @@ impl Out {
 
 /// Runs the broker entrance until the server stops: connects, subscribes, reconnects.
 pub async fn run(state: Arc<AppState>, config: MqttConfig) {
+    if config.secure && config.tls.is_none() {
+        state.metrics.mqtt("tls_errors");
+        tracing::error!(host = %config.host, "mqtts:// without a TLS configuration: the broker entrance does not start");
+        return;
+    }
     let (client, mut events) = AsyncClient::new(config.options(), REQUEST_QUEUE);
     // Small messages that matter now: no Nagle delay on the decisions.
     let mut net = rumqttc::NetworkOptions::new();
@@ -255,7 +290,12 @@ pub async fn run(state: Arc<AppState>, config: MqttConfig) {
             Ok(_) => {}
             Err(e) => {
                 state.metrics.mqtt("connection_errors");
-                tracing::warn!(error = %e, retry_in_ms = backoff.as_millis() as u64, "MQTT broker connection lost");
+                if let Some(why) = tls_cause(&e) {
+                    state.metrics.mqtt("tls_errors");
+                    tracing::warn!(error = %e, tls = %why, retry_in_ms = backoff.as_millis() as u64, "MQTT broker: TLS failed");
+                } else {
+                    tracing::warn!(error = %e, retry_in_ms = backoff.as_millis() as u64, "MQTT broker connection lost");
+                }
                 tokio::select! {
                     _ = tokio::time::sleep(backoff) => {}
                     _ = &mut stopping => break,
@@ -398,7 +438,18 @@ mod tests {
         );
         let c = MqttConfig::parse("tcp://127.0.0.1").unwrap();
         assert_eq!((c.host.as_str(), c.port, c.user), ("127.0.0.1", 1883, None));
-        for bad in ["mqtts://b", "http://b", "mqtt://", "mqtt://b:x", "b:1883"] {
+        let c = MqttConfig::parse("mqtts://lab@broker.local").unwrap();
+        assert_eq!(
+            (c.port, c.secure, c.user.as_deref()),
+            (8883, true, Some("lab"))
+        );
+        let c = MqttConfig::parse("ssl://127.0.0.1:18883/").unwrap();
+        assert_eq!(
+            (c.host.as_str(), c.port, c.secure),
+            ("127.0.0.1", 18883, true)
+        );
+        assert!(!MqttConfig::parse("mqtt://b").unwrap().secure);
+        for bad in ["mqtts://", "http://b", "mqtt://", "mqtt://b:x", "b:1883"] {
             assert!(
                 MqttConfig::parse(bad).unwrap_err().contains("--mqtt"),
                 "{bad}"

@@ -4,6 +4,11 @@
 //! [`MAX_IN_FLIGHT`] at once; one more command is dropped and counted): it never holds up the
 //! stream that made the command. Every attempt carries the same body and the command's id in
 //! `Idempotency-Key`, so a controller that saw the first attempt can ignore the retries.
+//!
+//! `https://` URLs go over TLS (rustls, ring provider; the controller's certificate checked
+//! against the CA the CLI read, `--valve-webhook-ca` or the system's bundle, and its name
+//! against the URL's host). The handshake is part of the attempt: inside its time limit, and a
+//! handshake that fails is a failed attempt, retried and counted like a refused connection.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -21,8 +26,10 @@ pub const MAX_IN_FLIGHT: usize = 64;
 /// Where and how commands are POSTed.
 #[derive(Debug, Clone)]
 pub struct WebhookConfig {
-    /// `http://host:port/path` (plain HTTP only).
+    /// `http://host:port/path` or `https://...` (with [`Self::tls`]).
     pub url: Uri,
+    /// The TLS client of an `https://` URL, built by the CLI from its files.
+    pub tls: Option<Arc<rustls::ClientConfig>>,
     /// Time limit of one attempt (connect, send, status line).
     pub timeout: Duration,
     /// Attempts after the first when one fails (a timeout, no connection, a 5xx, 408 or 429).
@@ -32,7 +39,8 @@ pub struct WebhookConfig {
 }
 
 impl WebhookConfig {
-    /// Checks the URL: `http://` with a host.
+    /// Checks the URL: `http://` or `https://` with a host. An `https://` URL needs
+    /// [`Self::with_tls`] before it is used.
     pub fn new(
         url: &str,
         timeout: Duration,
@@ -42,17 +50,29 @@ impl WebhookConfig {
         let uri: Uri = url
             .parse()
             .map_err(|e| format!("--valve-webhook {url}: {e}"))?;
-        if uri.scheme_str() != Some("http") || uri.host().is_none() {
+        if !matches!(uri.scheme_str(), Some("http" | "https")) || uri.host().is_none() {
             return Err(format!(
-                "--valve-webhook {url}: accepted http://host[:port]/path (https is not supported: put a TLS proxy beside the controller)"
+                "--valve-webhook {url}: accepted http://host[:port]/path or https://host[:port]/path"
             ));
         }
         Ok(WebhookConfig {
             url: uri,
+            tls: None,
             timeout,
             retries,
             backoff,
         })
+    }
+
+    /// Whether the URL is `https://`.
+    pub fn secure(&self) -> bool {
+        self.url.scheme_str() == Some("https")
+    }
+
+    /// The TLS client of an `https://` URL.
+    pub fn with_tls(mut self, tls: Arc<rustls::ClientConfig>) -> Self {
+        self.tls = Some(tls);
+        self
     }
 }
 
@@ -113,7 +133,7 @@ async fn deliver(c: &WebhookConfig, id: &str, body: &str, st: &AppState) -> &'st
             tokio::time::sleep(wait).await;
             wait = wait.saturating_mul(2);
         }
-        let r = match tokio::time::timeout(c.timeout, post(&c.url, id, body)).await {
+        let r = match tokio::time::timeout(c.timeout, post(c, id, body)).await {
             Err(_) => Attempt::Retry(format!("no answer within {:?}", c.timeout)),
             Ok(r) => r,
         };
@@ -131,15 +151,44 @@ async fn deliver(c: &WebhookConfig, id: &str, body: &str, st: &AppState) -> &'st
     "failed"
 }
 
-async fn post(url: &Uri, id: &str, body: &str) -> Attempt {
+/// One attempt: connect (and the TLS handshake of an `https://` URL), POST, the status line.
+async fn post(c: &WebhookConfig, id: &str, body: &str) -> Attempt {
+    let url = &c.url;
     let host = url.host().unwrap_or("localhost");
-    let port = url.port_u16().unwrap_or(80);
+    let port = url.port_u16().unwrap_or(if c.secure() { 443 } else { 80 });
     let tcp = match tokio::net::TcpStream::connect((host, port)).await {
         Ok(s) => s,
         Err(e) => return Attempt::Retry(format!("connect {host}:{port}: {e}")),
     };
     let _ = tcp.set_nodelay(true);
-    let (mut sender, conn) = match hyper::client::conn::http1::handshake(TokioIo::new(tcp)).await {
+    if !c.secure() {
+        return exchange(TokioIo::new(tcp), url, id, body).await;
+    }
+    let Some(tls) = &c.tls else {
+        return Attempt::Refused("https:// without a TLS configuration".into());
+    };
+    // An IPv6 literal comes bracketed in the URI; the certificate names it bare.
+    let name = host.trim_matches(['[', ']']).to_string();
+    let Ok(name) = rustls::pki_types::ServerName::try_from(name) else {
+        return Attempt::Refused(format!("{host} is not a name TLS can verify"));
+    };
+    let connector = tokio_rustls::TlsConnector::from(tls.clone());
+    match connector.connect(name, tcp).await {
+        Ok(s) => exchange(TokioIo::new(s), url, id, body).await,
+        Err(e) => Attempt::Retry(match super::tls::cause(&e) {
+            Some(t) => format!("TLS handshake with {host}:{port}: {t}"),
+            None => format!("TLS handshake with {host}:{port}: {e}"),
+        }),
+    }
+}
+
+/// The HTTP/1.1 exchange of one attempt over a connected stream.
+async fn exchange<T>(io: TokioIo<T>, url: &Uri, id: &str, body: &str) -> Attempt
+where
+    T: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+{
+    let host = url.host().unwrap_or("localhost");
+    let (mut sender, conn) = match hyper::client::conn::http1::handshake(io).await {
         Ok(x) => x,
         Err(e) => return Attempt::Retry(format!("handshake: {e}")),
     };

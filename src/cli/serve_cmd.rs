@@ -245,6 +245,8 @@ pub fn serve(args: ServeArgs) -> Result<(), String> {
     let (loaded, store) = open_maps(&args.maps, args.maps_lenient, args.max_map_file_bytes)?;
     let config = server_config(&args);
     let inbox = args.inbox.config()?;
+    // The TLS clients (mqtts://, https:// webhook) use ring, named as the process's provider.
+    impactometer::api::tls::install_provider();
     let webhook = args.live.webhook()?;
     let mqtt = args.live.mqtt()?;
     let strategies = load_strategy_maps(&args.maps)?;
@@ -420,7 +422,7 @@ fn run_server(
             impactometer::api::inbox::spawn(state.clone(), inbox);
         }
         if let Some(mqtt) = mqtt {
-            tracing::info!(host = %mqtt.host, port = mqtt.port, prefix = %mqtt.prefix, "identifying streams over the MQTT broker");
+            tracing::info!(host = %mqtt.host, port = mqtt.port, tls = mqtt.secure, prefix = %mqtt.prefix, "identifying streams over the MQTT broker");
             tokio::spawn(impactometer::api::mqtt::run(state.clone(), mqtt));
         }
         let app = impactometer::api::app(state.clone());
