@@ -14,6 +14,11 @@ dir=${1:?usage: $0 DIR}
 mkdir -p "$dir"
 cd "$dir"
 [ -f other-client.pem ] && [ -f client.pem ] && [ -f server.pem ] && exit 0
+if ! command -v openssl >/dev/null; then
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get update -qq >&2
+  apt-get install -y -qq openssl >/dev/null
+fi
 ca() { # NAME CN
   openssl req -x509 -new -newkey ec -pkeyopt ec_paramgen_curve:P-256 -nodes -sha256 -days 3650 \
     -keyout "$1.key" -out "$1.pem" -subj "/O=impactometer tests/CN=$2" \

@@ -147,13 +147,23 @@ impl MqttConfig {
 }
 
 /// The TLS cause of a lost or refused connection, if TLS is the cause (an unknown CA, a name
-/// the certificate does not carry, the broker's alert that a client certificate is required).
+/// the certificate does not carry, the broker's alert that a client certificate is required,
+/// which comes on the first read after the handshake): the rustls error anywhere in the chain.
 fn tls_cause(e: &ConnectionError) -> Option<String> {
-    use rumqttc::TlsError;
-    match e {
-        ConnectionError::Tls(TlsError::Io(io)) | ConnectionError::Io(io) => {
-            super::tls::cause(io).map(|t| t.to_string())
+    let mut at: Option<&(dyn std::error::Error + 'static)> = Some(e);
+    while let Some(x) = at {
+        if let Some(t) = x.downcast_ref::<rustls::Error>() {
+            return Some(t.to_string());
         }
+        if let Some(t) = x
+            .downcast_ref::<std::io::Error>()
+            .and_then(super::tls::cause)
+        {
+            return Some(t.to_string());
+        }
+        at = x.source();
+    }
+    match e {
         ConnectionError::Tls(t) => Some(t.to_string()),
         _ => None,
     }

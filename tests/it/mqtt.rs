@@ -14,6 +14,8 @@ use tokio::sync::mpsc;
 use crate::common::live::{blocks, example, over_ws, start_of};
 use crate::common::{mosquitto, mosquitto_installed, mqtt_url, start};
 
+mod tls;
+
 /// A DAQ's client and a subscriber to the service's answers, in one MQTT connection.
 struct Daq {
     client: AsyncClient,
@@ -162,9 +164,13 @@ impl Daq {
 
 /// The broker entrance of `state` on `url` under `prefix`.
 fn serve_mqtt(state: &Arc<AppState>, url: &str, prefix: &str) {
-    let mut c = MqttConfig::parse(url).unwrap();
+    serve_config(state, MqttConfig::parse(url).unwrap(), prefix);
+}
+
+/// The broker entrance of `state` as `c` says, under `prefix`.
+fn serve_config(state: &Arc<AppState>, mut c: MqttConfig, prefix: &str) {
     c.prefix = prefix.to_string();
-    c.client_id = format!("it-service-{prefix}");
+    c.client_id = format!("it-service-{}", prefix.replace('/', "-"));
     tokio::spawn(impactometer::api::mqtt::run(state.clone(), c));
 }
 
@@ -296,6 +302,8 @@ async fn the_service_reconnects_after_the_broker_restarts_and_identifies_the_nex
     // A broker of its own: the others' tests keep theirs.
     let env = [
         ("MQTTTEST_PORT", crate::common::free_port().to_string()),
+        ("MQTTTEST_TLS_PORT", crate::common::free_port().to_string()),
+        ("MQTTTEST_MTLS_PORT", crate::common::free_port().to_string()),
         (
             "MQTTTEST_DIR",
             format!("/tmp/impactometer-mqtt-restart-{}", std::process::id()),

@@ -2,6 +2,8 @@
 //! WebSocket right after the decision and POSTed to the controller's webhook with bounded
 //! retries and time.
 
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -121,6 +123,15 @@ type Seen = Arc<Mutex<Vec<(String, Value)>>>;
 /// A controller on the loopback answering the n-th request (from 0) with `answer(n)`; a
 /// `None` answer never comes (the request hangs).
 async fn controller(answer: fn(usize) -> Option<StatusCode>) -> (String, Seen) {
+    let (app, seen) = controller_app(answer);
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let url = format!("http://{}/valve", listener.local_addr().unwrap());
+    tokio::spawn(async move { axum::serve(listener, app).await });
+    (url, seen)
+}
+
+/// The controller's routes and what it saw.
+fn controller_app(answer: fn(usize) -> Option<StatusCode>) -> (axum::Router, Seen) {
     let seen: Seen = Default::default();
     let s = seen.clone();
     let app = axum::Router::new().route(
@@ -145,10 +156,42 @@ async fn controller(answer: fn(usize) -> Option<StatusCode>) -> (String, Seen) {
             }
         }),
     );
+    (app, seen)
+}
+
+/// The controller over TLS (HTTP/1.1) with the server certificate of `certs` (localhost,
+/// 127.0.0.1), at `https://localhost:PORT/valve`; also the number of TLS handshakes that failed
+/// on its side.
+async fn tls_controller(
+    certs: &Path,
+    answer: fn(usize) -> Option<StatusCode>,
+) -> (String, Seen, Arc<AtomicUsize>) {
+    let (app, seen) = controller_app(answer);
+    let acceptor =
+        tokio_rustls::TlsAcceptor::from(crate::common::tls::server(certs, &[b"http/1.1"]));
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let url = format!("http://{}/valve", listener.local_addr().unwrap());
-    tokio::spawn(async move { axum::serve(listener, app).await });
-    (url, seen)
+    let url = format!(
+        "https://localhost:{}/valve",
+        listener.local_addr().unwrap().port()
+    );
+    let failed = Arc::new(AtomicUsize::new(0));
+    let f = failed.clone();
+    tokio::spawn(async move {
+        while let Ok((tcp, _)) = listener.accept().await {
+            let (acceptor, app, f) = (acceptor.clone(), app.clone(), f.clone());
+            tokio::spawn(async move {
+                let Ok(tls) = acceptor.accept(tcp).await else {
+                    f.fetch_add(1, Ordering::Relaxed);
+                    return;
+                };
+                let svc = hyper_util::service::TowerToHyperService::new(app);
+                let _ = hyper::server::conn::http1::Builder::new()
+                    .serve_connection(hyper_util::rt::TokioIo::new(tls), svc)
+                    .await;
+            });
+        }
+    });
+    (url, seen, failed)
 }
 
 /// Waits (at most 10 s) until the webhook has settled `n` commands (delivered or failed).
@@ -164,14 +207,27 @@ async fn settled(srv: &crate::common::Server, n: u64) {
 }
 
 async fn with_webhook(url: &str, timeout_ms: u64, retries: u32) -> crate::common::Server {
+    with_tls_webhook(url, None, timeout_ms, retries).await
+}
+
+/// A server whose webhook trusts the PEM file `ca` (an https URL).
+async fn with_tls_webhook(
+    url: &str,
+    ca: Option<&Path>,
+    timeout_ms: u64,
+    retries: u32,
+) -> crate::common::Server {
     let srv = start(Config::default()).await;
-    let cfg = WebhookConfig::new(
+    let mut cfg = WebhookConfig::new(
         url,
         Duration::from_millis(timeout_ms),
         retries,
         Duration::from_millis(5),
     )
     .unwrap();
+    if let Some(ca) = ca {
+        cfg = cfg.with_tls(crate::common::tls::client(ca, None, &[b"http/1.1"]));
+    }
     srv.state.attach_valve_webhook(Webhook::new(cfg));
     srv
 }
@@ -275,9 +331,85 @@ async fn a_refusing_controller_is_not_retried_and_nobody_listening_is() {
     settled(&srv, 1).await;
     assert_eq!(srv.state.metrics.valve_webhook_count("failed"), 1);
     assert_eq!(srv.state.metrics.valve_webhook_count("retried"), 2);
-    // Only http:// URLs with a host.
-    for bad in ["https://ctl/v", "ctl:80", "ftp://x/"] {
+    // Only http:// or https:// URLs with a host.
+    for bad in ["https:///v", "ctl:80", "ftp://x/"] {
         let e = WebhookConfig::new(bad, Duration::from_millis(1), 0, Duration::ZERO).unwrap_err();
         assert!(e.contains("--valve-webhook"), "{e}");
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn over_https_the_controller_gets_the_command_and_a_wrong_ca_costs_counted_attempts_only() {
+    let certs = crate::common::tls::certs("webhook");
+    let (url, seen, refused) = tls_controller(&certs, |_| Some(StatusCode::NO_CONTENT)).await;
+    let srv = with_tls_webhook(&url, Some(&certs.join("ca.pem")), 2000, 3).await;
+    let trace = example();
+    let start = start_of(&trace, json!({"stream_id": "s-tls"}));
+    let messages = over_ws(srv.addr, &start, &trace).await;
+    let mut command = of_type(&messages, "valve_command").clone();
+    command.as_object_mut().unwrap().remove("type");
+    settled(&srv, 1).await;
+    let m = &srv.state.metrics;
+    assert_eq!(m.valve_webhook_count("delivered"), 1);
+    assert_eq!(m.valve_webhook_count("retried"), 0);
+    {
+        let seen = seen.lock().unwrap();
+        assert_eq!(seen.len(), 1, "{seen:?}");
+        assert_eq!(seen[0].0, command["command_id"].as_str().unwrap());
+        assert_eq!(
+            seen[0].1, command,
+            "the controller got the stream's command over TLS"
+        );
+    }
+    assert_eq!(refused.load(Ordering::Relaxed), 0);
+    // Trusting another CA: every attempt's handshake fails, is counted and retried; the stream
+    // gets the same messages.
+    let srv = with_tls_webhook(&url, Some(&certs.join("other-ca.pem")), 200, 2).await;
+    let again = over_ws(srv.addr, &start, &trace).await;
+    assert_eq!(again, messages, "the stream is unaffected");
+    settled(&srv, 1).await;
+    let m = &srv.state.metrics;
+    assert_eq!(m.valve_webhook_count("failed"), 1);
+    assert_eq!(m.valve_webhook_count("retried"), 2);
+    assert_eq!(m.valve_webhook_count("delivered"), 0);
+    assert_eq!(
+        seen.lock().unwrap().len(),
+        1,
+        "no request went past a failed handshake"
+    );
+    for _ in 0..200 {
+        if refused.load(Ordering::Relaxed) >= 3 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert_eq!(
+        refused.load(Ordering::Relaxed),
+        3,
+        "three handshakes, all refused"
+    );
+    // A peer that accepts the connection and never answers the handshake: the handshake is
+    // inside the attempt's time limit.
+    let silent = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let port = silent.local_addr().unwrap().port();
+    let held = Arc::new(Mutex::new(Vec::new()));
+    let h = held.clone();
+    tokio::spawn(async move {
+        while let Ok((tcp, _)) = silent.accept().await {
+            h.lock().unwrap().push(tcp);
+        }
+    });
+    let url = format!("https://127.0.0.1:{port}/valve");
+    let srv = with_tls_webhook(&url, Some(&certs.join("ca.pem")), 100, 1).await;
+    let again = over_ws(srv.addr, &start, &trace).await;
+    assert_eq!(again, messages);
+    settled(&srv, 1).await;
+    assert_eq!(srv.state.metrics.valve_webhook_count("failed"), 1);
+    assert_eq!(srv.state.metrics.valve_webhook_count("retried"), 1);
+    assert_eq!(
+        held.lock().unwrap().len(),
+        2,
+        "two attempts, each timed out in its handshake"
+    );
+    let _ = std::fs::remove_dir_all(&certs);
 }

@@ -13,6 +13,8 @@ mod http;
 pub use http::*;
 #[cfg(feature = "server")]
 pub mod live;
+#[cfg(feature = "server")]
+pub mod tls;
 
 /// The shipped reference map (`maps/reference.json`), id `reference`.
 pub fn reference() -> MapFile {
