@@ -167,6 +167,11 @@ fn mqtt_binding(qos: u8, retain: bool) -> Value {
 
 /// The MQTT channels and their operations (the service's view: it receives the inbound
 /// topics, sends the outbound).
+/// The broker entrance's servers: plain TCP or TLS (`mqtts://`).
+fn mqtt_servers() -> Value {
+    json!([{"$ref": "#/servers/mqtt"}, {"$ref": "#/servers/mqtts"}])
+}
+
 fn mqtt(channels: &mut Map<String, Value>, ops: &mut Map<String, Value>) {
     let stream_id =
         json!({"streamId": {"description": "The stream's id: one topic level, 1 to 128 bytes."}});
@@ -182,7 +187,7 @@ fn mqtt(channels: &mut Map<String, Value>, ops: &mut Map<String, Value>) {
                 "address": format!("impactometer/in/{{streamId}}/{leaf}"),
                 "description": desc,
                 "parameters": stream_id,
-                "servers": [{"$ref": "#/servers/mqtt"}],
+                "servers": mqtt_servers(),
                 "messages": refs(&[msg])
             }),
         );
@@ -209,7 +214,7 @@ fn mqtt(channels: &mut Map<String, Value>, ops: &mut Map<String, Value>) {
                 "address": format!("impactometer/out/{{streamId}}/{type_}"),
                 "description": format!("The stream's `{type_}` messages, published at QoS {qos}."),
                 "parameters": stream_id,
-                "servers": [{"$ref": "#/servers/mqtt"}],
+                "servers": mqtt_servers(),
                 "messages": refs(&[&name])
             }),
         );
@@ -276,15 +281,21 @@ pub fn asyncapi(openapi: &Value) -> Value {
         "servers": {
             "websocket": {"host": "127.0.0.1:8080", "protocol": "ws", "description": "The service itself (serve --addr)."},
             "mqtt": {"host": "127.0.0.1:1883", "protocol": "mqtt", "protocolVersion": "3.1.1",
-                     "description": "The broker given at serve --mqtt (plain TCP; user and password when the broker asks them). Topics under --mqtt-prefix (impactometer).",
-                     "security": [{"$ref": "#/components/securitySchemes/userPassword"}]}
+                     "description": "The broker given at serve --mqtt mqtt://... (plain TCP; user and password when the broker asks them). Topics under --mqtt-prefix (impactometer).",
+                     "security": [{"$ref": "#/components/securitySchemes/userPassword"}]},
+            "mqtts": {"host": "127.0.0.1:8883", "protocol": "secure-mqtt", "protocolVersion": "3.1.1",
+                     "description": "The broker given at serve --mqtt mqtts://... (TLS 1.2 or 1.3; the broker's certificate verified against --mqtt-ca, else the system's CA bundle, and its name against the URL's host). User and password inside TLS when the broker asks them; a client certificate (--mqtt-cert, --mqtt-key) when it requires one.",
+                     "security": [{"$ref": "#/components/securitySchemes/userPassword"}, {"$ref": "#/components/securitySchemes/clientCertificate"}]}
         },
         "channels": channels,
         "operations": ops,
         "components": {
             "messages": messages(),
             "schemas": schemas,
-            "securitySchemes": {"userPassword": {"type": "userPassword", "description": "The broker's user and password (--mqtt-user, --mqtt-password), when it asks them."}}
+            "securitySchemes": {
+                "userPassword": {"type": "userPassword", "description": "The broker's user and password (--mqtt-user, --mqtt-password), when it asks them."},
+                "clientCertificate": {"type": "X509", "description": "Over mqtts: a client certificate and key (--mqtt-cert, --mqtt-key), for a broker that requires one (mutual TLS); the user and password may be asked as well."}
+            }
         }
     })
 }

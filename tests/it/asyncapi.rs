@@ -50,6 +50,22 @@ fn the_committed_asyncapi_document_is_the_generated_one_and_its_refs_resolve() {
         openapi["components"]["schemas"]
     );
     assert!(doc["components"]["schemas"]["ValveCommand"].is_object());
+    // The broker entrance over plain TCP and over TLS, on every MQTT channel.
+    assert_eq!(doc["servers"]["mqtts"]["protocol"], "secure-mqtt");
+    let mqtt_channels: Vec<&Value> = doc["channels"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .filter(|(k, _)| k.starts_with("mqtt"))
+        .map(|(_, v)| v)
+        .collect();
+    assert!(mqtt_channels.len() > 5);
+    for ch in mqtt_channels {
+        assert_eq!(
+            ch["servers"],
+            json!([{"$ref": "#/servers/mqtt"}, {"$ref": "#/servers/mqtts"}])
+        );
+    }
 }
 
 /// The `type` each message of a channel names.
