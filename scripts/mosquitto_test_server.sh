@@ -6,6 +6,7 @@
 # Besides the plain listener, two TLS listeners with the same password, their certificates made
 # by scripts/test_certs.sh into FOLDER/tls (a test CA, a server certificate for localhost and
 # 127.0.0.1, a client certificate; a second CA, the wrong one):
+# (the plain listener's URL in FOLDER/mqtt_url)
 #   MQTTTEST_TLS_PORT (port + 1): TLS, the server's certificate only; URL in FOLDER/mqtts_url
 #   MQTTTEST_MTLS_PORT (port + 2): TLS requiring a client certificate of the test CA (mutual
 #   TLS); URL in FOLDER/mtls_url
@@ -78,6 +79,7 @@ user root"
 # A broker running with another configuration (an older one of this script's) is restarted.
 if [ -f "$dir/pid" ] && [ "$(cat "$dir/mosquitto.conf" 2>/dev/null)" != "$conf" ]; then stop; fi
 printf '%s\n' "$conf" > "$dir/mosquitto.conf"
+echo "mqtt://impactometer:impactometer@127.0.0.1:$port" > "$dir/mqtt_url"
 echo "mqtts://impactometer:impactometer@127.0.0.1:$tls_port" > "$dir/mqtts_url"
 echo "mqtts://impactometer:impactometer@localhost:$mtls_port" > "$dir/mtls_url"
 # The broker outlives its caller: it must not keep what the caller holds open (a test run's

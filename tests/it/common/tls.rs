@@ -9,6 +9,8 @@ use impactometer::api::tls;
 
 /// The test broker's TLS listeners and the folder of their certificates.
 pub struct TlsBroker {
+    /// `mqtt://` on the same broker's plain listener.
+    pub plain: String,
     /// `mqtts://` on the listener that checks only the server's certificate (127.0.0.1).
     pub url: String,
     /// `mqtts://` on the listener that requires a client certificate (localhost).
@@ -51,6 +53,7 @@ pub fn mqtt_tls() -> Option<TlsBroker> {
             .to_string()
     };
     Some(TlsBroker {
+        plain: read("mqtt_url"),
         url: read("mqtts_url"),
         mtls_url: read("mtls_url"),
         certs: dir.join("tls"),

@@ -13,7 +13,7 @@ use serde_json::json;
 use super::{answers, prefix, serve_config, serve_mqtt, Daq};
 use crate::common::live::{example, start_of};
 use crate::common::tls::{client, mqtt_tls};
-use crate::common::{free_port, mqtt_url, send, start, stop, wait_ready};
+use crate::common::{free_port, send, start, stop, wait_ready};
 
 /// The broker entrance on `url` over TLS with `tls`, under `prefix`.
 fn serve_tls(state: &Arc<AppState>, url: &str, p: &str, tls: Arc<rustls::ClientConfig>) {
@@ -40,8 +40,9 @@ async fn tls_errors(state: &AppState, n: u64) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn over_mqtts_a_stream_gets_the_same_answers_as_over_plain_mqtt_with_or_without_a_client_certificate(
 ) {
-    let Some(url) = mqtt_url() else { return };
     let Some(b) = mqtt_tls() else { return };
+    // The plain listener of the same broker.
+    let url = b.plain.clone();
     let srv = start(Config::default()).await;
     let ca = b.certs.join("ca.pem");
     let (plain, secure, mutual) = (prefix("plain"), prefix("tls"), prefix("mtls"));
