@@ -16,6 +16,11 @@ RUN cargo build --release --locked --bin impactometer
 
 # -- runtime stage: small, non-root, the maps baked in (a volume can replace them) ---------
 FROM debian:bookworm-slim
+# The system's CA bundle: `serve --mqtt mqtts://...` and an https valve webhook trust it when no
+# --mqtt-ca / --valve-webhook-ca is given.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends ca-certificates \
+ && rm -rf /var/lib/apt/lists/*
 # uid and gid 10001, the ids the Kubernetes manifests run as.
 RUN groupadd --system --gid 10001 impactometer \
  && useradd --system --uid 10001 --gid 10001 --no-create-home --shell /usr/sbin/nologin impactometer
