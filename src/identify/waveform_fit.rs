@@ -467,6 +467,31 @@ impl Problem<'_> {
     }
 }
 
+/// The covariance `cov` of the fitted parameters `free` widened along the valley where the
+/// profile is wider than the curvature at the minimum says: the profile's width (its cost rises
+/// weighed by `scale`, the baseline's noise variance over the residual's) is then the lead
+/// quantity's sigma, the others keeping their regression on it (a rank-one widening).
+fn widen(mut cov: DMatrix<f64>, profile: &Profile, scale: f64, free: &[usize]) -> DMatrix<f64> {
+    let widened = Profile {
+        lead: profile.lead,
+        at: profile.at,
+        hops: profile
+            .hops
+            .iter()
+            .map(|&(h, th, c)| (h, th, profile.at + (c - profile.at) * scale))
+            .collect(),
+    };
+    let lead = widened.lead.and_then(|j| free.iter().position(|&f| f == j));
+    if let (Some(l), Some(sl)) = (lead, widened.sigma()) {
+        let cll = cov[(l, l)];
+        if cll > 0.0 && sl * sl > cll {
+            let b = cov.column(l) / cll;
+            cov += (sl * sl - cll) * &b * b.transpose();
+        }
+    }
+    cov
+}
+
 /// Fits the force of `input` with the model of `rig` (its charge the input's pressure) from
 /// `start` (see the module docs). Errors say why the fit could not be made.
 pub fn fit(input: &TraceInput, rig: &Rig, start: &FitStart) -> Result<WaveformFit, String> {
@@ -550,29 +575,14 @@ pub fn fit(input: &TraceInput, rig: &Rig, start: &FitStart) -> Result<WaveformFi
             info[(k, k)] += (1.0 - pb.noise2 / s2) / p.sigma.powi(2);
         }
     }
-    let mut cov = info
-        .try_inverse()
-        .ok_or("the fit's information matrix is singular")?;
+    let cov = widen(
+        info.try_inverse()
+            .ok_or("the fit's information matrix is singular")?,
+        &profile,
+        pb.noise2 / s2,
+        &st.free,
+    );
     let pos = |j: usize| st.free.iter().position(|&f| f == j);
-    // Where the profile along the valley is wider than the curvature at the minimum says,
-    // its width is the lead quantity's sigma; the others keep their regression on it (a
-    // rank-one widening of the covariance along the valley).
-    let scale = pb.noise2 / s2;
-    let widened = Profile {
-        hops: profile
-            .hops
-            .iter()
-            .map(|&(h, th, c)| (h, th, profile.at + (c - profile.at) * scale))
-            .collect(),
-        ..profile
-    };
-    if let (Some(l), Some(sl)) = (widened.lead.and_then(pos), widened.sigma()) {
-        let cll = cov[(l, l)];
-        if cll > 0.0 && sl * sl > cll {
-            let b = cov.column(l) / cll;
-            cov += (sl * sl - cll) * &b * b.transpose();
-        }
-    }
     let var = |j: usize| pos(j).map_or(0.0, |k| cov[(k, k)].max(0.0));
     let (sm, sv) = (var(0).sqrt(), var(1).sqrt());
     let cross = match (pos(0), pos(1)) {
