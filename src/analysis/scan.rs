@@ -166,6 +166,126 @@ fn four_lane_sum(x: &[f64]) -> f64 {
     (s[0] + s[1]) + (s[2] + s[3]) + blocks.remainder().iter().sum::<f64>()
 }
 
+/// The straight line of the velocity: v_k = intercept + k slope - b (2 X_k - x_k).
+#[derive(Clone, Copy)]
+struct Line {
+    intercept: f64,
+    slope: f64,
+    b: f64,
+}
+
+/// The smoothed force's window (+-`half` samples, 1 / its width) and the end-of-contact
+/// thresholds in the force's units as given (offset `o` added back).
+#[derive(Clone, Copy)]
+struct Smooth {
+    half: usize,
+    inv_width: f64,
+    floor: f64,
+    o: f64,
+    rises_raw: f64,
+}
+
+/// What the walk from contact finds ([`walk`]).
+struct Walked {
+    end: Option<usize>,
+    /// The deflection still rising at the last sample read.
+    rising: bool,
+    /// The local maxima of the deflection.
+    candidates: Vec<usize>,
+    run_max: f64,
+    threshold_raw: f64,
+}
+
+/// The walk from contact over the running sums `xs` of `force` (see [`scan`]): the end of
+/// contact and the local maxima of the deflection. Everything it reads is a local or a slice
+/// and no call is made in the loop, so that its values stay in registers (Y carried along, or
+/// a push in the loop, put a store and a load in a chain at every sample; Y is summed where
+/// it is needed instead, [`four_lane_sum`]).
+#[inline(never)]
+fn walk(xs: &[f64], force: &[f64], line: Line, sm: Smooth) -> Walked {
+    let len = xs.len();
+    let Smooth {
+        half,
+        inv_width,
+        floor,
+        o,
+        rises_raw,
+    } = sm;
+    let Line {
+        intercept,
+        slope,
+        b,
+    } = line;
+    let cut = |k: usize| {
+        let hi = (k + half).min(len - 1);
+        let sum = xs[hi] - if k > half { xs[k - half - 1] } else { 0.0 };
+        sum / (hi + 1 - k.saturating_sub(half)) as f64
+    };
+    let inner = (half + 1)..len.saturating_sub(half).max(half + 1);
+    let (mut run_max, mut threshold_raw) = (f64::NEG_INFINITY, floor + o);
+    let (mut v_prev, mut rising) = (intercept, true);
+    // Room for a few local maxima without a call in the loop (a call there made the loop keep
+    // its chains on the stack); more than that and the caller walks them again.
+    let mut few = [0usize; FEW];
+    let mut found = 0usize;
+    let mut end = None;
+    for k in 0..len {
+        let mean = if inner.contains(&k) {
+            (xs[k + half] - xs[k - half - 1]) * inv_width
+        } else {
+            cut(k)
+        };
+        let v = intercept + k as f64 * slope - b * (2.0 * xs[k] - force[k]);
+        let up = v_prev + v > 0.0;
+        // Non-short-circuit: one branch, rarely taken.
+        if rising & !up & (k > 0) {
+            if found < FEW {
+                few[found] = k - 1;
+            }
+            found += 1;
+        }
+        (rising, v_prev) = (up | (k == 0), v);
+        if mean > run_max {
+            run_max = mean;
+            threshold_raw = (0.01 * (mean - o)).max(floor) + o;
+        } else if (mean < threshold_raw) & (run_max > rises_raw) & (v <= 0.0) {
+            end = Some(k);
+            break;
+        }
+    }
+    let candidates = if found <= FEW {
+        few[..found].to_vec()
+    } else {
+        maxima(xs, force, line, end.unwrap_or(len - 1))
+    };
+    Walked {
+        end,
+        rising,
+        candidates,
+        run_max,
+        threshold_raw,
+    }
+}
+
+/// Local maxima of the deflection the walk keeps without a call.
+const FEW: usize = 8;
+
+/// Every local maximum of the deflection up to `last`: the walk's rule
+/// again, for a trace with more than [`FEW`] of them.
+fn maxima(xs: &[f64], force: &[f64], line: Line, last: usize) -> Vec<usize> {
+    let mut out = Vec::new();
+    let (mut v_prev, mut rising) = (line.intercept, true);
+    for k in 0..=last {
+        let v = line.intercept + k as f64 * line.slope - line.b * (2.0 * xs[k] - force[k]);
+        let up = v_prev + v > 0.0;
+        if rising && !up && k > 0 {
+            out.push(k - 1);
+        }
+        (rising, v_prev) = (up || k == 0, v);
+    }
+    out
+}
+
 /// The largest of `x` (not empty, finite): four running maxima, so that no chain of
 /// comparisons runs through every sample.
 fn largest(x: &[f64]) -> f64 {
@@ -216,72 +336,61 @@ pub(super) fn scan<'a>(
         m,
         v0,
         xs,
-        ys: Vec::with_capacity(if curves { len } else { 0 }),
+        ys: Vec::new(),
         kept: Vec::with_capacity(4),
     };
     let xs = &h.xs[..];
     // v_k = v0 + g k dt - I_k / m with I_k = (dt / 2)(2 X_k - x_k - x_0 - 2 k o).
     let b = 0.5 * dt / m;
     let (slope, intercept) = (GRAVITY_M_S2 * dt + 2.0 * b * o, v0 + b * force[0]);
-    let vel = |k: usize| intercept + k as f64 * slope - b * (2.0 * xs[k] - force[k]);
-    // The end of contact. The smoothed force in the units of the force as given (its offset
-    // added back), so the comparisons need no subtraction per sample: the window
-    // [k - half, k + half] cut to the trace, its sum a difference of two X's; inside the
-    // trace a division saved.
-    let cut = |k: usize| {
-        let hi = (k + half).min(len - 1);
-        let sum = xs[hi] - if k > half { xs[k - half - 1] } else { 0.0 };
-        sum / (hi + 1 - k.saturating_sub(half)) as f64
-    };
     let inv_width = 1.0 / width as f64;
-    let inner = (half + 1)..len.saturating_sub(half).max(half + 1);
     let rises_raw = 8.0 * sigma_s + o;
-    let (mut run_max, mut threshold_raw) = (f64::NEG_INFINITY, floor + o);
-    // The largest deflection, in the same walk: where the step (dt / 2)(v_{k-1} + v_k)
-    // turns from rising to not (a local maximum at k - 1), and the last sample read if still
-    // rising there. Y runs along (kept where it is reported).
+    let w = walk(
+        xs,
+        force,
+        Line {
+            intercept,
+            slope,
+            b,
+        },
+        Smooth {
+            half,
+            inv_width,
+            floor,
+            o,
+            rises_raw,
+        },
+    );
+    let end = w.end;
+    let (run_max, threshold_raw) = (w.run_max, w.threshold_raw);
+    let last = end.unwrap_or(len - 1);
     let (mut d_max, mut kd, mut y_kd) = (0.0, 0, 0.0); // d_0
-    let (mut v_prev, mut rising, mut y) = (v0, true, 0.0);
-    let mut end = None;
-    let mut ys = std::mem::take(&mut h.ys);
-    for k in 0..len {
-        let y_prev = y;
-        y += xs[k];
-        if curves {
-            ys.push(y);
-        }
-        let mean = if inner.contains(&k) {
-            (xs[k + half] - xs[k - half - 1]) * inv_width
-        } else {
-            cut(k)
-        };
-        let v = vel(k);
-        let up = v_prev + v > 0.0;
-        if rising && !up && k > 0 {
-            let d = h.defl_with(k - 1, y_prev);
-            if d > d_max {
-                (d_max, kd, y_kd) = (d, k - 1, y_prev);
-            }
-        }
-        (rising, v_prev) = (up || k == 0, v);
-        if mean > run_max {
-            run_max = mean;
-            threshold_raw = (0.01 * (mean - o)).max(floor) + o;
-        } else if mean < threshold_raw && run_max > rises_raw && v <= 0.0 {
-            end = Some(k);
-            break;
+    for &k in &w.candidates {
+        let yk = four_lane_sum(&h.xs[..=k]);
+        let d = h.defl_with(k, yk);
+        if d > d_max {
+            (d_max, kd, y_kd) = (d, k, yk);
         }
     }
-    let last = end.unwrap_or(len - 1);
     // The peak up to the end of contact: the first sample of the largest force.
     let read = &force[..=last];
     let peak_raw = largest(read);
     let kp = read.iter().position(|&f| f == peak_raw).unwrap_or(0);
-    if rising && last > 0 && h.defl_with(last, y) > d_max {
+    let y = four_lane_sum(&h.xs[..=last]);
+    if w.rising && last > 0 && h.defl_with(last, y) > d_max {
         (kd, y_kd) = (last, y);
     }
     let y_kp = four_lane_sum(&h.xs[..=kp]);
-    h.ys = ys;
+    if curves {
+        let mut acc = 0.0;
+        h.ys = h.xs[..=last]
+            .iter()
+            .map(|&x| {
+                acc += x;
+                acc
+            })
+            .collect();
+    }
     h.kept.extend([(kd, y_kd), (last, y), (kp, y_kp)]);
     if !(run_max > rises_raw && run_max - o > 0.0) {
         return Err(InvalidField::new(
