@@ -49,6 +49,30 @@ pub struct AnytimeOptions {
     /// uncertainty; default: when the window is complete.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub deadline_s: Option<f64>,
+    /// What makes the estimates: `bins` (the response map at every completed bin, the
+    /// default) or `waveform` (the rig's model fitted to the whole partial waveform every
+    /// 0.1 ms, [`super::track`]).
+    #[serde(default, skip_serializing_if = "Estimator::is_bins")]
+    pub estimator: Estimator,
+}
+
+/// What makes the anytime estimates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum Estimator {
+    /// The response map's answer over the first peak and the completed bins.
+    #[default]
+    Bins,
+    /// The rig's model fitted sample by sample to the whole partial waveform (force and,
+    /// when measured, piston acceleration), the uncertainty from the fit's information.
+    Waveform,
+}
+
+impl Estimator {
+    fn is_bins(&self) -> bool {
+        *self == Estimator::Bins
+    }
 }
 
 impl Default for AnytimeOptions {
@@ -57,6 +81,7 @@ impl Default for AnytimeOptions {
             mass_tolerance: default_mass_tolerance(),
             velocity_tolerance: default_velocity_tolerance(),
             deadline_s: None,
+            estimator: Estimator::Bins,
         }
     }
 }
@@ -148,10 +173,29 @@ pub struct Decision {
 /// trigger at `trigger`: one bin length apart after the trigger, up to the samples the full
 /// window needs ([`features::samples_needed`]), which is the last.
 pub fn instants(trigger: usize, fs: f64, cfg: &FeatureConfig) -> Vec<usize> {
+    instants_of(Estimator::Bins, trigger, fs, cfg)
+}
+
+/// Every waveform estimate is this far after the previous one (s).
+pub const WAVEFORM_STEP_S: f64 = 1e-4;
+
+/// The first waveform estimate is this long after the trigger (s).
+pub const WAVEFORM_FIRST_S: f64 = 5e-4;
+
+/// The instants of [`instants`] for an estimator: the waveform track's come every
+/// [`WAVEFORM_STEP_S`] from [`WAVEFORM_FIRST_S`] after the trigger (at least every sample).
+pub fn instants_of(est: Estimator, trigger: usize, fs: f64, cfg: &FeatureConfig) -> Vec<usize> {
     let bin = cfg.window_s / cfg.bins as f64 * fs;
+    let (first, step) = match est {
+        Estimator::Bins => (bin, bin),
+        Estimator::Waveform => (
+            (WAVEFORM_FIRST_S * fs).max(1.0),
+            (WAVEFORM_STEP_S * fs).max(1.0),
+        ),
+    };
     let last = features::samples_needed(trigger, fs, cfg);
-    let mut out: Vec<usize> = (1..)
-        .map(|j| trigger + (j as f64 * bin).ceil() as usize)
+    let mut out: Vec<usize> = (0..)
+        .map(|j| trigger + (first + j as f64 * step).ceil() as usize)
         .take_while(|&n| n < last)
         .collect();
     out.push(last);
@@ -321,8 +365,9 @@ pub fn path(
         stops: false,
         ..Run::new(AnytimeOptions::default())
     };
-    run.advance(map, force, input.sample_rate_hz, pressure)?;
-    run.conclude(map, force, input.sample_rate_hz, pressure)?;
+    let accel = input.piston_acceleration_m_s2.as_deref();
+    run.advance(map, force, accel, input.sample_rate_hz, pressure)?;
+    run.conclude(map, force, accel, input.sample_rate_hz, pressure)?;
     Ok(run.rule.estimates)
 }
 
@@ -334,8 +379,13 @@ pub fn path(
 pub struct Run {
     rule: Anytime,
     instants: Option<Vec<usize>>,
+    trigger: usize,
     next: usize,
     decided: Option<(StopRule, Features)>,
+    /// The waveform track (estimator `waveform`), once the trigger fired, and its estimate
+    /// at the decision.
+    track: Option<super::track::Track>,
+    decided_track: Option<super::track::TrackEstimate>,
     /// False for [`path`]: every estimate to the window's end, whatever the rule says.
     stops: bool,
 }
@@ -346,8 +396,11 @@ impl Run {
         Run {
             rule: Anytime::new(options),
             instants: None,
+            trigger: 0,
             next: 0,
             decided: None,
+            track: None,
+            decided_track: None,
             stops: true,
         }
     }
@@ -357,12 +410,19 @@ impl Run {
         self.decided.as_ref().map(|d| d.0)
     }
 
-    /// Estimates every instant the prefix `force` reaches (and not yet estimated), until the
-    /// rule fires; returns the new estimates.
+    /// Simulations the waveform track ran so far (0 for the bins estimator).
+    pub fn simulations(&self) -> usize {
+        self.track.as_ref().map_or(0, |t| t.simulations)
+    }
+
+    /// Estimates every instant the prefix `force` (with `accel`, the piston acceleration,
+    /// when measured: the waveform estimator reads it) reaches and not yet estimated, until
+    /// the rule fires; returns the new estimates.
     pub fn advance(
         &mut self,
         map: &Reference,
         force: &[f64],
+        accel: Option<&[f64]>,
         fs: f64,
         pressure: f64,
     ) -> Result<Vec<Estimate>, IdentifyError> {
@@ -370,29 +430,86 @@ impl Run {
         if self.decided.is_some() {
             return Ok(out);
         }
+        let est = self.rule.options.estimator;
         if self.instants.is_none() {
             let Some(trigger) = features::trigger_index(force) else {
                 return Ok(out);
             };
-            self.instants = Some(instants(trigger, fs, map.features));
+            self.trigger = trigger;
+            self.instants = Some(instants_of(est, trigger, fs, map.features));
         }
-        let ns = self.instants.as_deref().unwrap_or_default();
+        let ns = self.instants.clone().unwrap_or_default();
         while self.next < ns.len() && ns[self.next] <= force.len() {
             let n = ns[self.next];
             let last = self.next + 1 == ns.len();
             self.next += 1;
-            if let Some((e, feat)) = estimate(map, &force[..n], fs, pressure, self.rule.bins())? {
-                out.push(e);
-                match self.rule.offer(e, map.features.bins, last) {
-                    Some(r) if self.stops || r == StopRule::WindowComplete => {
-                        self.decided = Some((r, feat));
-                        break;
-                    }
-                    _ => {}
+            let got = match est {
+                Estimator::Bins => estimate(map, &force[..n], fs, pressure, self.rule.bins())?
+                    .map(|(e, f)| (e, Some(f), None)),
+                Estimator::Waveform => self.waveform_estimate(map, force, accel, fs, pressure, n),
+            };
+            let Some((e, feat, te)) = got else { continue };
+            out.push(e);
+            // A waveform decision needs the features of its prefix for the answer: a rule
+            // that would fire before the extractor confirms the first peak waits.
+            let Some(feat) = feat else { continue };
+            match self.rule.offer(e, map.features.bins, last) {
+                Some(r) if self.stops || r == StopRule::WindowComplete => {
+                    self.decided = Some((r, feat));
+                    self.decided_track = te;
+                    break;
                 }
+                _ => {}
             }
         }
         Ok(out)
+    }
+
+    /// The waveform track's estimate on the first `n` samples, with the prefix's features
+    /// when the rule may fire on it (within the tolerances, or the last instant).
+    #[allow(clippy::type_complexity)]
+    fn waveform_estimate(
+        &mut self,
+        map: &Reference,
+        force: &[f64],
+        accel: Option<&[f64]>,
+        fs: f64,
+        pressure: f64,
+        n: usize,
+    ) -> Option<(Estimate, Option<Features>, Option<super::track::TrackEstimate>)> {
+        let accel = accel.filter(|a| a.len() >= n);
+        let trigger = self.trigger;
+        let track = self.track.get_or_insert_with(|| {
+            let rm = map.map;
+            super::track::Track::new(
+                map.rig,
+                pressure,
+                fs,
+                ((rm.mass.min(), rm.mass.max()), (rm.velocity.min(), rm.velocity.max())),
+                force,
+                accel,
+                trigger,
+            )
+        });
+        let te = track.update(&force[..n], accel.map(|a| &a[..n]), n)?;
+        let cfg = map.features;
+        let time_s = (n - 1) as f64 / fs - te.contact_s;
+        let bin = cfg.window_s / cfg.bins as f64;
+        let e = Estimate {
+            time_s,
+            samples: n,
+            bins: ((time_s / bin).floor().max(0.0) as usize).min(cfg.bins),
+            mass_kg: te.mass_kg,
+            velocity_m_s: te.velocity_m_s,
+            mass_sigma_kg: te.mass_sigma_kg,
+            velocity_sigma_m_s: te.velocity_sigma_m_s,
+        };
+        let last = self.instants.as_ref().and_then(|v| v.last()) == Some(&n);
+        let deadline = self.rule.options.deadline_s.is_some_and(|d| time_s >= d);
+        let feat = (e.within(&self.rule.options) || last || deadline || !self.stops)
+            .then(|| features::extract_partial(&force[..n], fs, cfg).ok())
+            .flatten();
+        Some((e, feat, Some(te)))
     }
 
     /// For a trace that ends before the window completes: decides on what the whole of
@@ -401,18 +518,28 @@ impl Run {
         &mut self,
         map: &Reference,
         force: &[f64],
+        accel: Option<&[f64]>,
         fs: f64,
         pressure: f64,
     ) -> Result<(), IdentifyError> {
         if self.decided.is_some() {
             return Ok(());
         }
-        if let Some((e, feat)) = estimate(map, force, fs, pressure, self.rule.bins())? {
+        let got = match self.rule.options.estimator {
+            Estimator::Bins => estimate(map, force, fs, pressure, self.rule.bins())?
+                .map(|(e, f)| (e, Some(f), None)),
+            Estimator::Waveform if self.instants.is_some() && !force.is_empty() => {
+                self.waveform_estimate(map, force, accel, fs, pressure, force.len())
+            }
+            Estimator::Waveform => None,
+        };
+        if let Some((e, Some(feat), te)) = got {
             let r = self
                 .rule
                 .offer(e, map.features.bins, true)
                 .unwrap_or(StopRule::WindowComplete);
             self.decided = Some((r, feat));
+            self.decided_track = te;
         }
         Ok(())
     }
@@ -431,7 +558,10 @@ impl Run {
         };
         let decision = self.rule.decision(stop);
         let rm = map.map;
-        let (sol, energy, unc, fit) = finish(map, pressure, &feat)?;
+        let (sol, energy, unc, fit) = match self.decided_track {
+            Some(te) => super::track::finish(&te),
+            None => finish(map, pressure, &feat)?,
+        };
         let mut warnings = Vec::new();
         if pressure_source == super::PressureSource::MapDefault {
             warnings.push(super::assumed_pressure(map));
@@ -505,8 +635,9 @@ pub fn identify<M: super::HasReference + ?Sized>(
         return Err(e);
     }
     let mut run = Run::new(*any);
-    run.advance(&map, force, fs, pressure)?;
-    run.conclude(&map, force, fs, pressure)?;
+    let accel = input.piston_acceleration_m_s2.as_deref();
+    run.advance(&map, force, accel, fs, pressure)?;
+    run.conclude(&map, force, accel, fs, pressure)?;
     run.identification(&map, pressure, source)
 }
 
@@ -551,6 +682,7 @@ pub fn resolve(
         mass_tolerance: mass_tolerance.unwrap_or(d.mass_tolerance),
         velocity_tolerance: velocity_tolerance.unwrap_or(d.velocity_tolerance),
         deadline_s,
+        estimator: d.estimator,
     };
     o.validate()?;
     Ok(Some(o))

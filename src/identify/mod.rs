@@ -18,6 +18,7 @@ pub mod plausibility;
 pub mod recording;
 pub mod response_map;
 pub mod stream;
+pub mod track;
 pub mod waveform_fit;
 
 mod batch;

@@ -85,6 +85,8 @@ pub struct StreamIdentifier {
     /// The anytime instants of the current impact (buffered sample counts), and the next.
     instants: Vec<usize>,
     next_instant: usize,
+    /// Whose instants the stream reports ([`super::anytime::instants_of`]).
+    estimator: super::anytime::Estimator,
 }
 
 impl StreamIdentifier {
@@ -117,12 +119,24 @@ impl StreamIdentifier {
             start: 0,
             instants: Vec::new(),
             next_instant: 0,
+            estimator: super::anytime::Estimator::Bins,
         }
     }
 
     /// The buffered force samples of the current impact (from [`Self::buffer_start`]).
     pub fn force_buffer(&self) -> &[f64] {
         &self.force
+    }
+
+    /// The buffered acceleration samples, when the stream has that channel.
+    pub fn accel_buffer(&self) -> Option<&[f64]> {
+        self.accel.as_deref()
+    }
+
+    /// Reports the instants of `estimator`'s estimates (the bins' by default).
+    pub fn with_estimator(mut self, estimator: super::anytime::Estimator) -> StreamIdentifier {
+        self.estimator = estimator;
+        self
     }
 
     /// Ends the current impact's identification now (an anytime decision came before the
@@ -248,7 +262,7 @@ impl StreamIdentifier {
     fn fire(&mut self, i: usize) {
         self.trigger = Some(i);
         self.needed = features::samples_needed(i, self.fs, &self.cfg);
-        self.instants = super::anytime::instants(i, self.fs, &self.cfg);
+        self.instants = super::anytime::instants_of(self.estimator, i, self.fs, &self.cfg);
         // The last instant is the window's end: `Ready`.
         self.instants.pop();
         self.next_instant = 0;

@@ -382,7 +382,8 @@ impl Service {
                 cfg,
                 channels == 2,
                 STREAM_BASELINE_S,
-            ),
+            )
+            .with_estimator(how.anytime.map(|a| a.estimator).unwrap_or_default()),
             run: how.anytime.map(Run::new),
             map,
             how,
@@ -483,6 +484,7 @@ impl StreamSession {
         match run.advance(
             &reference,
             self.ident.force_buffer(),
+            self.ident.accel_buffer(),
             self.fs,
             self.pressure,
         ) {

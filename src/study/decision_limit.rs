@@ -222,6 +222,74 @@ pub fn bound(
 /// The pre-trigger the study's bound assumes (s): the middle of the held-out traces' 1-5 ms.
 pub const STUDY_PRETRIGGER_S: f64 = 0.003;
 
+/// One held-out impact's decision against its bound.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Outcome {
+    /// The bound's earliest instant from the force (s after contact; NaN: never).
+    pub bound_s: f64,
+    /// ... from the force and the acceleration.
+    pub bound_both_s: f64,
+    /// The anytime decision (s after contact; NaN: no answer).
+    pub decision_s: f64,
+    /// Relative errors of the decided mass and velocity.
+    pub mass_error: f64,
+    /// ...
+    pub velocity_error: f64,
+    /// Whether the stated 2-sigma interval holds the true mass / velocity.
+    pub mass_covered: bool,
+    /// ...
+    pub velocity_covered: bool,
+}
+
+/// The outcomes of `n` held-out impacts (drawn with `seed` over the map's range, noise and
+/// pre-trigger seeded by `seed` too) at `noise`, decided by `rule`.
+pub fn outcomes(
+    map: &MapFile,
+    n: usize,
+    noise: f64,
+    seed: u64,
+    rule: &AnytimeOptions,
+) -> Vec<Outcome> {
+    let meas = Measurement {
+        force_noise: noise,
+        acceleration_noise: noise,
+        seed,
+        ..Measurement::default()
+    };
+    default_impacts(n, seed)
+        .into_par_iter()
+        .enumerate()
+        .filter_map(|(k, imp)| {
+            let force = bound(&map.rig, &imp, &meas, STUDY_PRETRIGGER_S, false).ok()?;
+            let both = bound(&map.rig, &imp, &meas, STUDY_PRETRIGGER_S, true).ok()?;
+            let trace = measure(&map.rig, &imp, &meas, k).ok()?;
+            let id = anytime::identify(&trace, map, rule).ok();
+            let nan = f64::NAN;
+            let (d, me, ve, mc, vc) = id.map_or((nan, nan, nan, false, false), |id| {
+                let me = id.mass_kg / imp.mass_kg - 1.0;
+                let ve = id.velocity_m_s / imp.velocity_m_s - 1.0;
+                let u = &id.uncertainty;
+                (
+                    id.decision.map_or(nan, |d| d.time_s),
+                    me,
+                    ve,
+                    (id.mass_kg - imp.mass_kg).abs() <= 2.0 * u.mass_kg,
+                    (id.velocity_m_s - imp.velocity_m_s).abs() <= 2.0 * u.velocity_m_s,
+                )
+            });
+            Some(Outcome {
+                bound_s: force.earliest(&imp, rule).unwrap_or(nan),
+                bound_both_s: both.earliest(&imp, rule).unwrap_or(nan),
+                decision_s: d,
+                mass_error: me,
+                velocity_error: ve,
+                mass_covered: mc,
+                velocity_covered: vc,
+            })
+        })
+        .collect()
+}
+
 /// The decision instants over `n` held-out impacts inside the map's range at `noise` (a
 /// fraction of each channel's RMS): the bound's earliest instant from the force alone and with
 /// the acceleration, and the anytime identification's decision under the same rule, impact by

@@ -120,3 +120,36 @@ fn decides_early_and_its_intervals_hold_the_truth() {
         }
     }
 }
+
+/// The waveform estimator against the Cramér-Rao bound on held-out impacts: prints the
+/// figures (the asserted version is below).
+#[test]
+#[ignore = "figures on demand: cargo test --test it waveform_figures -- --ignored --nocapture"]
+fn waveform_figures() {
+    use impactometer::identify::anytime::{AnytimeOptions, Estimator};
+    use impactometer::study::decision_limit::outcomes;
+    let m = map();
+    let n: usize = std::env::var("IMPACTS").ok().and_then(|s| s.parse().ok()).unwrap_or(40);
+    let seed: u64 = std::env::var("SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(25);
+    for noise in [0.01, 0.03] {
+        for est in [Estimator::Waveform] {
+            let rule = AnytimeOptions {
+                estimator: est,
+                ..AnytimeOptions::default()
+            };
+            let o = outcomes(&m, n, noise, seed, &rule);
+            let ratio: Vec<f64> = o.iter().map(|x| x.decision_s / x.bound_s).filter(|x| x.is_finite()).collect();
+            let me: Vec<f64> = o.iter().map(|x| x.mass_error.abs()).filter(|x| x.is_finite()).collect();
+            let ve: Vec<f64> = o.iter().map(|x| x.velocity_error.abs()).filter(|x| x.is_finite()).collect();
+            let cm = o.iter().filter(|x| x.mass_covered).count() as f64 / o.len() as f64;
+            let cv = o.iter().filter(|x| x.velocity_covered).count() as f64 / o.len() as f64;
+            for x in &o {
+                println!("  bound {:.2} both {:.2} dec {:.2} me {:+.4} ve {:+.5} {} {}", x.bound_s*1e3, x.bound_both_s*1e3, x.decision_s*1e3, x.mass_error, x.velocity_error, x.mass_covered, x.velocity_covered);
+            }
+            println!(
+                "{est:?} noise {noise}: {} answers of {}, ratio median {:.2}, mass mean {:.4} worst {:.4}, vel mean {:.5}, coverage {cm:.3} / {cv:.3}",
+                me.len(), o.len(), median(&ratio), mean(&me), worst(&me), mean(&ve)
+            );
+        }
+    }
+}

@@ -164,6 +164,7 @@ fn the_stream_makes_the_batch_anytime_estimates_and_decision() {
                         run.advance(
                             &reference,
                             s.force_buffer(),
+                            None,
                             t.sample_rate_hz,
                             imp.pressure_pa,
                         )

@@ -1,0 +1,360 @@
+//! The waveform track: anytime estimates of the mass and velocity from the whole partial
+//! waveform, sample by sample, as the samples arrive.
+//!
+//! The samples are fitted by the rig's own model (the simulator of the map's rig at the
+//! trace's pressure): y_i = offset + S(t_i - t0; M1, V0) for the force and, when the piston
+//! acceleration is measured, a second channel with its own offset, each weighed by its noise
+//! (1.4826 MAD of second differences / sqrt 6 over the pre-trigger baseline). The parameters
+//! are theta = (M1, V0, t0, force offset, acceleration offset): the contact instant and the
+//! offsets are nuisance parameters, fitted with the rest.
+//!
+//! Gauss-Newton, warm-started: the model and its sensitivities to M1 and V0 (forward
+//! differences, +0.1%) are simulated once at a linearisation point, up to a horizon twice the
+//! contact time seen so far, oversampled 4x and read by linear interpolation (the contact
+//! instant's sensitivity is minus the interpolant's slope). The normal equations J^T J and
+//! J^T r are accumulated sample by sample as the samples come (a few multiply-adds each);
+//! every estimate solves them (5 x 5) and re-linearises only when the step leaves a fraction
+//! of a sigma, or the samples pass the horizon. The covariance is the fit's own: sigma^2
+//! (J^T J)^-1 at the estimate (the Cramér-Rao bound of `study::decision_limit` evaluated at the
+//! estimate instead of the truth). The track reads only the samples it is given, and its state
+//! depends only on them and the instants it was asked at: batch and stream make the same
+//! estimates.
+
+use nalgebra::{SMatrix, SVector};
+
+use crate::rig::Rig;
+use crate::simulate::{self, StopRule, ValveSpec};
+use crate::solver::Tolerances;
+
+type M5 = SMatrix<f64, 5, 5>;
+type V5 = SVector<f64, 5>;
+
+/// Simulated samples per trace sample.
+const OVERSAMPLE: f64 = 4.0;
+/// Relative step of the forward differences.
+const REL_STEP: f64 = 1e-3;
+/// A step smaller than this fraction of its sigma (mass and velocity) needs no new
+/// linearisation.
+const STEP_TOLERANCE: f64 = 0.1;
+/// Gauss-Newton iterations at most per estimate.
+const MAX_ITERATIONS: usize = 6;
+/// Shortest horizon a linearisation is simulated to (s after contact).
+const MIN_HORIZON_S: f64 = 0.001;
+
+/// One estimate of the track.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackEstimate {
+    /// M1 (kg).
+    pub mass_kg: f64,
+    /// V0 (m/s).
+    pub velocity_m_s: f64,
+    /// One-sigma of the mass from the fit's information (kg).
+    pub mass_sigma_kg: f64,
+    /// ... of the velocity (m/s).
+    pub velocity_sigma_m_s: f64,
+    /// Correlation of the two.
+    pub correlation: f64,
+    /// Fitted contact instant (s from the trace's first sample).
+    pub contact_s: f64,
+    /// Fitted force offset (N).
+    pub offset_n: f64,
+    /// Sum of squared normalised residuals over the degrees of freedom.
+    pub reduced_chi_square: f64,
+}
+
+/// A channel's model at one linearisation point, on the simulation's grid from contact.
+#[derive(Debug, Clone, Default)]
+struct Channel {
+    s: Vec<f64>,
+    dm: Vec<f64>,
+    dv: Vec<f64>,
+}
+
+#[derive(Debug, Clone)]
+struct Linearisation {
+    theta: [f64; 5],
+    dt: f64,
+    force: Channel,
+    accel: Option<Channel>,
+    /// Trace samples (from the first) the linearisation's model covers.
+    covers: usize,
+    a: M5,
+    b: V5,
+    rr: f64,
+    /// Samples accumulated into `a`, `b`.
+    used: usize,
+}
+
+/// The track's state for one impact.
+#[derive(Debug, Clone)]
+pub struct Track {
+    rig: Rig,
+    fs: f64,
+    mass_range: (f64, f64),
+    velocity_range: (f64, f64),
+    noise_f: f64,
+    noise_a: Option<f64>,
+    theta: [f64; 5],
+    lin: Option<Linearisation>,
+    /// Simulations run so far.
+    pub simulations: usize,
+}
+
+fn noise_of(x: &[f64]) -> f64 {
+    let n = super::features::noise_rms(x);
+    if n.is_finite() && n > 0.0 {
+        n
+    } else {
+        // An exactly flat baseline: a hair, so the weights stay finite.
+        1e-6 * (1.0 + x.iter().fold(0.0f64, |m, v| m.max(v.abs())))
+    }
+}
+
+fn mean(x: &[f64]) -> f64 {
+    x.iter().sum::<f64>() / x.len().max(1) as f64
+}
+
+impl Track {
+    /// A track for the impact whose causal trigger fired at sample `trigger` of `force`
+    /// (`accel` the acceleration samples, when measured), on `rig` at `pressure`, the mass and
+    /// velocity held within the map's ranges; the baseline before the trigger gives the
+    /// offsets and the noise.
+    pub fn new(
+        rig: &Rig,
+        pressure: f64,
+        fs: f64,
+        ranges: ((f64, f64), (f64, f64)),
+        force: &[f64],
+        accel: Option<&[f64]>,
+        trigger: usize,
+    ) -> Track {
+        let mut r = *rig;
+        r.initial_gauge_pressure_pa = pressure;
+        let base_end = trigger.saturating_sub(1).max(2).min(force.len());
+        let base = &force[..base_end];
+        let noise_a = accel.map(|a| noise_of(&a[..base_end.min(a.len())]));
+        let (mr, vr) = ranges;
+        Track {
+            rig: r,
+            fs,
+            mass_range: mr,
+            velocity_range: vr,
+            noise_f: noise_of(base),
+            noise_a,
+            theta: [
+                (mr.0 * mr.1).sqrt(),
+                0.5 * (vr.0 + vr.1),
+                (trigger as f64 - 0.5) / fs,
+                mean(base),
+                accel.map_or(0.0, |a| mean(&a[..base_end.min(a.len())])),
+            ],
+            lin: None,
+            simulations: 0,
+        }
+    }
+
+    fn simulate(&mut self, m: f64, v: f64, dur: f64, fs: f64) -> Option<(Vec<f64>, Vec<f64>)> {
+        self.simulations += 1;
+        simulate::run_with(
+            &self.rig,
+            (m, v),
+            &ValveSpec::Closed,
+            &simulate::Recording {
+                duration_s: dur,
+                sample_rate_hz: fs,
+                stop: StopRule::Duration,
+            },
+            &Tolerances::default(),
+        )
+        .ok()
+        .map(|s| (s.trace.contact_force_n, s.trace.piston_acceleration_m_s2))
+    }
+
+    /// Simulates the model and its sensitivities at `theta` for samples up to `n` (and a
+    /// horizon beyond), and accumulates the normal equations over `force[..n]`.
+    fn linearise(
+        &mut self,
+        theta: [f64; 5],
+        force: &[f64],
+        accel: Option<&[f64]>,
+        n: usize,
+    ) -> Option<()> {
+        let fs = self.fs;
+        let seen = (n as f64 / fs - theta[2]).max(0.0);
+        let dur = (2.0 * seen).max(MIN_HORIZON_S) + 2.0 / fs;
+        let sim_fs = fs * OVERSAMPLE;
+        let (m, v) = (theta[0], theta[1]);
+        let (hm, hv) = (REL_STEP * m, REL_STEP * v);
+        let nom = self.simulate(m, v, dur, sim_fs)?;
+        let pm = self.simulate(m + hm, v, dur, sim_fs)?;
+        let pv = self.simulate(m, v + hv, dur, sim_fs)?;
+        let len = nom.0.len().min(pm.0.len()).min(pv.0.len());
+        let channel = |x: &[f64], xm: &[f64], xv: &[f64]| Channel {
+            s: x[..len].to_vec(),
+            dm: (0..len).map(|k| (xm[k] - x[k]) / hm).collect(),
+            dv: (0..len).map(|k| (xv[k] - x[k]) / hv).collect(),
+        };
+        let dt = 1.0 / sim_fs;
+        let covers = (((len.saturating_sub(2)) as f64 * dt + theta[2]) * fs).floor() as usize;
+        let mut lin = Linearisation {
+            theta,
+            dt,
+            force: channel(&nom.0, &pm.0, &pv.0),
+            accel: self
+                .noise_a
+                .and(accel)
+                .map(|_| channel(&nom.1, &pm.1, &pv.1)),
+            covers: covers.max(1),
+            a: M5::zeros(),
+            b: V5::zeros(),
+            rr: 0.0,
+            used: 0,
+        };
+        self.accumulate(&mut lin, force, accel, n);
+        self.lin = Some(lin);
+        Some(())
+    }
+
+    /// Adds samples `lin.used..n` to the normal equations.
+    fn accumulate(&self, lin: &mut Linearisation, force: &[f64], accel: Option<&[f64]>, n: usize) {
+        let n = n.min(lin.covers).min(force.len());
+        let wf = 1.0 / (self.noise_f * self.noise_f);
+        let wa = self.noise_a.map_or(0.0, |s| 1.0 / (s * s));
+        let th = lin.theta;
+        for i in lin.used..n {
+            let tau = i as f64 / self.fs - th[2];
+            let (val, g) = row(&lin.force, lin.dt, tau);
+            let r = force[i] - th[3] - val;
+            let gv = V5::new(g[0], g[1], g[2], 1.0, 0.0);
+            lin.a += wf * gv * gv.transpose();
+            lin.b += wf * r * gv;
+            lin.rr += wf * r * r;
+            if let (Some(ch), Some(a)) = (&lin.accel, accel) {
+                let (val, g) = row(ch, lin.dt, tau);
+                let r = a[i] - th[4] - val;
+                let gv = V5::new(g[0], g[1], g[2], 0.0, 1.0);
+                lin.a += wa * gv * gv.transpose();
+                lin.b += wa * r * gv;
+                lin.rr += wa * r * r;
+            }
+        }
+        lin.used = lin.used.max(n);
+    }
+
+    /// The estimate on `force[..n]` (and `accel[..n]`): the normal equations brought up to
+    /// `n`, solved, re-linearised while the step is large. `None` when the simulator fails
+    /// or the information is still singular.
+    pub fn update(
+        &mut self,
+        force: &[f64],
+        accel: Option<&[f64]>,
+        n: usize,
+    ) -> Option<TrackEstimate> {
+        let n = n.min(force.len());
+        let needs_new = self.lin.as_ref().is_none_or(|l| n > l.covers);
+        if needs_new {
+            self.linearise(self.theta, force, accel, n)?;
+        } else if let Some(mut lin) = self.lin.take() {
+            self.accumulate(&mut lin, force, accel, n);
+            self.lin = Some(lin);
+        }
+        let mut out = None;
+        for it in 0..MAX_ITERATIONS {
+            let lin = self.lin.as_ref()?;
+            let mut a = lin.a;
+            if lin.accel.is_none() {
+                a[(4, 4)] = 1.0;
+            }
+            let cov = scaled_inverse(&a)?;
+            let delta = cov * lin.b;
+            let th = lin.theta;
+            let mut next = [
+                (th[0] + delta[0]).clamp(self.mass_range.0, self.mass_range.1),
+                (th[1] + delta[1]).clamp(self.velocity_range.0, self.velocity_range.1),
+                th[2] + delta[2].clamp(-2.0 / self.fs, 2.0 / self.fs),
+                th[3] + delta[3],
+                th[4] + delta[4],
+            ];
+            if !next.iter().all(|x| x.is_finite()) {
+                return None;
+            }
+            // Not before the baseline's end, not after the trigger's sample.
+            next[2] = next[2].max(0.0);
+            let (sm, sv) = (cov[(0, 0)].sqrt(), cov[(1, 1)].sqrt());
+            let small = (next[0] - th[0]).abs() <= STEP_TOLERANCE * sm
+                && (next[1] - th[1]).abs() <= STEP_TOLERANCE * sv
+                && (next[2] - th[2]).abs() <= STEP_TOLERANCE / self.fs;
+            let rows = lin.used * if lin.accel.is_some() { 2 } else { 1 };
+            out = Some(TrackEstimate {
+                mass_kg: next[0],
+                velocity_m_s: next[1],
+                mass_sigma_kg: sm,
+                velocity_sigma_m_s: sv,
+                correlation: cov[(0, 1)] / (sm * sv),
+                contact_s: next[2],
+                offset_n: next[3],
+                reduced_chi_square: (lin.rr - lin.b.dot(&delta)).max(0.0)
+                    / (rows.saturating_sub(5).max(1)) as f64,
+            });
+            self.theta = next;
+            if small || it + 1 == MAX_ITERATIONS {
+                break;
+            }
+            self.linearise(next, force, accel, n)?;
+        }
+        out
+    }
+}
+
+/// A channel's value and its sensitivities (M1, V0, t0) at `tau` after contact.
+fn row(ch: &Channel, dt: f64, tau: f64) -> (f64, [f64; 3]) {
+    if tau < 0.0 {
+        return (0.0, [0.0; 3]);
+    }
+    let x = tau / dt;
+    let k = (x.floor() as usize).min(ch.s.len().saturating_sub(2));
+    let w = x - k as f64;
+    let lerp = |y: &[f64]| y[k] + w * (y[k + 1] - y[k]);
+    let slope = (ch.s[k + 1] - ch.s[k]) / dt;
+    (lerp(&ch.s), [lerp(&ch.dm), lerp(&ch.dv), -slope])
+}
+
+/// The inverse of the information `a`, scaled to unit diagonal first (the parameters' units
+/// differ by orders of magnitude); `None` while it is singular.
+fn scaled_inverse(a: &M5) -> Option<M5> {
+    let d: Vec<f64> = (0..5).map(|i| a[(i, i)]).collect();
+    if d.iter().any(|&x| !(x > 0.0 && x.is_finite())) {
+        return None;
+    }
+    let s = M5::from_fn(|i, j| a[(i, j)] / (d[i] * d[j]).sqrt());
+    let inv = s.try_inverse()?;
+    let out = M5::from_fn(|i, j| inv[(i, j)] / (d[i] * d[j]).sqrt());
+    (out[(0, 0)] > 0.0 && out[(1, 1)] > 0.0).then_some(out)
+}
+
+/// The decided estimate's identification fields: energy, uncertainty (the fit's covariance),
+/// the fit (reduced chi-square of the samples).
+pub(crate) fn finish(
+    te: &TrackEstimate,
+) -> (
+    super::response_map::Solution,
+    f64,
+    super::Uncertainty,
+    super::Fit,
+) {
+    let (sm, sv) = (te.mass_sigma_kg, te.velocity_sigma_m_s);
+    let c = te.correlation * sm * sv;
+    let cov = nalgebra::Matrix2::new(sm * sm, c, c, sv * sv);
+    let (energy, unc) = super::energy_and_uncertainty(te.mass_kg, te.velocity_m_s, &cov);
+    (
+        super::response_map::Solution {
+            mass_kg: te.mass_kg,
+            velocity_m_s: te.velocity_m_s,
+            residual: te.reduced_chi_square,
+            iterations: 0,
+        },
+        energy,
+        unc,
+        super::Fit::of(te.reduced_chi_square),
+    )
+}
