@@ -452,7 +452,10 @@ impl Run {
             out.push(e);
             // A waveform decision needs the features of its prefix for the answer: a rule
             // that would fire before the extractor confirms the first peak waits.
-            let Some(feat) = feat else { continue };
+            let Some(feat) = feat else {
+                self.rule.estimates.push(e);
+                continue;
+            };
             match self.rule.offer(e, map.features.bins, last) {
                 Some(r) if self.stops || r == StopRule::WindowComplete => {
                     self.decided = Some((r, feat));

@@ -15,7 +15,7 @@
 //! J^T r are accumulated sample by sample as the samples come (a few multiply-adds each);
 //! every estimate solves them (5 x 5) and re-linearises only when the step leaves a fraction
 //! of a sigma, or the samples pass the horizon. The covariance is the fit's own: sigma^2
-//! (J^T J)^-1 at the estimate (the Cramér-Rao bound of `study::decision_limit` evaluated at the
+//! (J^T J)^-1 at the estimate, times [`SIGMA_FACTOR`] (the Cramér-Rao bound of `study::decision_limit` evaluated at the
 //! estimate instead of the truth). The track reads only the samples it is given, and its state
 //! depends only on them and the instants it was asked at: batch and stream make the same
 //! estimates.
@@ -38,6 +38,11 @@ const REL_STEP: f64 = 1e-3;
 const STEP_TOLERANCE: f64 = 0.1;
 /// Gauss-Newton iterations at most per estimate.
 const MAX_ITERATIONS: usize = 6;
+/// The factor on the fit's own sigmas: the decision comes at the first estimate whose sigmas
+/// meet the rule, when the noise has made them smallest, and the partial waveform's fit is
+/// still nonlinear in the mass; measured on the development seeds (7 and 25, 60 held-out
+/// impacts each at 1% and 3% noise: 1.0 held 80-90% of the masses in 2 sigma, 1.35 87-95%).
+pub const SIGMA_FACTOR: f64 = 1.35;
 /// Shortest horizon a linearisation is simulated to (s after contact).
 const MIN_HORIZON_S: f64 = 0.001;
 
@@ -280,6 +285,7 @@ impl Track {
             }
             // Not before the baseline's end, not after the trigger's sample.
             next[2] = next[2].max(0.0);
+            let k = SIGMA_FACTOR;
             let (sm, sv) = (cov[(0, 0)].sqrt(), cov[(1, 1)].sqrt());
             let small = (next[0] - th[0]).abs() <= STEP_TOLERANCE * sm
                 && (next[1] - th[1]).abs() <= STEP_TOLERANCE * sv
@@ -288,8 +294,8 @@ impl Track {
             out = Some(TrackEstimate {
                 mass_kg: next[0],
                 velocity_m_s: next[1],
-                mass_sigma_kg: sm,
-                velocity_sigma_m_s: sv,
+                mass_sigma_kg: k * sm,
+                velocity_sigma_m_s: k * sv,
                 correlation: cov[(0, 1)] / (sm * sv),
                 contact_s: next[2],
                 offset_n: next[3],

@@ -143,7 +143,9 @@ fn waveform_figures() {
             let ve: Vec<f64> = o.iter().map(|x| x.velocity_error.abs()).filter(|x| x.is_finite()).collect();
             let cm = o.iter().filter(|x| x.mass_covered).count() as f64 / o.len() as f64;
             let cv = o.iter().filter(|x| x.velocity_covered).count() as f64 / o.len() as f64;
-            for x in &o {
+            let rb: Vec<f64> = o.iter().map(|x| x.decision_s / x.bound_both_s).filter(|x| x.is_finite()).collect();
+            println!("ratio to the force+acceleration bound: median {:.2}", median(&rb));
+            for x in o.iter().filter(|_| std::env::var("ROWS").is_ok()) {
                 println!("  bound {:.2} both {:.2} dec {:.2} me {:+.4} ve {:+.5} {} {}", x.bound_s*1e3, x.bound_both_s*1e3, x.decision_s*1e3, x.mass_error, x.velocity_error, x.mass_covered, x.velocity_covered);
             }
             println!(
@@ -151,5 +153,42 @@ fn waveform_figures() {
                 me.len(), o.len(), median(&ratio), mean(&me), worst(&me), mean(&ve)
             );
         }
+    }
+}
+
+/// The waveform estimator on a held-out set (seed 4242; the sigma factor was set on seeds 7
+/// and 25): how its decision compares with the Cramér-Rao bound of the force and the
+/// acceleration, how right it is then, and how often its 2-sigma holds the truth.
+#[test]
+fn the_waveform_estimator_decides_near_the_bound() {
+    use impactometer::identify::anytime::Estimator;
+    use impactometer::study::decision_limit::outcomes;
+    let m = map();
+    let rule = AnytimeOptions {
+        estimator: Estimator::Waveform,
+        ..AnytimeOptions::default()
+    };
+    // (noise, ratio to the bound at most, mass coverage at least); measured 1.37 / 0.867 and
+    // 1.46 / 0.950.
+    for (noise, max_ratio, min_mass_cover) in [(0.01, 1.5, 0.85), (0.03, 1.7, 0.9)] {
+        let o = outcomes(&m, 60, noise, 4242, &rule);
+        assert_eq!(o.len(), 60);
+        assert!(o.iter().all(|x| x.decision_s.is_finite()), "every impact decided");
+        let ratio: Vec<f64> = o.iter().map(|x| x.decision_s / x.bound_both_s).collect();
+        let me: Vec<f64> = o.iter().map(|x| x.mass_error.abs()).collect();
+        let ve: Vec<f64> = o.iter().map(|x| x.velocity_error.abs()).collect();
+        let cm = o.iter().filter(|x| x.mass_covered).count() as f64 / 60.0;
+        let cv = o.iter().filter(|x| x.velocity_covered).count() as f64 / 60.0;
+        eprintln!(
+            "noise {noise}: ratio {:.2}, mass mean {:.4} worst {:.4}, velocity mean {:.5}, coverage {cm:.3} / {cv:.3}",
+            median(&ratio), mean(&me), worst(&me), mean(&ve)
+        );
+        assert!(median(&ratio) <= max_ratio, "ratio {}", median(&ratio));
+        // Never past the window: its last instant is lead + window + 1.5 ms after the trigger.
+        assert!(o.iter().all(|x| x.decision_s <= 0.0225));
+        assert!(mean(&me) <= 0.025 && worst(&me) <= 0.08, "mass");
+        assert!(mean(&ve) <= 0.003, "velocity");
+        assert!((min_mass_cover..=0.99).contains(&cm), "mass coverage {cm}");
+        assert!((0.88..=0.99).contains(&cv), "velocity coverage {cv}");
     }
 }

@@ -243,3 +243,67 @@ fn the_stream_decides_on_the_first_impact_after_a_short_pre_trigger() {
         }
     }
 }
+
+#[test]
+fn the_stream_makes_the_batch_waveform_estimates_and_decision_with_the_acceleration() {
+    use identify::anytime::{self, AnytimeOptions, Estimator, Run};
+    use identify::HasReference;
+    let m = map();
+    let reference = m.reference();
+    let any = AnytimeOptions {
+        estimator: Estimator::Waveform,
+        ..AnytimeOptions::default()
+    };
+    for (k, imp) in default_impacts(8, 19).iter().enumerate() {
+        let t = measure(&m.rig, imp, &Measurement::default(), k).unwrap();
+        let accel = t.piston_acceleration_m_s2.clone().unwrap();
+        let batch = anytime::identify(&t, &m, &any).unwrap();
+        let bd = batch.decision.clone().unwrap();
+        let mut s = StreamIdentifier::new(t.sample_rate_hz, m.features, true, 1.0)
+            .with_estimator(Estimator::Waveform);
+        let mut run = Run::new(any);
+        let mut path = Vec::new();
+        let mut at = None;
+        for (i, (&f, &a)) in t.force_n.iter().zip(&accel).enumerate() {
+            if let Event::Estimate { .. } | Event::Ready { .. } = s.push(f, a) {
+                path.extend(
+                    run.advance(
+                        &reference,
+                        s.force_buffer(),
+                        s.accel_buffer(),
+                        t.sample_rate_hz,
+                        imp.pressure_pa,
+                    )
+                    .unwrap(),
+                );
+                if run.decided().is_some() {
+                    at = Some(i + 1);
+                    break;
+                }
+            }
+        }
+        // Estimates every 0.1 ms, the same in the stream as in batch, and the decision on the
+        // samples delivered by then.
+        assert_eq!(path, bd.estimates, "impact {k}");
+        assert!(path.windows(2).all(|w| w[1].samples - w[0].samples == 5));
+        assert_eq!(run.decided(), Some(bd.rule));
+        assert_eq!(at, Some(bd.estimates.last().unwrap().samples), "impact {k}");
+        let prefix = TraceInput {
+            force_n: t.force_n[..at.unwrap()].to_vec(),
+            piston_acceleration_m_s2: Some(accel[..at.unwrap()].to_vec()),
+            ..t.clone()
+        };
+        let again = anytime::identify(&prefix, &m, &any).unwrap();
+        assert_eq!(
+            serde_json::to_value(&again).unwrap(),
+            serde_json::to_value(&batch).unwrap()
+        );
+        // Without the acceleration the force alone decides, later.
+        let force_only = TraceInput {
+            piston_acceleration_m_s2: None,
+            ..t.clone()
+        };
+        let f = anytime::identify(&force_only, &m, &any).unwrap();
+        assert!(f.decision.unwrap().time_s >= bd.time_s - 1e-4, "impact {k}");
+    }
+}
