@@ -50,6 +50,9 @@ pub struct IdentifyArgs {
     /// Anytime: decide at the first estimate at or after this time after contact (s).
     #[arg(long)]
     pub deadline_s: Option<f64>,
+    /// Anytime: what makes the estimates, bins (default) or waveform.
+    #[arg(long, value_enum)]
+    pub estimator: Option<EstimatorArg>,
     /// The instrumented-impact analysis and what the lab knows.
     #[command(flatten)]
     pub analysis: AnalysisArgs,
@@ -146,6 +149,12 @@ pub enum DecideArg {
     Anytime,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+pub enum EstimatorArg {
+    Bins,
+    Waveform,
+}
+
 pub fn run(args: IdentifyArgs) -> Result<(), String> {
     let IdentifyArgs {
         trace,
@@ -161,6 +170,7 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         mass_tolerance,
         velocity_tolerance,
         deadline_s,
+        estimator,
         analysis,
         recording,
         #[cfg(feature = "record")]
@@ -204,6 +214,10 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         mass_tolerance,
         velocity_tolerance,
         deadline_s,
+        estimator: estimator.map(|e| match e {
+            EstimatorArg::Bins => impactometer::identify::anytime::Estimator::Bins,
+            EstimatorArg::Waveform => impactometer::identify::anytime::Estimator::Waveform,
+        }),
         #[cfg(feature = "record")]
         test_id,
         #[cfg(feature = "record")]

@@ -479,7 +479,11 @@ impl Run {
         fs: f64,
         pressure: f64,
         n: usize,
-    ) -> Option<(Estimate, Option<Features>, Option<super::track::TrackEstimate>)> {
+    ) -> Option<(
+        Estimate,
+        Option<Features>,
+        Option<super::track::TrackEstimate>,
+    )> {
         let accel = accel.filter(|a| a.len() >= n);
         let trigger = self.trigger;
         let track = self.track.get_or_insert_with(|| {
@@ -488,7 +492,10 @@ impl Run {
                 map.rig,
                 pressure,
                 fs,
-                ((rm.mass.min(), rm.mass.max()), (rm.velocity.min(), rm.velocity.max())),
+                (
+                    (rm.mass.min(), rm.mass.max()),
+                    (rm.velocity.min(), rm.velocity.max()),
+                ),
                 force,
                 accel,
                 trigger,
@@ -662,15 +669,18 @@ pub fn resolve(
     mass_tolerance: Option<f64>,
     velocity_tolerance: Option<f64>,
     deadline_s: Option<f64>,
+    estimator: Option<Estimator>,
     default_anytime: bool,
 ) -> Result<Option<AnytimeOptions>, InvalidField> {
-    let any_setting =
-        mass_tolerance.is_some() || velocity_tolerance.is_some() || deadline_s.is_some();
+    let any_setting = mass_tolerance.is_some()
+        || velocity_tolerance.is_some()
+        || deadline_s.is_some()
+        || estimator.is_some();
     let on = match decide {
         Some(Decide::Window) if any_setting => {
             return Err(InvalidField::new(
                 "decide",
-                "window takes no mass_tolerance, velocity_tolerance or deadline_s: send decide anytime, or leave them out",
+                "window takes no mass_tolerance, velocity_tolerance, deadline_s or estimator: send decide anytime, or leave them out",
             ))
         }
         Some(Decide::Window) => false,
@@ -685,7 +695,7 @@ pub fn resolve(
         mass_tolerance: mass_tolerance.unwrap_or(d.mass_tolerance),
         velocity_tolerance: velocity_tolerance.unwrap_or(d.velocity_tolerance),
         deadline_s,
-        estimator: d.estimator,
+        estimator: estimator.unwrap_or(d.estimator),
     };
     o.validate()?;
     Ok(Some(o))

@@ -43,6 +43,9 @@ pub struct IdentifyParams {
     /// Anytime: decide at the first estimate at or after this time after contact (s).
     #[serde(default)]
     pub deadline_s: Option<f64>,
+    /// Anytime: what makes the estimates, `bins` (the default) or `waveform`.
+    #[serde(default)]
+    pub estimator: Option<crate::identify::anytime::Estimator>,
     /// The lab's test id, for the impact record.
     #[serde(default)]
     pub test_id: Option<String>,
@@ -148,6 +151,7 @@ impl IdentifyParams {
                 from,
             )?,
             deadline_s: same("deadline_s", &self.deadline_s, &other.deadline_s, from)?,
+            estimator: same("estimator", &self.estimator, &other.estimator, from)?,
             test_id: same("test_id", &self.test_id, &other.test_id, from)?,
             labels: same("labels", &self.labels, &other.labels, from)?,
             record: same("record", &self.record, &other.record, from)?,
@@ -307,6 +311,7 @@ impl Service {
             p.mass_tolerance,
             p.velocity_tolerance,
             p.deadline_s,
+            p.estimator,
             default_anytime,
         )?;
         if let Some(a) = &anytime {

@@ -62,6 +62,9 @@ pub struct StreamStart {
     /// Anytime: decide at the first estimate at or after this time after contact (s).
     #[serde(default)]
     pub deadline_s: Option<f64>,
+    /// Anytime: what makes the estimates, `bins` (the default) or `waveform`.
+    #[serde(default)]
+    pub estimator: Option<crate::identify::anytime::Estimator>,
     /// The lab's test id, kept with every impact of this stream in the impact record.
     #[serde(default)]
     pub test_id: Option<String>,
@@ -110,6 +113,7 @@ impl StreamStart {
             mass_tolerance: self.mass_tolerance,
             velocity_tolerance: self.velocity_tolerance,
             deadline_s: self.deadline_s,
+            estimator: self.estimator,
             test_id: self.test_id.clone(),
             labels: self.labels.clone(),
             record: None,

@@ -129,8 +129,14 @@ fn waveform_figures() {
     use impactometer::identify::anytime::{AnytimeOptions, Estimator};
     use impactometer::study::decision_limit::outcomes;
     let m = map();
-    let n: usize = std::env::var("IMPACTS").ok().and_then(|s| s.parse().ok()).unwrap_or(40);
-    let seed: u64 = std::env::var("SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(25);
+    let n: usize = std::env::var("IMPACTS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(40);
+    let seed: u64 = std::env::var("SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(25);
     for noise in [0.01, 0.03] {
         for est in [Estimator::Waveform] {
             let rule = AnytimeOptions {
@@ -138,15 +144,43 @@ fn waveform_figures() {
                 ..AnytimeOptions::default()
             };
             let o = outcomes(&m, n, noise, seed, &rule);
-            let ratio: Vec<f64> = o.iter().map(|x| x.decision_s / x.bound_s).filter(|x| x.is_finite()).collect();
-            let me: Vec<f64> = o.iter().map(|x| x.mass_error.abs()).filter(|x| x.is_finite()).collect();
-            let ve: Vec<f64> = o.iter().map(|x| x.velocity_error.abs()).filter(|x| x.is_finite()).collect();
+            let ratio: Vec<f64> = o
+                .iter()
+                .map(|x| x.decision_s / x.bound_s)
+                .filter(|x| x.is_finite())
+                .collect();
+            let me: Vec<f64> = o
+                .iter()
+                .map(|x| x.mass_error.abs())
+                .filter(|x| x.is_finite())
+                .collect();
+            let ve: Vec<f64> = o
+                .iter()
+                .map(|x| x.velocity_error.abs())
+                .filter(|x| x.is_finite())
+                .collect();
             let cm = o.iter().filter(|x| x.mass_covered).count() as f64 / o.len() as f64;
             let cv = o.iter().filter(|x| x.velocity_covered).count() as f64 / o.len() as f64;
-            let rb: Vec<f64> = o.iter().map(|x| x.decision_s / x.bound_both_s).filter(|x| x.is_finite()).collect();
-            println!("ratio to the force+acceleration bound: median {:.2}", median(&rb));
+            let rb: Vec<f64> = o
+                .iter()
+                .map(|x| x.decision_s / x.bound_both_s)
+                .filter(|x| x.is_finite())
+                .collect();
+            println!(
+                "ratio to the force+acceleration bound: median {:.2}",
+                median(&rb)
+            );
             for x in o.iter().filter(|_| std::env::var("ROWS").is_ok()) {
-                println!("  bound {:.2} both {:.2} dec {:.2} me {:+.4} ve {:+.5} {} {}", x.bound_s*1e3, x.bound_both_s*1e3, x.decision_s*1e3, x.mass_error, x.velocity_error, x.mass_covered, x.velocity_covered);
+                println!(
+                    "  bound {:.2} both {:.2} dec {:.2} me {:+.4} ve {:+.5} {} {}",
+                    x.bound_s * 1e3,
+                    x.bound_both_s * 1e3,
+                    x.decision_s * 1e3,
+                    x.mass_error,
+                    x.velocity_error,
+                    x.mass_covered,
+                    x.velocity_covered
+                );
             }
             println!(
                 "{est:?} noise {noise}: {} answers of {}, ratio median {:.2}, mass mean {:.4} worst {:.4}, vel mean {:.5}, coverage {cm:.3} / {cv:.3}",
@@ -173,7 +207,10 @@ fn the_waveform_estimator_decides_near_the_bound() {
     for (noise, max_ratio, min_mass_cover) in [(0.01, 1.5, 0.85), (0.03, 1.7, 0.9)] {
         let o = outcomes(&m, 60, noise, 4242, &rule);
         assert_eq!(o.len(), 60);
-        assert!(o.iter().all(|x| x.decision_s.is_finite()), "every impact decided");
+        assert!(
+            o.iter().all(|x| x.decision_s.is_finite()),
+            "every impact decided"
+        );
         let ratio: Vec<f64> = o.iter().map(|x| x.decision_s / x.bound_both_s).collect();
         let me: Vec<f64> = o.iter().map(|x| x.mass_error.abs()).collect();
         let ve: Vec<f64> = o.iter().map(|x| x.velocity_error.abs()).collect();

@@ -41,6 +41,9 @@ pub struct IdentifyRequest {
     /// Anytime: decide at the first estimate at or after this time after contact (s).
     #[serde(default)]
     pub deadline_s: Option<f64>,
+    /// Anytime: what makes the estimates, `bins` (the default) or `waveform`.
+    #[serde(default)]
+    pub estimator: Option<crate::identify::anytime::Estimator>,
     /// The lab's id of this test, kept in the impact record (1 to 128 printable characters).
     #[serde(default)]
     pub test_id: Option<String>,
@@ -136,6 +139,8 @@ pub struct IdentifyQuery {
     pub velocity_tolerance: Option<f64>,
     /// Anytime: the deadline after contact (s).
     pub deadline_s: Option<f64>,
+    /// Anytime: the estimator, `bins` or `waveform`.
+    pub estimator: Option<crate::identify::anytime::Estimator>,
     /// Test id for the impact record.
     pub test_id: Option<String>,
     /// Labels for the impact record, comma-separated.
@@ -192,6 +197,7 @@ impl IdentifyQuery {
             mass_tolerance: self.mass_tolerance,
             velocity_tolerance: self.velocity_tolerance,
             deadline_s: self.deadline_s,
+            estimator: self.estimator,
             test_id: self.test_id.clone(),
             labels: self.labels.as_deref().map(Tags::split_labels),
             record: self.record,
@@ -229,6 +235,7 @@ impl IdentifyRequest {
             mass_tolerance: self.mass_tolerance,
             velocity_tolerance: self.velocity_tolerance,
             deadline_s: self.deadline_s,
+            estimator: self.estimator,
             test_id: self.test_id.clone(),
             labels: self.labels.clone(),
             record: self.record,
