@@ -32,15 +32,14 @@ impl Histories<'_> {
     /// J_k = c (2 Q_k - I_k), Q_k = I_0 + ... + I_k = c (2 (S_0 + ... + S_k) - (k + 1) f_0 - S_k),
     /// where S_0 + ... + S_k = Y_k - o (k + 1)(k + 2) / 2 and c = dt / 2.
     pub(super) fn integrals(&self, k: usize) -> (f64, f64) {
-        let y = match self.ys.get(k) {
-            Some(&y) => y,
-            None => {
-                self.kept
-                    .iter()
-                    .find(|s| s.0 == k)
-                    .expect("the scan keeps Y at every sample it reports")
-                    .1
-            }
+        // The reported samples' Y first, so that the quantities are the same with or
+        // without the curves (the two sums round differently in the last digit).
+        let y = match self.kept.iter().find(|s| s.0 == k) {
+            Some(&(_, y)) => y,
+            None => *self
+                .ys
+                .get(k)
+                .expect("the scan keeps Y at every sample it reports, or every sample read"),
         };
         self.integrals_xy(k, self.xs[k], y)
     }
