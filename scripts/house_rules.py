@@ -3,7 +3,10 @@
 file's `#[cfg(test)] mod tests` block does not count), no function over 120 lines, no
 `too_many_arguments` allow, and no import cycle between the crate's top-level modules (a
 module's `crate::other` paths outside comments and tests; the binary's `src/cli/` and
-`src/main.rs` sit above them all). Prints what breaks them; exits 1 if anything does.
+`src/main.rs` sit above them all), and no two types documented under one schema name (utoipa
+keeps the last of two `ToSchema` types of one name in the OpenAPI document, so answers then
+violate it: `#[schema(as = OtherName)]` gives one its own). Prints what breaks them; exits 1
+if anything does.
 
 Usage: python3 scripts/house_rules.py [--max-file 800] [--max-fn 120]
 """
@@ -85,6 +88,36 @@ def cycles(g):
     return found
 
 
+SCHEMA_TYPE = re.compile(r"^\s*pub\s+(struct|enum)\s+(\w+)")
+SCHEMA_AS = re.compile(r"schema\(\s*as\s*=\s*([\w:]+)")
+
+
+def schema_names(root):
+    """The schema name of every `ToSchema` type under root (its `schema(as = ...)` if any):
+    name -> [file:line, ...]."""
+    names = {}
+    for d, _, files in os.walk(root):
+        for f in sorted(files):
+            if not f.endswith(".rs"):
+                continue
+            p = os.path.join(d, f)
+            lines = open(p, encoding="utf-8").read().splitlines()
+            for k, l in enumerate(lines):
+                if "ToSchema" not in l or "derive" not in l:
+                    continue
+                alias = None
+                for j in range(k, min(k + 12, len(lines))):
+                    m = SCHEMA_AS.search(lines[j])
+                    if m:
+                        alias = m.group(1).split("::")[-1]
+                    t = SCHEMA_TYPE.match(lines[j])
+                    if t:
+                        rel = os.path.relpath(p, os.path.join(root, ".."))
+                        names.setdefault(alias or t.group(2), []).append(f"{rel}:{j + 1}")
+                        break
+    return names
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--max-file", type=int, default=800)
@@ -108,6 +141,9 @@ def main():
             for k, l in enumerate(lines):
                 if "too_many_arguments" in l:
                     bad.append(f"{rel}:{k + 1}: allow(clippy::too_many_arguments)")
+    for name, where in schema_names(a.root).items():
+        if len(where) > 1:
+            bad.append(f"schema name {name} for {len(where)} types: " + ", ".join(where))
     for c in cycles(module_graph(a.root)):
         bad.append("import cycle: " + " -> ".join(c))
     for b in bad:

@@ -137,6 +137,9 @@ impl ValveControl for ValveSpec {
 /// When a simulation ends.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+// Its own name in the documents: `StopRule` is the anytime decision's rule, and two schemas of
+// one name overwrite each other.
+#[cfg_attr(feature = "openapi", schema(as = SimulationStop))]
 #[serde(rename_all = "snake_case")]
 pub enum StopRule {
     /// At `duration_s`.

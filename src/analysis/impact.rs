@@ -65,6 +65,9 @@ use crate::identify::{MAX_TRACE_SAMPLES, TRACE_RATE_RANGE_HZ};
 /// A value with its one-sigma uncertainty, as an input.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+// Its own name in the documents: `Estimate` is the anytime estimate's
+// (`identify::anytime::Estimate`), and two schemas of one name overwrite each other.
+#[cfg_attr(feature = "openapi", schema(as = ValueWithSigma))]
 pub struct Estimate {
     /// The value.
     pub value: f64,
