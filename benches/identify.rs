@@ -83,6 +83,24 @@ fn bench(c: &mut Criterion) {
                     .expect("decides")
             })
         });
+        // The waveform estimator (issue 25; target: at most 1 us per sample delivered): the
+        // whole decision, every estimate on the samples delivered by then (the stream runs
+        // the same code), force and acceleration; divide by the samples it decided on,
+        // printed once here.
+        let waveform = AnytimeOptions {
+            estimator: anytime::Estimator::Waveform,
+            ..AnytimeOptions::default()
+        };
+        let id = anytime::identify(&trace, &map, &waveform).expect("decides");
+        let d = id.decision.as_ref().expect("an anytime decision");
+        println!(
+            "waveform estimator: decided {:.2} ms after contact on {} samples",
+            1e3 * d.time_s,
+            d.estimates.last().map_or(0, |e| e.samples)
+        );
+        g.bench_function("anytime_decision_waveform_50ms_50kHz", |b| {
+            b.iter(|| anytime::identify(black_box(&trace), &map, &waveform).expect("decides"))
+        });
     }
     // A declared chain (issue 22, part 3; target: at most 2x the same trace without it): the
     // trace with a 45 ms pre-trigger, 1% white noise, 50 and 150 Hz hum of 1% and 0.3% of
