@@ -245,11 +245,12 @@ impl Profile {
     /// The lead quantity's 1-sigma as the profile's envelope says it: the widest of
     /// h / sqrt(cost rise) over the hops (a rise of 1 at one sigma, Wilks), a rise below 1
     /// counted as 1. For a quadratic cost every hop gives the linearised sigma; where the
-    /// cost is rippled or flat beyond the curvature at the minimum, wider.
-    fn sigma(&self) -> Option<f64> {
+    /// cost is rippled or flat beyond the curvature at the minimum, wider. The rises are
+    /// weighed by `scale` (the baseline's noise variance over the residual's).
+    fn sigma(&self, scale: f64) -> Option<f64> {
         self.hops
             .iter()
-            .map(|(h, _, c)| h / (c - self.at).max(1.0).sqrt())
+            .map(|(h, _, c)| h / ((c - self.at) * scale).max(1.0).sqrt())
             .reduce(f64::max)
     }
 }
@@ -276,12 +277,23 @@ impl Problem<'_> {
     /// rate, the same ends), then cut to the window. Like with like: the filter's response
     /// at the trace's rate and its end effects are the trace's.
     fn predict(&self, model: &[f64], t0: f64) -> Result<(Vec<f64>, Vec<f64>), String> {
-        let (f, d): (Vec<f64>, Vec<f64>) = (0..self.i_end)
-            .map(|i| read(model, self.fine, i as f64 / self.fs - t0 + PRE_S))
-            .unzip();
-        let lf = |x: &[f64]| cfc::filter(x, self.fs, LOWPASS).map_err(|e| e.message);
-        let (f, d) = (lf(&f)?, lf(&d)?);
-        Ok((f[self.i0..self.i1].to_vec(), d[self.i0..self.i1].to_vec()))
+        let slope = self.through_chain(|t| read(model, self.fine, t).1, t0)?;
+        Ok((self.values(model, t0)?, slope))
+    }
+
+    /// [`Problem::predict`]'s values alone (the slope neither read nor filtered).
+    fn values(&self, model: &[f64], t0: f64) -> Result<Vec<f64>, String> {
+        self.through_chain(|t| read(model, self.fine, t).0, t0)
+    }
+
+    /// `at` (a function of the time after contact) on the trace's samples up to `i_end`,
+    /// through the trace's filter, cut to the window.
+    fn through_chain(&self, at: impl Fn(f64) -> f64, t0: f64) -> Result<Vec<f64>, String> {
+        let x: Vec<f64> = (0..self.i_end)
+            .map(|i| at(i as f64 / self.fs - t0 + PRE_S))
+            .collect();
+        let f = cfc::filter(&x, self.fs, LOWPASS).map_err(|e| e.message)?;
+        Ok(f[self.i0..self.i1].to_vec())
     }
 
     /// A stated quantity with a sigma (an exact one is held, not weighed).
@@ -295,7 +307,7 @@ impl Problem<'_> {
 
     /// The filtered residual's sum of squares at theta, its model sampled in `model`.
     fn rss(&self, theta: &[f64; 4], model: &[f64]) -> Result<f64, String> {
-        let (f, _) = self.predict(model, theta[2])?;
+        let f = self.values(model, theta[2])?;
         let y = &self.y[self.i0..self.i1];
         Ok(y.iter()
             .zip(&f)
@@ -434,11 +446,11 @@ impl Problem<'_> {
         for &j in &st.free {
             columns.push(match j {
                 0 => {
-                    let f = self.predict(&self.model(m + hm, v)?, t0)?.0;
+                    let f = self.values(&self.model(m + hm, v)?, t0)?;
                     f.iter().zip(&f0).map(|(a, b)| (a - b) / hm).collect()
                 }
                 1 => {
-                    let f = self.predict(&self.model(m, v + hv)?, t0)?.0;
+                    let f = self.values(&self.model(m, v + hv)?, t0)?;
                     f.iter().zip(&f0).map(|(a, b)| (a - b) / hv).collect()
                 }
                 2 => slope.iter().map(|d| -d).collect(),
@@ -472,17 +484,8 @@ impl Problem<'_> {
 /// weighed by `scale`, the baseline's noise variance over the residual's) is then the lead
 /// quantity's sigma, the others keeping their regression on it (a rank-one widening).
 fn widen(mut cov: DMatrix<f64>, profile: &Profile, scale: f64, free: &[usize]) -> DMatrix<f64> {
-    let widened = Profile {
-        lead: profile.lead,
-        at: profile.at,
-        hops: profile
-            .hops
-            .iter()
-            .map(|&(h, th, c)| (h, th, profile.at + (c - profile.at) * scale))
-            .collect(),
-    };
-    let lead = widened.lead.and_then(|j| free.iter().position(|&f| f == j));
-    if let (Some(l), Some(sl)) = (lead, widened.sigma()) {
+    let lead = profile.lead.and_then(|j| free.iter().position(|&f| f == j));
+    if let (Some(l), Some(sl)) = (lead, profile.sigma(scale)) {
         let cll = cov[(l, l)];
         if cll > 0.0 && sl * sl > cll {
             let b = cov.column(l) / cll;
