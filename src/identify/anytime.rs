@@ -443,11 +443,7 @@ impl Run {
             let n = ns[self.next];
             let last = self.next + 1 == ns.len();
             self.next += 1;
-            let got = match est {
-                Estimator::Bins => estimate(map, &force[..n], fs, pressure, self.rule.bins())?
-                    .map(|(e, f)| (e, Some(f), None)),
-                Estimator::Waveform => self.waveform_estimate(map, force, accel, fs, pressure, n),
-            };
+            let got = self.estimate_at(map, force, accel, fs, pressure, n)?;
             let Some((e, feat, te)) = got else { continue };
             out.push(e);
             // A waveform decision needs the features of its prefix for the answer: a rule
@@ -466,6 +462,32 @@ impl Run {
             }
         }
         Ok(out)
+    }
+
+    /// The estimator's estimate on the first `n` samples of `force`, with the prefix's
+    /// features when the answer can be made from them, and the track's estimate (waveform).
+    #[allow(clippy::type_complexity)]
+    fn estimate_at(
+        &mut self,
+        map: &Reference,
+        force: &[f64],
+        accel: Option<&[f64]>,
+        fs: f64,
+        pressure: f64,
+        n: usize,
+    ) -> Result<
+        Option<(
+            Estimate,
+            Option<Features>,
+            Option<super::track::TrackEstimate>,
+        )>,
+        IdentifyError,
+    > {
+        Ok(match self.rule.options.estimator {
+            Estimator::Bins => estimate(map, &force[..n], fs, pressure, self.rule.bins())?
+                .map(|(e, f)| (e, Some(f), None)),
+            Estimator::Waveform => self.waveform_estimate(map, force, accel, fs, pressure, n),
+        })
     }
 
     /// The waveform track's estimate on the first `n` samples, with the prefix's features
@@ -535,13 +557,11 @@ impl Run {
         if self.decided.is_some() {
             return Ok(());
         }
-        let got = match self.rule.options.estimator {
-            Estimator::Bins => estimate(map, force, fs, pressure, self.rule.bins())?
-                .map(|(e, f)| (e, Some(f), None)),
-            Estimator::Waveform if self.instants.is_some() && !force.is_empty() => {
-                self.waveform_estimate(map, force, accel, fs, pressure, force.len())
-            }
-            Estimator::Waveform => None,
+        let waveform = self.rule.options.estimator == Estimator::Waveform;
+        let got = if waveform && (self.instants.is_none() || force.is_empty()) {
+            None
+        } else {
+            self.estimate_at(map, force, accel, fs, pressure, force.len())?
         };
         if let Some((e, Some(feat), te)) = got {
             let r = self
