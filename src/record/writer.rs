@@ -180,18 +180,22 @@ impl Records {
             self.counters.dropped_closed.fetch_add(1, Ordering::Relaxed);
             return false;
         };
+        // Counted as queued before it is sent: the writer may take it (and count it off)
+        // before `try_send` returns, and a count taken off first would wrap below zero and
+        // make `has_room` refuse every record until it came back.
+        self.counters.queued.fetch_add(1, Ordering::SeqCst);
         match tx.try_send(Msg::Record(Box::new(rec))) {
             Ok(()) => {
                 self.counters.accepted.fetch_add(1, Ordering::Relaxed);
-                self.counters.queued.fetch_add(1, Ordering::Relaxed);
                 true
             }
-            Err(TrySendError::Full(_)) => {
-                self.counters.dropped_full.fetch_add(1, Ordering::Relaxed);
-                false
-            }
-            Err(TrySendError::Disconnected(_)) => {
-                self.counters.dropped_closed.fetch_add(1, Ordering::Relaxed);
+            Err(e) => {
+                self.counters.queued.fetch_sub(1, Ordering::SeqCst);
+                let counter = match e {
+                    TrySendError::Full(_) => &self.counters.dropped_full,
+                    TrySendError::Disconnected(_) => &self.counters.dropped_closed,
+                };
+                counter.fetch_add(1, Ordering::Relaxed);
                 false
             }
         }
@@ -339,7 +343,7 @@ impl super::RecordSink for Records {
         Records::submit(self, rec)
     }
     fn has_room(&self) -> bool {
-        self.counters.queued.load(Ordering::Relaxed) < self.settings.queue.max(1) as u64
+        self.counters.queued.load(Ordering::SeqCst) < self.settings.queue.max(1) as u64
     }
     fn dropped(&self) {
         self.counters.dropped_full.fetch_add(1, Ordering::Relaxed);
@@ -427,7 +431,7 @@ fn write_loop(
                     stop: &mut bool| {
             match m {
                 Msg::Record(r) => {
-                    counters.queued.fetch_sub(1, Ordering::Relaxed);
+                    counters.queued.fetch_sub(1, Ordering::SeqCst);
                     batch.push(r)
                 }
                 Msg::Flush(a) => acks.push(a),
