@@ -13,7 +13,13 @@
 //!   of the pulse's height (at least [`DEPTH_TOLERANCES`] tolerances): a parabolic top of
 //!   half-width `w` at depth `D` is `w sqrt(tol / D)` wide at depth `tol`.
 //! - **Verdict**: clipped when the run at the tolerance holds at least [`MIN_RUN`] samples and
-//!   more than [`RUN_FACTOR`] times (plus [`RUN_SLOP`] samples) what the curvature gives.
+//!   more than [`RUN_FACTOR`] times (plus [`RUN_SLOP`] samples) what the curvature gives; or
+//!   when the run of samples *equal* to the extreme does, against what the curvature gives
+//!   within the smallest step between neighbouring samples near the top (an over-ranged
+//!   channel holds one value; noise or a smooth top do not, unless the channel's step is as
+//!   coarse as the top is flat, or the noise well above that step dithers it: then about
+//!   one sample). The second catches slow tops, where the first's tolerance
+//!   of twice the noise spans a long stretch of the smooth signal too.
 //!
 //! Pure: no I/O. The door ([`crate::service::Service::identify_on`]) decides what a clipped
 //! channel means for the answer.
@@ -145,13 +151,42 @@ fn clipped_top(x: &[f64], sign: f64, baseline: f64, sigma: f64, res: f64) -> Opt
     let (a, b) = run_at(x, sign, top - depth, top)?;
     let wide = (b - a + 1) as f64;
     let expected = wide * (tol / depth).sqrt();
-    (run > RUN_FACTOR * expected + RUN_SLOP).then_some(Clip {
+    // A converter or amplifier holds the *same* value while over-ranged: a run of equal
+    // samples is what a smooth top of the same curvature gives within one step of the
+    // channel near its top (the smallest step there: a code, a file's last digit, or the
+    // noise's own, which makes it about one sample).
+    let equal = run_at(x, sign, top, top).map_or(0.0, |(f, l)| (l - f + 1) as f64);
+    let step = smallest_step(&x[a..=b]);
+    let mut expected_equal = wide * (step / depth).sqrt();
+    if sigma >= step {
+        // Noise above the step (a quantised channel's own rounding gives about 0.3 of it)
+        // dithers the codes: neighbouring samples share one with a probability below
+        // step / (2 sigma), however slow the top.
+        expected_equal = expected_equal.min(1.0 / (1.0 - (step / (2.0 * sigma)).min(0.9)));
+    }
+    let flat = run > RUN_FACTOR * expected + RUN_SLOP;
+    let held = equal >= MIN_RUN as f64 && equal > RUN_FACTOR * expected_equal + RUN_SLOP;
+    (flat || held).then_some(Clip {
         first,
         last,
         level: top,
         high: true,
-        expected_run: expected,
+        expected_run: if flat { expected } else { expected_equal },
     })
+}
+
+/// The smallest non-zero step between neighbouring samples of `x` (0 when there is none).
+fn smallest_step(x: &[f64]) -> f64 {
+    let q = x
+        .windows(2)
+        .map(|w| (w[1] - w[0]).abs())
+        .filter(|d| *d > 0.0)
+        .fold(f64::INFINITY, f64::min);
+    if q.is_finite() {
+        q
+    } else {
+        0.0
+    }
 }
 
 /// The median of the first [`TRIGGER_BASELINE`] samples: the resting level before the pulse
@@ -198,6 +233,9 @@ pub struct ClipCheck {
     /// The acceleration is clipped where the identification reads it: an error when the
     /// answer rests on the acceleration (the door decides).
     pub acceleration: Option<InvalidField>,
+    /// The first excluded run, as the refusal names it when the samples before it give no
+    /// answer (the door decides).
+    pub excluded: Option<InvalidField>,
 }
 
 /// The sample the identification of `force` reads up to: the feature window's end after the
@@ -235,6 +273,7 @@ pub fn check_trace(input: &TraceInput, cfg: &FeatureConfig) -> Result<ClipCheck,
                 ),
             ));
         }
+        out.excluded = Some(InvalidField::new(FORCE_FIELD, c.describe(fs, "N")));
         out.warnings.push(excluded(FORCE_FIELD, &c, "N"));
         out.keep = Some(c.first);
     }
@@ -252,6 +291,9 @@ pub fn check_trace(input: &TraceInput, cfg: &FeatureConfig) -> Result<ClipCheck,
                 ),
             ));
         } else {
+            if out.excluded.is_none() {
+                out.excluded = Some(InvalidField::new(ACCEL_FIELD, c.describe(fs, "m/s^2")));
+            }
             out.warnings.push(excluded(ACCEL_FIELD, &c, "m/s^2"));
             out.keep = Some(out.keep.map_or(c.first, |k| k.min(c.first)));
         }

@@ -361,6 +361,17 @@ impl Service {
         } else {
             identify::clipping::ClipCheck::default()
         };
+        // A run cut off and the samples before it give no answer: refused naming the run.
+        let excluded = clips.excluded.clone();
+        let refuse = |e: ServiceError| match (&excluded, e) {
+            (Some(x), e @ (ServiceError::Invalid(_) | ServiceError::Identify(_))) => {
+                ServiceError::Invalid(InvalidField::new(
+                    x.field.clone(),
+                    format!("{}; the samples before it give no answer: {e}", x.message),
+                ))
+            }
+            (_, e) => e,
+        };
         let cut;
         let input = match clips.keep {
             Some(k) => {
@@ -390,7 +401,7 @@ impl Service {
             Ok(id) => id.boundary.any() || id.fit.is_none_or(|f| f.verdict == FitVerdict::Mismatch),
         };
         let unit_warnings = if doubtful {
-            identify::plausibility::check_trace(input, &map.map)?
+            identify::plausibility::check_trace(input, &map.map).map_err(|e| refuse(e.into()))?
         } else {
             Vec::new()
         };
@@ -408,10 +419,10 @@ impl Service {
                     "{}: {} (the response map used only the force)",
                     e.field, e.message
                 )),
-                _ => return Err(e.into()),
+                _ => return Err(refuse(e.into())),
             }
         }
-        let mut identification = identified?;
+        let mut identification = identified.map_err(|e| refuse(e.into()))?;
         let known = analysis::conditioned(&mut identification, &opts.known, input, &map.rig)?;
         let joint = analysis::best_joint(&identification, known.as_ref());
         let valve_strategy = self.recommend_at(&map.rig, &mut identification, &joint);

@@ -71,13 +71,28 @@ fn good(r: &Result<IdentifyOutcome, ServiceError>) -> bool {
     matches!(r, Ok(out) if out.identification.fit.is_some_and(|f| f.verdict == FitVerdict::Good))
 }
 
-/// The seeded set (seed 20_261_217, corners of the map's range included), each clipped at a
-/// fresh level in 60-90% of its peak.
-#[test]
-fn every_clipped_force_is_named_and_no_whole_trace_is() {
+/// Counts over one seeded set: (cases, named, good) for clipped forces, accelerations named,
+/// and (whole traces, flagged) for the same traces unclipped.
+#[derive(Default, Debug)]
+struct Tally {
+    cases: usize,
+    named: usize,
+    goods: usize,
+    accel: usize,
+    accel_named: usize,
+    whole: usize,
+    false_flags: usize,
+    missed: Vec<String>,
+}
+
+/// One seeded set: `n` impacts over the map's range plus its four corners, each as measured
+/// and through a 12-bit converter; the force clipped at a fresh level in 60-90% of its peak
+/// (after the noise, and at the converter's last code), by both methods; the acceleration clipped
+/// where peak-to-peak reads it; and the whole traces, which must never be flagged.
+fn clipped_set(seed: u64, n: usize) -> Tally {
     let map = reference();
     let service = Service::new(vec![map.clone()], None, Limits::local());
-    let mut impacts = default_impacts(40, 20_261_217);
+    let mut impacts = default_impacts(n, seed);
     for (m, h, p) in [
         (10.5, 0.055, 0.0),
         (54.5, 0.495, 400e3),
@@ -100,45 +115,98 @@ fn every_clipped_force_is_named_and_no_whole_trace_is() {
         },
         ..IdentifyOptions::default()
     };
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(20_261_217);
-    let (mut cases, mut named, mut goods, mut accel_named) = (0usize, 0usize, 0usize, 0usize);
-    let (mut whole, mut false_flags, mut whole_good) = (0usize, 0usize, 0usize);
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+    let mut t = Tally::default();
     for (k, imp) in impacts.iter().enumerate() {
-        let t = measure(&map.rig, imp, &Measurement::default(), 900 + k).unwrap();
-        let a = t.piston_acceleration_m_s2.as_ref().unwrap();
+        let measured = measure(&map.rig, imp, &Measurement::default(), 900 + k).unwrap();
+        let a = measured.piston_acceleration_m_s2.as_ref().unwrap();
         let accel_scale = 1.25 * a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         let q = TraceInput {
-            force_n: quantise(&t.force_n, force_scale),
+            force_n: quantise(&measured.force_n, force_scale),
             piston_acceleration_m_s2: Some(quantise(a, accel_scale)),
-            ..t.clone()
+            ..measured.clone()
         };
-        for trace in [&t, &q] {
+        for (kind, trace) in [("measured", &measured), ("12-bit", &q)] {
             let frac = rng.random_range(0.6..0.9);
-            let clipped = clip_force(trace, frac);
+            let top = trace
+                .force_n
+                .iter()
+                .copied()
+                .fold(f64::NEG_INFINITY, f64::max);
+            let clipped = [
+                ("after the noise", clip_force(trace, frac)),
+                (
+                    // The converter's last code: the clip level is a code of the channel.
+                    "at the converter's code",
+                    TraceInput {
+                        force_n: quantise(&clip_force(trace, frac).force_n, force_scale)
+                            .iter()
+                            .map(|v| v.min(quantise(&[frac * top], force_scale)[0]))
+                            .collect(),
+                        ..trace.clone()
+                    },
+                ),
+            ];
+            for (how, c) in &clipped {
+                for opts in [&auto, &p2p] {
+                    t.cases += 1;
+                    let r = service.identify(c, opts);
+                    t.named += usize::from(flagged(&r, FORCE));
+                    t.goods += usize::from(good(&r));
+                    if !flagged(&r, FORCE) {
+                        t.missed.push(format!(
+                            "{imp:?} {kind} clipped {how} at {frac:.2}: {}",
+                            match &r {
+                                Ok(o) => format!("{:?}", o.identification.fit.map(|f| f.verdict)),
+                                Err(e) => e.to_string(),
+                            }
+                        ));
+                    }
+                }
+            }
             for opts in [&auto, &p2p] {
-                cases += 1;
-                let r = service.identify(&clipped, opts);
-                named += usize::from(flagged(&r, FORCE));
-                goods += usize::from(good(&r));
-                assert!(flagged(&r, FORCE), "{imp:?} at {frac:.2}: {r:?}");
-                assert!(!good(&r), "{imp:?} at {frac:.2}");
-
-                whole += 1;
+                t.whole += 1;
                 let r = service.identify(trace, opts);
-                false_flags += usize::from(mentions_clipping(&r));
-                whole_good += usize::from(good(&r));
-                assert!(!mentions_clipping(&r), "{imp:?}: {r:?}");
+                t.false_flags += usize::from(mentions_clipping(&r));
+                assert!(!mentions_clipping(&r), "seed {seed}: {imp:?} {kind}: {r:?}");
             }
             let frac = rng.random_range(0.6..0.9);
             let r = service.identify(&clip_accel(trace, frac), &p2p);
-            accel_named += usize::from(flagged(&r, ACCEL));
-            assert!(flagged(&r, ACCEL), "{imp:?} accel at {frac:.2}: {r:?}");
+            t.accel += 1;
+            t.accel_named += usize::from(flagged(&r, ACCEL));
+            assert!(
+                flagged(&r, ACCEL),
+                "seed {seed}: {imp:?} {kind} accel at {frac:.2}: {r:?}"
+            );
         }
     }
-    println!(
-        "clipped force: {named}/{cases} named, {goods} good; clipped acceleration (peak-to-peak): {accel_named}/{} named; whole traces (half 12-bit): {false_flags}/{whole} flagged, {whole_good} good",
-        2 * impacts.len()
-    );
+    t
+}
+
+/// Three seeded sets: the development seed (20,261,217), the two the detector's second
+/// criterion was set on (31,415,926 and 27,182,818, where the first criterion alone named
+/// 88-96%), and one never tuned on (5,551,212): every clipped force named, never `good`; no
+/// whole trace flagged.
+#[test]
+fn every_clipped_force_is_named_and_no_whole_trace_is() {
+    for (seed, n) in [
+        (20_261_217, 40),
+        (31_415_926, 64),
+        (27_182_818, 64),
+        (5_551_212, 64),
+    ] {
+        let t = clipped_set(seed, n);
+        println!(
+            "seed {seed}: clipped force {}/{} named, {} good; clipped acceleration (peak-to-peak) {}/{} named; whole traces (half 12-bit) {}/{} flagged",
+            t.named, t.cases, t.goods, t.accel_named, t.accel, t.false_flags, t.whole
+        );
+        assert!(
+            t.missed.is_empty(),
+            "seed {seed}: not named:\n{}",
+            t.missed.join("\n")
+        );
+        assert_eq!(t.goods, 0, "seed {seed}");
+    }
 }
 
 /// A clipped force through `POST /v1/identify`: 422 problem+json naming `force_n` and the
