@@ -523,7 +523,16 @@ impl Run {
                 trigger,
             )
         });
+        let last = self.instants.as_ref().and_then(|v| v.last()) == Some(&n);
+        let opts = &self.rule.options;
+        if n < track.due && !last && self.stops {
+            return None;
+        }
         let te = track.update(&force[..n], accel.map(|a| &a[..n]), n)?;
+        track.due = track.due_after(&te, n, (opts.mass_tolerance, opts.velocity_tolerance));
+        if let Some(d) = opts.deadline_s {
+            track.due = track.due.min(((te.contact_s + d) * fs).ceil() as usize + 1);
+        }
         let cfg = map.features;
         let time_s = (n - 1) as f64 / fs - te.contact_s;
         let bin = cfg.window_s / cfg.bins as f64;
@@ -536,7 +545,6 @@ impl Run {
             mass_sigma_kg: te.mass_sigma_kg,
             velocity_sigma_m_s: te.velocity_sigma_m_s,
         };
-        let last = self.instants.as_ref().and_then(|v| v.last()) == Some(&n);
         let deadline = self.rule.options.deadline_s.is_some_and(|d| time_s >= d);
         let feat = (e.within(&self.rule.options) || last || deadline || !self.stops)
             .then(|| features::extract_partial(&force[..n], fs, cfg).ok())

@@ -13,12 +13,24 @@
 //! contact time seen so far, oversampled 4x and read by linear interpolation (the contact
 //! instant's sensitivity is minus the interpolant's slope). The normal equations J^T J and
 //! J^T r are accumulated sample by sample as the samples come (a few multiply-adds each);
-//! every estimate solves them (5 x 5) and re-linearises only when the step leaves a fraction
-//! of a sigma, or the samples pass the horizon. The covariance is the fit's own: sigma^2
-//! (J^T J)^-1 at the estimate, times [`SIGMA_FACTOR`] (the Cramér-Rao bound of `study::decision_limit` evaluated at the
-//! estimate instead of the truth). The track reads only the samples it is given, and its state
+//! every estimate solves them (5 x 5). What a step costs depends on what it moves:
+//!
+//! - M1 and V0 within a fraction of a sigma: nothing more (the linear model's answer);
+//! - only the contact instant or the offsets: the samples summed again at the new alignment
+//!   (the model's shape at M1, V0 holds; no simulation);
+//! - M1 and V0 further, but within `SENSITIVITY_REUSE` of where the sensitivities were
+//!   simulated: the model alone simulated again (one simulation, the sensitivities kept);
+//! - else, or when the samples pass the horizon: a new linearisation (three simulations).
+//!
+//! Estimates are due sparsely while the sigmas are far from the rule and every
+//! [`super::anytime::WAVEFORM_STEP_S`] near it ([`Track::due_after`]: the sigmas taken to
+//! fall faster than they do, so the schedule errs early). The covariance is the fit's own:
+//! sigma^2 (J^T J)^-1 at the estimate, times [`SIGMA_FACTOR`] (the Cramér-Rao bound of
+//! `study::decision_limit` evaluated at the estimate instead of the truth). The track reads only the samples it is given, and its state
 //! depends only on them and the instants it was asked at: batch and stream make the same
 //! estimates.
+
+use std::sync::Arc;
 
 use nalgebra::{SMatrix, SVector};
 
@@ -43,6 +55,17 @@ const MAX_ITERATIONS: usize = 6;
 /// still nonlinear in the mass; measured on the development seeds (7 and 25, 60 held-out
 /// impacts each at 1% and 3% noise: 1.0 held 80-90% of the masses in 2 sigma, 1.35 87-95%).
 pub const SIGMA_FACTOR: f64 = 1.35;
+/// The power of the time after contact that the sigmas are taken to fall with when the
+/// next estimate is scheduled ([`Track::due_after`]); they fall slower (about t^-1.5 to
+/// t^-2.5 once the first peak is past), so the schedule errs early.
+const SIGMA_FALL_POWER: f64 = 3.0;
+/// The fraction of the predicted wait the next estimate comes after.
+const DUE_FRACTION: f64 = 0.5;
+/// The longest wait between two estimates (s).
+const MAX_DUE_S: f64 = 0.004;
+/// How far (relative M1, V0) a new linearisation may be from where the sensitivities were
+/// simulated for them to be reused ([`Track::relinearise`]).
+const SENSITIVITY_REUSE: [f64; 2] = [0.03, 0.01];
 /// Shortest horizon a linearisation is simulated to (s after contact).
 const MIN_HORIZON_S: f64 = 0.001;
 
@@ -70,9 +93,9 @@ pub struct TrackEstimate {
 /// A channel's model at one linearisation point, on the simulation's grid from contact.
 #[derive(Debug, Clone, Default)]
 struct Channel {
-    s: Vec<f64>,
-    dm: Vec<f64>,
-    dv: Vec<f64>,
+    s: Arc<[f64]>,
+    dm: Arc<[f64]>,
+    dv: Arc<[f64]>,
 }
 
 #[derive(Debug, Clone)]
@@ -83,6 +106,9 @@ struct Linearisation {
     accel: Option<Channel>,
     /// Trace samples (from the first) the linearisation's model covers.
     covers: usize,
+    /// The simulations' duration (s), and the (M1, V0) their sensitivities were taken at.
+    dur: f64,
+    sens_at: (f64, f64),
     a: M5,
     b: V5,
     rr: f64,
@@ -103,6 +129,8 @@ pub struct Track {
     lin: Option<Linearisation>,
     /// Simulations run so far.
     pub simulations: usize,
+    /// The sample count before which no estimate is needed ([`Track::due_after`]).
+    pub due: usize,
 }
 
 fn noise_of(x: &[f64]) -> f64 {
@@ -155,6 +183,7 @@ impl Track {
             ],
             lin: None,
             simulations: 0,
+            due: 0,
         }
     }
 
@@ -173,6 +202,22 @@ impl Track {
         )
         .ok()
         .map(|s| (s.trace.contact_force_n, s.trace.piston_acceleration_m_s2))
+    }
+
+    /// The sample count the next estimate is due at after `te` on `n` samples, for a rule of
+    /// relative 2-sigma tolerances `tol` (mass, velocity): while the sigmas are far from
+    /// them, part of the way to where they would meet them if the sigmas fell like
+    /// `t^-`[`SIGMA_FALL_POWER`] (faster than they do: the prediction comes early), so that
+    /// the estimates are sparse far from the rule and dense near it.
+    pub fn due_after(&self, te: &TrackEstimate, n: usize, tol: (f64, f64)) -> usize {
+        let q = (2.0 * te.mass_sigma_kg / (tol.0 * te.mass_kg))
+            .max(2.0 * te.velocity_sigma_m_s / (tol.1 * te.velocity_m_s));
+        let tau = n as f64 / self.fs - te.contact_s;
+        if !(q > 1.0 && q.is_finite() && tau > 0.0) {
+            return n;
+        }
+        let ahead = tau * (q.powf(1.0 / SIGMA_FALL_POWER) - 1.0);
+        n + (DUE_FRACTION * ahead.min(MAX_DUE_S) * self.fs).floor() as usize
     }
 
     /// Simulates the model and its sensitivities at `theta` for samples up to `n` (and a
@@ -195,7 +240,7 @@ impl Track {
         let pv = self.simulate(m, v + hv, dur, sim_fs)?;
         let len = nom.0.len().min(pm.0.len()).min(pv.0.len());
         let channel = |x: &[f64], xm: &[f64], xv: &[f64]| Channel {
-            s: x[..len].to_vec(),
+            s: Arc::from(&x[..len]),
             dm: (0..len).map(|k| (xm[k] - x[k]) / hm).collect(),
             dv: (0..len).map(|k| (xv[k] - x[k]) / hv).collect(),
         };
@@ -210,6 +255,8 @@ impl Track {
                 .and(accel)
                 .map(|_| channel(&nom.1, &pm.1, &pv.1)),
             covers: covers.max(1),
+            dur,
+            sens_at: (m, v),
             a: M5::zeros(),
             b: V5::zeros(),
             rr: 0.0,
@@ -220,29 +267,95 @@ impl Track {
         Some(())
     }
 
+    /// A new linearisation at `theta` for the same samples: when its (M1, V0) are within
+    /// `SENSITIVITY_REUSE` of where the sensitivities were taken, only the model itself is
+    /// simulated again (one simulation instead of three; Gauss-Newton with sensitivities
+    /// from a point that near converges to the same minimum, a little slower).
+    fn relinearise(
+        &mut self,
+        theta: [f64; 5],
+        force: &[f64],
+        accel: Option<&[f64]>,
+        n: usize,
+    ) -> Option<()> {
+        let near = self.lin.as_ref().is_some_and(|l| {
+            (theta[0] / l.sens_at.0 - 1.0).abs() <= SENSITIVITY_REUSE[0]
+                && (theta[1] / l.sens_at.1 - 1.0).abs() <= SENSITIVITY_REUSE[1]
+        });
+        if !near {
+            return self.linearise(theta, force, accel, n);
+        }
+        let mut lin = self.lin.take()?;
+        let nom = self.simulate(theta[0], theta[1], lin.dur, self.fs * OVERSAMPLE)?;
+        let len = lin.force.s.len();
+        if nom.0.len() < len || nom.1.len() < len {
+            return self.linearise(theta, force, accel, n);
+        }
+        lin.force.s = Arc::from(&nom.0[..len]);
+        if let Some(ch) = lin.accel.as_mut() {
+            ch.s = Arc::from(&nom.1[..len]);
+        }
+        lin.theta = theta;
+        lin.a = M5::zeros();
+        lin.b = V5::zeros();
+        lin.rr = 0.0;
+        lin.used = 0;
+        self.accumulate(&mut lin, force, accel, n);
+        self.lin = Some(lin);
+        Some(())
+    }
+
+    /// The normal equations summed again over the first `n` samples at the contact instant
+    /// and offsets of `theta`, the linearisation's (M1, V0) kept.
+    fn realign(&mut self, theta: [f64; 5], force: &[f64], accel: Option<&[f64]>, n: usize) {
+        let Some(mut lin) = self.lin.take() else {
+            return;
+        };
+        lin.theta[2..].copy_from_slice(&theta[2..]);
+        lin.a = M5::zeros();
+        lin.b = V5::zeros();
+        lin.rr = 0.0;
+        lin.used = 0;
+        self.accumulate(&mut lin, force, accel, n);
+        self.lin = Some(lin);
+    }
+
     /// Adds samples `lin.used..n` to the normal equations.
     fn accumulate(&self, lin: &mut Linearisation, force: &[f64], accel: Option<&[f64]>, n: usize) {
         let n = n.min(lin.covers).min(force.len());
         let wf = 1.0 / (self.noise_f * self.noise_f);
         let wa = self.noise_a.map_or(0.0, |s| 1.0 / (s * s));
         let th = lin.theta;
-        for i in lin.used..n {
+        // Upper triangles of the two channels' 4 x 4 blocks (M1, V0, t0, own offset), summed
+        // in plain arrays and added to the 5 x 5 equations once.
+        let (mut af, mut bf, mut aa, mut ba) = ([0.0; 10], [0.0; 4], [0.0; 10], [0.0; 4]);
+        let (mut rr_f, mut rr_a) = (0.0, 0.0);
+        let acc = lin.accel.as_ref().zip(accel);
+        let start = lin.used.min(n);
+        for i in start..n {
             let tau = i as f64 / self.fs - th[2];
             let (val, g) = row(&lin.force, lin.dt, tau);
-            let r = force[i] - th[3] - val;
-            let gv = V5::new(g[0], g[1], g[2], 1.0, 0.0);
-            lin.a += wf * gv * gv.transpose();
-            lin.b += wf * r * gv;
-            lin.rr += wf * r * r;
-            if let (Some(ch), Some(a)) = (&lin.accel, accel) {
+            rr_f += add_row(&mut af, &mut bf, g, force[i] - th[3] - val);
+            if let Some((ch, a)) = acc {
                 let (val, g) = row(ch, lin.dt, tau);
-                let r = a[i] - th[4] - val;
-                let gv = V5::new(g[0], g[1], g[2], 0.0, 1.0);
-                lin.a += wa * gv * gv.transpose();
-                lin.b += wa * r * gv;
-                lin.rr += wa * r * r;
+                rr_a += add_row(&mut aa, &mut ba, g, a[i] - th[4] - val);
             }
         }
+        for (w, blk, rhs, off) in [(wf, &af, &bf, 3), (wa, &aa, &ba, 4)] {
+            let idx = [0, 1, 2, off];
+            let mut k = 0;
+            for p in 0..4 {
+                lin.b[idx[p]] += w * rhs[p];
+                for q in p..4 {
+                    lin.a[(idx[p], idx[q])] += w * blk[k];
+                    if p != q {
+                        lin.a[(idx[q], idx[p])] += w * blk[k];
+                    }
+                    k += 1;
+                }
+            }
+        }
+        lin.rr += wf * rr_f + wa * rr_a;
         lin.used = lin.used.max(n);
     }
 
@@ -285,12 +398,14 @@ impl Track {
             }
             // Not before the baseline's end, not after the trigger's sample.
             next[2] = next[2].max(0.0);
+            let rows = lin.used * if lin.accel.is_some() { 2 } else { 1 };
+            let chi2 =
+                (lin.rr - lin.b.dot(&delta)).max(0.0) / (rows.saturating_sub(5).max(1)) as f64;
             let k = SIGMA_FACTOR;
             let (sm, sv) = (cov[(0, 0)].sqrt(), cov[(1, 1)].sqrt());
-            let small = (next[0] - th[0]).abs() <= STEP_TOLERANCE * sm
-                && (next[1] - th[1]).abs() <= STEP_TOLERANCE * sv
-                && (next[2] - th[2]).abs() <= STEP_TOLERANCE / self.fs;
-            let rows = lin.used * if lin.accel.is_some() { 2 } else { 1 };
+            let moved_little = (next[0] - th[0]).abs() <= STEP_TOLERANCE * sm
+                && (next[1] - th[1]).abs() <= STEP_TOLERANCE * sv;
+            let small = moved_little && (next[2] - th[2]).abs() <= STEP_TOLERANCE / self.fs;
             out = Some(TrackEstimate {
                 mass_kg: next[0],
                 velocity_m_s: next[1],
@@ -299,17 +414,38 @@ impl Track {
                 correlation: cov[(0, 1)] / (sm * sv),
                 contact_s: next[2],
                 offset_n: next[3],
-                reduced_chi_square: (lin.rr - lin.b.dot(&delta)).max(0.0)
-                    / (rows.saturating_sub(5).max(1)) as f64,
+                reduced_chi_square: chi2,
             });
             self.theta = next;
             if small || it + 1 == MAX_ITERATIONS {
                 break;
             }
-            self.linearise(next, force, accel, n)?;
+            if moved_little {
+                // The contact instant or the offsets moved: the model's shape at (M1, V0)
+                // holds, the samples are summed again at the new alignment (no simulation).
+                self.realign(next, force, accel, n);
+            } else {
+                self.relinearise(next, force, accel, n)?;
+            }
         }
         out
     }
+}
+
+/// Adds one sample's row (sensitivities `g` to M1, V0, t0 and 1 to the channel's offset)
+/// with residual `r` to a block's upper triangle `a` and right-hand side `b`; returns r^2.
+#[inline]
+fn add_row(a: &mut [f64; 10], b: &mut [f64; 4], g: [f64; 3], r: f64) -> f64 {
+    let x = [g[0], g[1], g[2], 1.0];
+    let mut k = 0;
+    for p in 0..4 {
+        b[p] += r * x[p];
+        for q in p..4 {
+            a[k] += x[p] * x[q];
+            k += 1;
+        }
+    }
+    r * r
 }
 
 /// A channel's value and its sensitivities (M1, V0, t0) at `tau` after contact.

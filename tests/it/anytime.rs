@@ -229,3 +229,107 @@ fn the_waveform_estimator_decides_near_the_bound() {
         assert!((0.88..=0.99).contains(&cv), "velocity coverage {cv}");
     }
 }
+
+/// The waveform estimator impact by impact (figures on demand): the simulations it ran, the
+/// decision's error and stated 2-sigma, the errors in sigmas (z: mass, zv: velocity), and the
+/// estimates' path of impact PATHK. SEED, IMPACTS, NOISE, TOL (the mass tolerance), NOACC
+/// (force alone) select the set.
+#[test]
+#[ignore = "figures on demand: SEED=7 cargo test --test it waveform_diagnostics -- --ignored --nocapture"]
+fn waveform_diagnostics() {
+    use impactometer::identify::anytime::Estimator;
+    use impactometer::validation::{default_impacts, measure, Measurement};
+    use rayon::prelude::*;
+    let m = map();
+    let env = |k: &str, d: f64| {
+        std::env::var(k)
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(d)
+    };
+    let n = env("IMPACTS", 60.0) as usize;
+    let seed = env("SEED", 4242.0) as u64;
+    let noise = env("NOISE", 0.01);
+    let rule = AnytimeOptions {
+        estimator: Estimator::Waveform,
+        mass_tolerance: env("TOL", 0.04),
+        ..AnytimeOptions::default()
+    };
+    let meas = Measurement {
+        force_noise: noise,
+        acceleration_noise: noise,
+        seed,
+        ..Measurement::default()
+    };
+    let rows: Vec<String> = default_impacts(n, seed)
+        .into_par_iter()
+        .enumerate()
+        .map(|(k, imp)| {
+            let mut t = measure(&m.rig, &imp, &meas, k).unwrap();
+            if std::env::var("NOACC").is_ok() {
+                t.piston_acceleration_m_s2 = None;
+            }
+            let id = anytime::identify(&t, &m, &rule).unwrap();
+            let sims = {
+                use impactometer::identify::HasReference;
+                let r = m.reference();
+                let mut run = anytime::Run::new(rule);
+                let a = t.piston_acceleration_m_s2.as_deref();
+                let p = t.initial_gauge_pressure_pa.unwrap();
+                run.advance(&r, &t.force_n, a, t.sample_rate_hz, p).unwrap();
+                run.simulations()
+            };
+            let d = id.decision.unwrap();
+            if std::env::var("PATHK").ok().and_then(|s| s.parse::<usize>().ok()) == Some(k) {
+                println!("impact {k}: truth M {} V {}", imp.mass_kg, imp.velocity_m_s);
+                for e in &d.estimates {
+                    println!(
+                        "  n {:4} t {:.3} ms contact {:.2} samples M {:.3} ({:.3}) V {:.4} ({:.4})",
+                        e.samples, 1e3 * e.time_s, (e.samples - 1) as f64 - e.time_s * t.sample_rate_hz,
+                        e.mass_kg, e.mass_sigma_kg, e.velocity_m_s, e.velocity_sigma_m_s
+                    );
+                }
+            }
+            let e = d.estimates.last().unwrap();
+            let z = (e.mass_kg - imp.mass_kg) / e.mass_sigma_kg;
+            let zv = (e.velocity_m_s - imp.velocity_m_s) / e.velocity_sigma_m_s;
+            format!(
+                "{k:3} sims {sims:3} M {:5.1} V {:.3} p {:6.0} dec {:5.2} ms n_est {:3} me {:+.4} 2s/M {:.4} z {:+.2} zv {:+.2} {}",
+                imp.mass_kg, imp.velocity_m_s, imp.pressure_pa, 1e3 * d.time_s, d.estimates.len(),
+                e.mass_kg / imp.mass_kg - 1.0, 2.0 * e.mass_sigma_kg / e.mass_kg, z, zv,
+                if z.abs() > 2.0 { "MISS" } else { "" }
+            )
+        })
+        .collect();
+    let sims: f64 = rows
+        .iter()
+        .map(|r| r[9..12].trim().parse::<f64>().unwrap())
+        .sum();
+    println!("mean simulations {:.1}", sims / n as f64);
+    let miss = rows.iter().filter(|r| r.contains("MISS")).count();
+    for r in &rows {
+        println!("{r}");
+    }
+    let col = |key: &str| {
+        rows.iter()
+            .map(|r| {
+                let i = r.find(key).unwrap() + key.len();
+                r[i..]
+                    .split_whitespace()
+                    .next()
+                    .unwrap()
+                    .parse::<f64>()
+                    .unwrap()
+            })
+            .collect::<Vec<f64>>()
+    };
+    let (z, zv, dec) = (col(" z "), col(" zv "), col(" dec "));
+    println!(
+        "misses {miss} of {n}; mean z {:+.2} (rms {:.2}), mean zv {:+.2} (rms {:.2}), decision median {:.2} ms",
+        mean(&z),
+        (z.iter().map(|x| x * x).sum::<f64>() / n as f64).sqrt(),
+        mean(&zv),
+        (zv.iter().map(|x| x * x).sum::<f64>() / n as f64).sqrt(),
+        median(&dec)
+    );
+}
