@@ -202,9 +202,9 @@ fn the_waveform_estimator_decides_near_the_bound() {
         estimator: Estimator::Waveform,
         ..AnytimeOptions::default()
     };
-    // (noise, ratio to the bound at most, mass coverage at least); measured 1.37 / 0.867 and
-    // 1.46 / 0.950.
-    for (noise, max_ratio, min_mass_cover) in [(0.01, 1.5, 0.85), (0.03, 1.7, 0.9)] {
+    // (noise, ratio to the bound at most, mass coverage at least); measured 1.37 / 0.900 and
+    // 1.52 / 0.950.
+    for (noise, max_ratio, min_mass_cover) in [(0.01, 1.5, 0.9), (0.03, 1.7, 0.9)] {
         let o = outcomes(&m, 60, noise, 4242, &rule);
         assert_eq!(o.len(), 60);
         assert!(

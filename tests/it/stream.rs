@@ -282,10 +282,13 @@ fn the_stream_makes_the_batch_waveform_estimates_and_decision_with_the_accelerat
                 }
             }
         }
-        // Estimates every 0.1 ms, the same in the stream as in batch, and the decision on the
-        // samples delivered by then.
+        // Estimates on the 0.1 ms grid (sparse while far from the rule, every 0.1 ms near it),
+        // the same in the stream as in batch, and the decision on the samples delivered by then.
         assert_eq!(path, bd.estimates, "impact {k}");
-        assert!(path.windows(2).all(|w| w[1].samples - w[0].samples == 5));
+        assert!(path
+            .windows(2)
+            .all(|w| (w[1].samples - w[0].samples).is_multiple_of(5)));
+        assert!(path.windows(2).any(|w| w[1].samples - w[0].samples > 5));
         assert_eq!(run.decided(), Some(bd.rule));
         assert_eq!(at, Some(bd.estimates.last().unwrap().samples), "impact {k}");
         let prefix = TraceInput {
