@@ -78,8 +78,10 @@ impl Service {
 
     /// The strategy map for an identification on `rig` decided `decision_s` after contact: of
     /// the maps made for the rig with the default options but for the decision instant, the
-    /// one whose valve acts earliest at or after the decision (the valve cannot act on a
-    /// decision not yet made), else the latest; else any map of the rig.
+    /// one whose valve acts nearest the decision (a tie goes to the later map), else any map of
+    /// the rig. An earlier map's valve acts at the decision instead (the valve cannot act on a
+    /// decision not yet made), a little later than that map assumed: a decision at 3.5 ms acts
+    /// with the 3 ms map from 3.5 ms rather than idling until the 5 ms map's instant.
     pub fn strategy_map_at(&self, rig: &Rig, decision_s: f64) -> Option<Arc<StrategyMap>> {
         let v = self.strategies.read().unwrap_or_else(|e| e.into_inner());
         let default = StrategyOptions::default();
@@ -94,11 +96,14 @@ impl Service {
                     } == default
             })
             .collect();
+        // Distances in microseconds, so that a tie is exact and goes to the later map.
+        let key = |m: &&&Arc<StrategyMap>| {
+            let us = ((t(m) - decision_s).abs() * 1e6).round() as i64;
+            (us, std::cmp::Reverse((t(m) * 1e6).round() as i64))
+        };
         timed
             .iter()
-            .filter(|m| t(m) >= decision_s - 1e-4)
-            .min_by(|a, b| t(a).total_cmp(&t(b)))
-            .or_else(|| timed.iter().max_by(|a, b| t(a).total_cmp(&t(b))))
+            .min_by_key(key)
             .map(|m| Arc::clone(m))
             .or_else(|| v.iter().find(|m| same_rig_but_charge(&m.rig, rig)).cloned())
     }

@@ -591,10 +591,15 @@ impl Service {
                     identification.mass_kg,
                     identification.velocity_m_s,
                 );
-                if identification.decision_time_s > sm.options.decision_time_s + 1e-3 {
+                let decided = identification.decision_time_s;
+                if decided > sm.options.decision_time_s + 1e-6 {
+                    // The valve acts on the decision, after the instant the map assumed.
+                    rec.act_at_s = rec.act_at_s.max(decided);
                     rec.note = format!(
-                        "the features were complete at {:.1} ms, later than the {:.1} ms the strategy map assumes: {}",
-                        identification.decision_time_s * 1e3,
+                        "decided at {:.2} ms, after the {:.2} ms the strategy map '{}' was optimised for: the valve acts from the decision and the predicted outcomes are those of acting at {:.2} ms; {}",
+                        decided * 1e3,
+                        sm.options.decision_time_s * 1e3,
+                        sm.id,
                         sm.options.decision_time_s * 1e3,
                         rec.note
                     );

@@ -203,7 +203,7 @@ fn corrupt_strategy_maps_are_rejected_with_the_file_name() {
 
 /// The strategy maps of earlier decision instants shipped in maps/strategies/ are what
 /// `strategy-map build --decision-time-s` makes (byte for byte), and the service recommends
-/// from the one whose valve acts earliest at or after an identification's decision.
+/// from the one whose valve acts nearest an identification's decision (a tie to the later).
 #[test]
 fn the_act_time_strategy_maps_are_rebuilt_exactly_and_chosen_by_the_decision() {
     use impactometer::service::{Limits, Service};
@@ -212,6 +212,7 @@ fn the_act_time_strategy_maps_are_rebuilt_exactly_and_chosen_by_the_decision() {
     let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/maps/strategies");
     let mut loaded = Vec::new();
     for (file, t) in [
+        ("reference-act-3ms", 0.003),
         ("reference-act-5ms", 0.005),
         ("reference-act-7_5ms", 0.0075),
         ("reference-act-10ms", 0.01),
@@ -247,10 +248,13 @@ fn the_act_time_strategy_maps_are_rebuilt_exactly_and_chosen_by_the_decision() {
     let svc = Service::with_strategy_maps(Vec::new(), loaded, Limits::local());
     let rig = impactometer::rig::Rig::default();
     for (decided, want) in [
+        (0.002, 0.003),
+        (0.0035, 0.003),
         (0.0042, 0.005),
         (0.0066, 0.0075),
         (0.0075, 0.0075),
-        (0.012, 0.015),
+        (0.012, 0.01),
+        (0.0125, 0.015),
         (0.0193, 0.0193),
         (0.025, 0.0193),
     ] {
@@ -261,5 +265,69 @@ fn the_act_time_strategy_maps_are_rebuilt_exactly_and_chosen_by_the_decision() {
     assert_eq!(
         svc.strategy_map().unwrap().options,
         StrategyOptions::default()
+    );
+}
+
+/// Through the door: an anytime decision's recommendation comes from the strategy map whose
+/// valve acts nearest the decision; the valve never acts before the decision, and when it acts
+/// later than its map assumed the note says so and names the map.
+#[test]
+fn an_early_decision_acts_from_the_decision_with_the_nearest_map() {
+    use impactometer::identify::anytime::{AnytimeOptions, Estimator};
+    use impactometer::service::{IdentifyOptions, Limits, Service};
+    let svc = Service::with_strategy_maps(
+        vec![crate::common::reference()],
+        crate::common::strategy_maps(),
+        Limits::local(),
+    );
+    let input: impactometer::identify::TraceInput =
+        serde_json::from_slice(&crate::common::fixture("trace-30kg-0.2m-150kPa.json")).unwrap();
+    let act_times = [0.003, 0.005, 0.0075, 0.01, 0.015, 0.0193];
+    let mut decided_at = Vec::new();
+    for (estimator, deadline) in [
+        (Estimator::Waveform, 0.0035),
+        (Estimator::Waveform, 0.0042),
+        (Estimator::Bins, 0.0035),
+        (Estimator::Bins, 0.011),
+    ] {
+        let opts = IdentifyOptions {
+            anytime: Some(AnytimeOptions {
+                mass_tolerance: 1e-4,
+                velocity_tolerance: 1e-5,
+                deadline_s: Some(deadline),
+                estimator,
+            }),
+            ..IdentifyOptions::default()
+        };
+        let out = svc.identify(&input, &opts).unwrap();
+        let d = out.identification.decision_time_s;
+        let rec = out.valve_strategy.expect("a recommendation");
+        let nearest = act_times
+            .iter()
+            .copied()
+            .min_by(|a, b| {
+                ((a - d).abs(), -a)
+                    .partial_cmp(&((b - d).abs(), -b))
+                    .unwrap()
+            })
+            .unwrap();
+        assert!(
+            rec.act_at_s >= d - 1e-12,
+            "acts at {} before deciding at {d}",
+            rec.act_at_s
+        );
+        assert!(
+            (rec.act_at_s - d.max(nearest)).abs() < 1e-12,
+            "{estimator:?} {d}: {rec:?}"
+        );
+        if d > nearest + 1e-6 {
+            assert!(rec.note.contains("strategy map 'reference"), "{}", rec.note);
+        }
+        decided_at.push((d, nearest));
+    }
+    // The case of the issue: a decision at 3.5 ms acts with the 3 ms map, from 3.5 ms.
+    assert!(
+        decided_at.iter().any(|&(d, t)| t == 0.003 && d > 0.003),
+        "{decided_at:?}"
     );
 }
