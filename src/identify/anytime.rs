@@ -121,8 +121,11 @@ pub enum StopRule {
     Tolerance,
     /// The deadline came first.
     Deadline,
-    /// The window completed before either.
+    /// The window completed before either: the decision is the full window's estimate.
     WindowComplete,
+    /// The trace ended before the window completed (and before either): the decision is on
+    /// every sample it holds.
+    TraceEnd,
 }
 
 /// One estimate on the way.
@@ -167,6 +170,10 @@ pub struct Decision {
     pub options: AnytimeOptions,
     /// Every estimate up to and including the decision's.
     pub estimates: Vec<Estimate>,
+    /// Why the decision came when it did, in words: the rule's figures against the
+    /// tolerances, and when the tolerances were not met, what the decision is instead.
+    #[serde(default)]
+    pub note: String,
 }
 
 /// The sample counts (from the trace's first sample) at which estimates are made for a
@@ -290,8 +297,38 @@ impl Anytime {
             time_s: last.map_or(f64::NAN, |e| e.time_s),
             bins: last.map_or(0, |e| e.bins),
             options: self.options,
+            note: last.map_or_else(String::new, |e| explain(rule, &e, &self.options)),
             estimates: self.estimates,
         }
+    }
+}
+
+/// The decision's note: the decided estimate's 2-sigma against the tolerances, and what the
+/// decision is when they were not met.
+fn explain(rule: StopRule, e: &Estimate, o: &AnytimeOptions) -> String {
+    let (m, v) = (
+        200.0 * e.mass_sigma_kg / e.mass_kg.abs(),
+        200.0 * e.velocity_sigma_m_s / e.velocity_m_s.abs(),
+    );
+    let (mt, vt) = (100.0 * o.mass_tolerance, 100.0 * o.velocity_tolerance);
+    let figures = format!(
+        "2-sigma of the mass {m:.2}% (tolerance {mt:.2}%), of the velocity {v:.3}% (tolerance {vt:.3}%)"
+    );
+    let at = e.time_s * 1e3;
+    match rule {
+        StopRule::Tolerance => format!("the tolerances held at {at:.2} ms after contact: {figures}"),
+        StopRule::Deadline => format!(
+            "the deadline ({:.2} ms) came before the tolerances held: the decision is the estimate at {at:.2} ms, {figures}",
+            o.deadline_s.unwrap_or(f64::NAN) * 1e3
+        ),
+        StopRule::WindowComplete => format!(
+            "the tolerances were not met by the window's end: the decision is the full window's estimate ({} bins), at {at:.2} ms after contact; {figures}",
+            e.bins
+        ),
+        StopRule::TraceEnd => format!(
+            "the trace ends {at:.2} ms after contact, before the window completes, and the tolerances were not met: the decision is on the whole trace ({} bins); {figures}",
+            e.bins
+        ),
     }
 }
 
@@ -544,8 +581,11 @@ impl Run {
         Some((e, feat, Some(te)))
     }
 
-    /// For a trace that ends before the window completes: decides on what the whole of
-    /// `force` holds (an estimate over every complete bin), when the rule has not fired.
+    /// When the rule has not fired: for a trace that ends before the window completes,
+    /// decides on what the whole of `force` holds (an estimate over every complete bin,
+    /// [`StopRule::TraceEnd`]); for a longer one, on its samples up to the window's last
+    /// instant ([`StopRule::WindowComplete`]), never on later ones: the decision is never
+    /// past the window, and a stream that stops at the window's end decides the same.
     pub fn conclude(
         &mut self,
         map: &Reference,
@@ -558,16 +598,34 @@ impl Run {
             return Ok(());
         }
         let waveform = self.rule.options.estimator == Estimator::Waveform;
+        let last = self.instants.as_ref().and_then(|v| v.last().copied());
+        let n = last.map_or(force.len(), |l| l.min(force.len()));
+        let ended = last.is_none_or(|l| force.len() < l);
         let got = if waveform && (self.instants.is_none() || force.is_empty()) {
             None
         } else {
-            self.estimate_at(map, force, accel, fs, pressure, force.len())?
+            // An estimate even when these samples complete no bin beyond the last estimate's
+            // (which the rule did not take): that one is replaced by this later one.
+            let prior = std::mem::take(&mut self.rule.estimates);
+            let got = self.estimate_at(map, force, accel, fs, pressure, n);
+            self.rule.estimates = prior;
+            let got = got?;
+            if let (Some((e, _, _)), false) = (&got, waveform) {
+                if self.rule.estimates.last().is_some_and(|l| l.bins >= e.bins) {
+                    self.rule.estimates.pop();
+                }
+            }
+            got
         };
         if let Some((e, Some(feat), te)) = got {
-            let r = self
-                .rule
-                .offer(e, map.features.bins, true)
-                .unwrap_or(StopRule::WindowComplete);
+            let bins = map.features.bins;
+            let r = match self.rule.offer(e, bins, true) {
+                Some(StopRule::WindowComplete) | None if ended && e.bins < bins => {
+                    StopRule::TraceEnd
+                }
+                Some(r) => r,
+                None => StopRule::WindowComplete,
+            };
             self.decided = Some((r, feat));
             self.decided_track = te;
         }

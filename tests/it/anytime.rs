@@ -14,7 +14,7 @@ struct Run {
     vel_err: Vec<f64>,
     mass_in: usize,
     vel_in: usize,
-    rules: [usize; 3],
+    rules: [usize; 4],
     refused: usize,
 }
 
@@ -25,7 +25,7 @@ fn run(m: &MapFile, n: usize, noise: f64, seed: u64) -> Run {
         vel_err: vec![],
         mass_in: 0,
         vel_in: 0,
-        rules: [0; 3],
+        rules: [0; 4],
         refused: 0,
     };
     for (k, imp) in default_impacts(n, seed).iter().enumerate() {
@@ -48,6 +48,7 @@ fn run(m: &MapFile, n: usize, noise: f64, seed: u64) -> Run {
             StopRule::Tolerance => 0,
             StopRule::Deadline => 1,
             StopRule::WindowComplete => 2,
+            StopRule::TraceEnd => 3,
         }] += 1;
         let em = (id.mass_kg - imp.mass_kg) / imp.mass_kg;
         let ev = (id.velocity_m_s - imp.velocity_m_s) / imp.velocity_m_s;
@@ -228,4 +229,81 @@ fn the_waveform_estimator_decides_near_the_bound() {
         assert!((min_mass_cover..=0.99).contains(&cm), "mass coverage {cm}");
         assert!((0.88..=0.99).contains(&cv), "velocity coverage {cv}");
     }
+}
+
+/// A long trace on which the tolerances are never met decides at the window's end, never
+/// past it, and says why, in batch and over the stream (the same decision); a trace that ends
+/// inside the window decides on all of it and says that.
+#[cfg(feature = "server")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_decision_without_the_tolerances_is_the_windows_end_and_says_so() {
+    use crate::common::live::{of_type, over_ws, start_of};
+    use serde_json::json;
+    let m = map();
+    let never = AnytimeOptions {
+        mass_tolerance: 1e-5,
+        velocity_tolerance: 1e-6,
+        ..AnytimeOptions::default()
+    };
+    let cfg = m.features;
+    // The window's end: its lead and length after contact, and the extractor's margin.
+    let window_end = cfg.lead_s + cfg.window_s + 0.0015 + 2e-4;
+    let srv = crate::common::start(impactometer::api::Config::default()).await;
+    for (k, imp) in default_impacts(4, 2026).iter().enumerate() {
+        let meas = Measurement {
+            duration_s: 0.2,
+            seed: 77 + k as u64,
+            ..Measurement::default()
+        };
+        let t = measure(&m.rig, imp, &meas, k).unwrap();
+        let id = anytime::identify(&t, &m, &never).unwrap();
+        let d = id.decision.as_ref().unwrap();
+        assert_eq!(d.rule, StopRule::WindowComplete, "impact {k}");
+        assert!(
+            d.time_s <= window_end,
+            "impact {k}: decided at {} s",
+            d.time_s
+        );
+        assert_eq!(d.bins, cfg.bins);
+        assert!(
+            d.note
+                .contains("tolerances were not met by the window's end")
+                && d.note.contains("full window"),
+            "{}",
+            d.note
+        );
+        // The stream decides the same, on the samples up to then.
+        let trace = serde_json::to_value(&t).unwrap();
+        let extra = json!({"mass_tolerance": never.mass_tolerance,
+            "velocity_tolerance": never.velocity_tolerance});
+        let msgs = over_ws(srv.addr, &start_of(&trace, extra), &trace).await;
+        let live = &of_type(&msgs, "identification")["identification"];
+        assert_eq!(live["decision"]["rule"], "window_complete", "impact {k}");
+        assert_eq!(live["decision"]["note"], json!(d.note), "impact {k}");
+        assert_eq!(live["decision"]["time_s"], json!(d.time_s), "impact {k}");
+        assert_eq!(live["mass_kg"], json!(id.mass_kg), "impact {k}");
+        // Cut inside the window: the decision is the trace's end, and the note says so.
+        let onset = (id.onset_s * t.sample_rate_hz) as usize;
+        let cut = onset + (0.012 * t.sample_rate_hz) as usize;
+        let short = impactometer::identify::TraceInput {
+            force_n: t.force_n[..cut].to_vec(),
+            piston_acceleration_m_s2: t
+                .piston_acceleration_m_s2
+                .as_ref()
+                .map(|a| a[..cut].to_vec()),
+            ..t.clone()
+        };
+        let ds = anytime::identify(&short, &m, &never)
+            .unwrap()
+            .decision
+            .unwrap();
+        assert_eq!(ds.rule, StopRule::TraceEnd, "impact {k}");
+        assert!(ds.bins < cfg.bins && ds.time_s < 0.0125, "{ds:?}");
+        assert!(
+            ds.note.contains("before the window completes") && ds.note.contains("whole trace"),
+            "{}",
+            ds.note
+        );
+    }
+    drop(srv.stop);
 }
