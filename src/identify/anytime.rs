@@ -605,17 +605,12 @@ impl Run {
             None
         } else {
             // An estimate even when these samples complete no bin beyond the last estimate's
-            // (which the rule did not take): that one is replaced by this later one.
+            // (which the rule did not take): the decision is made on them, then, with the
+            // same bins.
             let prior = std::mem::take(&mut self.rule.estimates);
             let got = self.estimate_at(map, force, accel, fs, pressure, n);
             self.rule.estimates = prior;
-            let got = got?;
-            if let (Some((e, _, _)), false) = (&got, waveform) {
-                if self.rule.estimates.last().is_some_and(|l| l.bins >= e.bins) {
-                    self.rule.estimates.pop();
-                }
-            }
-            got
+            got?
         };
         if let Some((e, Some(feat), te)) = got {
             let bins = map.features.bins;

@@ -63,7 +63,16 @@ fn run(m: &MapFile, n: usize, noise: f64, seed: u64) -> Run {
         // The decision's estimate is the answer, and the path ends there.
         let last = d.estimates.last().unwrap();
         assert_eq!(last.mass_kg, id.mass_kg);
-        assert!(d.estimates.windows(2).all(|w| w[1].bins > w[0].bins));
+        // More bins each time; the window's or the trace's end may decide on no new bin.
+        let k = d.estimates.len().saturating_sub(1);
+        assert!(d.estimates[..k].windows(2).all(|w| w[1].bins > w[0].bins));
+        assert!(k == 0 || d.estimates[k].bins >= d.estimates[k - 1].bins);
+        if k > 0 && d.estimates[k].bins == d.estimates[k - 1].bins {
+            assert!(matches!(
+                d.rule,
+                StopRule::WindowComplete | StopRule::TraceEnd
+            ));
+        }
     }
     r
 }
