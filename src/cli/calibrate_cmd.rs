@@ -45,8 +45,8 @@ pub struct CalibrateArgs {
     pub maps_dir: PathBuf,
     /// With --build-maps: the earlier decision instants (ms after contact) to build the fitted
     /// rig's strategy maps for as well (ID-act-Tms.json), so an anytime decision's valve acts
-    /// from the earliest one at or after it; empty for none.
-    #[arg(long, default_value = "5,7.5,10,15", value_parser = parse_ms_list)]
+    /// with the one nearest it; empty for none.
+    #[arg(long, default_value = "3,5,7.5,10,15", value_parser = parse_ms_list)]
     pub act_times_ms: MsList,
     /// Units of unlabelled UFF records.
     #[command(flatten)]

@@ -18,8 +18,8 @@ pub enum StrategyMapCommand {
         rig: Option<PathBuf>,
         /// When the valve may first act (s after contact): the decision instant the strategies
         /// are optimised for (default 0.0193, the full feature window). The service picks, per
-        /// identification, the strategy map of its rig made for the earliest instant at or
-        /// after its decision.
+        /// identification, the strategy map of its rig made for the instant nearest its
+        /// decision (the valve acting from the decision when that instant is earlier).
         #[arg(long)]
         decision_time_s: Option<f64>,
         /// Which share of the grid to build.

@@ -55,7 +55,8 @@ pub fn run(args: StudyArgs) -> Result<(), String> {
     if !(1..=5000).contains(&impacts) {
         return Err("--impacts: accepted 1 to 5000".into());
     }
-    let map = load_map(&map)?;
+    let map_path = map;
+    let map = load_map(&map_path)?;
     std::fs::create_dir_all(&output_dir).map_err(|e| format!("{}: {e}", output_dir.display()))?;
     let start = std::time::Instant::now();
     let clock = move || start.elapsed().as_secs_f64();
@@ -101,6 +102,7 @@ pub fn run(args: StudyArgs) -> Result<(), String> {
     if want(StudyName::Decision) {
         let times: Vec<f64> = (0..=15).map(|i| 0.005 + 0.001 * i as f64).collect();
         tables.push(impactometer::study::decision::reduction(&map, &times)?);
+        tables.push(earlier_action(&map, map_path.as_deref())?);
         let fine: Vec<f64> = (0..=36).map(|i| 0.002 + 0.0005 * i as f64).collect();
         tables.push(impactometer::study::decision::knowledge(
             &map,
@@ -136,4 +138,31 @@ pub fn run(args: StudyArgs) -> Result<(), String> {
     }
     eprintln!("studies done in {:.1} s", clock());
     Ok(())
+}
+
+/// The decision study's earlier-action table from the strategy maps beside the map (its
+/// folder's `strategies/`, default `maps/`) made for its rig with the default options but
+/// for the valve's instant.
+fn earlier_action(
+    map: &impactometer::maps::MapFile,
+    map_path: Option<&std::path::Path>,
+) -> Result<impactometer::study::sensitivity::Table, String> {
+    use impactometer::strategy::StrategyOptions;
+    let dir = map_path
+        .and_then(|p| p.parent())
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("maps"));
+    let all = load_strategy_maps(dir)?;
+    let default = StrategyOptions::default();
+    let timed: Vec<_> = all
+        .iter()
+        .filter(|m| {
+            impactometer::service::same_rig_but_charge(&m.rig, &map.rig)
+                && StrategyOptions {
+                    decision_time_s: default.decision_time_s,
+                    ..m.options
+                } == default
+        })
+        .collect();
+    impactometer::study::decision::earlier_action(&timed)
 }

@@ -480,6 +480,16 @@ impl StrategyMap {
         [r(&self.pressures), r(&self.masses), r(&self.velocities)]
     }
 
+    /// The grid's nodes (pressure Pa, mass kg, velocity m/s), pressure slowest: where the
+    /// map holds the strategies' simulated outcomes themselves.
+    pub fn nodes(&self) -> impl Iterator<Item = [f64; 3]> + '_ {
+        self.pressures.iter().flat_map(move |&p| {
+            self.masses
+                .iter()
+                .flat_map(move |&m| self.velocities.iter().map(move |&v| [p, m, v]))
+        })
+    }
+
     /// The recommendation for an impact (p, m, v), interpolated; outside the grid the nearest
     /// edge is used and the note says so.
     pub fn recommend(&self, pressure_pa: f64, mass_kg: f64, velocity_m_s: f64) -> Recommendation {

@@ -366,6 +366,39 @@ pub fn assemble(
     }
 }
 
+/// The history of `m` at `v` on `rig` under the valve command `c` (lagged by the options'
+/// valve lag), as the strategies' predictions simulate it: until the mass reverses.
+fn run_command(
+    rig: &Rig,
+    m: f64,
+    v: f64,
+    c: &Command,
+    opts: &StrategyOptions,
+) -> Result<Trace, SimError> {
+    let model = Model::new(rig, m, v, c).with_valve_lag(opts.valve_lag_s);
+    Ok(simulate::run_model(
+        &model,
+        c,
+        1.5,
+        10_000.0,
+        &Tolerances::default(),
+        StopRule::MassReversal,
+    )?
+    .trace)
+}
+
+/// The closed valve's history of `m` at `v` on `rig`, as the strategies' predictions simulate
+/// it (the whole impact: the contact force before any decision instant too).
+pub fn closed_history(rig: &Rig, m: f64, v: f64) -> Result<Trace, SimError> {
+    let closed = Command {
+        from_s: 0.0,
+        opening: 0.0,
+        set_point_pa: None,
+        gain: 0.0,
+    };
+    run_command(rig, m, v, &closed, &StrategyOptions::default())
+}
+
 /// The force histories of the three strategies of a recommendation (Fig. 17b).
 pub fn histories(
     rig: &Rig,
@@ -380,18 +413,7 @@ pub fn histories(
         set_point_pa: sp,
         gain: opts.regulator_gain,
     };
-    let run = |c: Command| -> Result<Trace, SimError> {
-        let model = Model::new(rig, m, v, &c).with_valve_lag(opts.valve_lag_s);
-        Ok(simulate::run_model(
-            &model,
-            &c,
-            1.5,
-            10_000.0,
-            &Tolerances::default(),
-            StopRule::MassReversal,
-        )?
-        .trace)
-    };
+    let run = |c: Command| run_command(rig, m, v, &c, opts);
     let (o, sp) = (rec.best_constant_opening, rec.best_set_point_pa);
     Ok([run(cmd(0.0, None))?, run(cmd(o, None))?, run(cmd(o, sp))?])
 }

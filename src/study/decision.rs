@@ -9,6 +9,7 @@ use crate::identify::anytime::{self, AnytimeOptions};
 use crate::identify::HasReference;
 use crate::maps::MapFile;
 use crate::rig::velocity_from_drop_height;
+use crate::strategy::map::StrategyMap;
 use crate::strategy::{self, StrategyOptions};
 use crate::validation::{default_impacts, measure, Measurement};
 
@@ -116,4 +117,111 @@ pub fn knowledge(map: &MapFile, times_s: &[f64], n: usize) -> Table {
         rows,
         distributions: Vec::new(),
     }
+}
+
+/// What earlier action gains, from the strategy maps' own simulated outcomes: for each map of
+/// `maps` (one rig, one grid, the valve acting from its instant t), over the grid's impacts,
+/// the reduction of the whole impact's peak contact force by the recommended strategy against
+/// the closed valve (mean, and the mean of the best tenth of the impacts), and the stroke the
+/// recommended strategy and the closed valve use (mean, a share of the rig's stroke), and the
+/// share of the impacts whose closed-valve peak comes before t (no valve from t can lower
+/// it). A map
+/// predicts the peak after t; before t the valve is closed, so the whole impact's peak is the
+/// larger of the closed valve's peak before t (simulated here, once per impact) and the map's.
+/// Rows by t.
+pub fn earlier_action(maps: &[&StrategyMap]) -> Result<Table, String> {
+    let mut maps: Vec<&StrategyMap> = maps.to_vec();
+    maps.sort_by(|a, b| {
+        a.options
+            .decision_time_s
+            .total_cmp(&b.options.decision_time_s)
+    });
+    let Some(first) = maps.first() else {
+        return Err("no strategy map to compare".into());
+    };
+    if let Some(m) = maps.iter().find(|m| {
+        m.grid != first.grid
+            || m.options.valve_lag_s != first.options.valve_lag_s
+            || m.rig != first.rig
+    }) {
+        return Err(format!(
+            "strategy map '{}' has another rig, grid or valve lag than '{}': the instants are compared on one",
+            m.id, first.id
+        ));
+    }
+    let rig = first.rig;
+    let nodes: Vec<[f64; 3]> = first.nodes().collect();
+    // The closed valve's force history of each impact: its running maximum is the peak before t.
+    let closed: Vec<crate::Trace> = nodes
+        .par_iter()
+        .map(|&[p, m, v]| {
+            let mut r = rig;
+            r.initial_gauge_pressure_pa = p;
+            strategy::closed_history(&r, m, v).map_err(|e| e.to_string())
+        })
+        .collect::<Result<_, _>>()?;
+    let stroke = rig.stroke_m;
+    let mut rows = Vec::with_capacity(maps.len());
+    let mut lines = Vec::with_capacity(maps.len());
+    for sm in &maps {
+        let t = sm.options.decision_time_s;
+        let (mut red, mut used, mut used_closed, mut early) = (Vec::new(), 0.0, 0.0, 0usize);
+        for (&[p, m, v], c) in nodes.iter().zip(&closed) {
+            let r = sm.recommend(p, m, v);
+            let chosen = match r.strategy.as_str() {
+                "real_time" => &r.real_time,
+                "constant_opening" => &r.constant_opening,
+                _ => &r.closed,
+            };
+            let k = c.time_s.partition_point(|&x| x < t);
+            let before = c.contact_force_n[..k].iter().copied().fold(0.0, f64::max);
+            let whole_closed = c.contact_force_n.iter().copied().fold(0.0, f64::max);
+            let whole = before.max(chosen.peak_force_n);
+            if before >= whole_closed {
+                early += 1;
+            }
+            red.push((1.0 - whole / whole_closed).max(0.0));
+            used += chosen.stroke_used_m / stroke;
+            used_closed += r.closed.stroke_used_m / stroke;
+        }
+        let n = red.len().max(1) as f64;
+        let mean = red.iter().sum::<f64>() / n;
+        red.sort_by(|a, b| b.total_cmp(a));
+        let tenth = (red.len() / 10).max(1);
+        let best = red.iter().take(tenth).sum::<f64>() / tenth as f64;
+        let t_ms = t * 1e3;
+        lines.push(format!(
+            "valve from {t_ms:.1} ms ({}): whole-impact peak force {:.1}% lower than closed on average, {:.1}% over the best tenth; stroke used {:.0}% (closed {:.0}%); the closed valve's peak before {t_ms:.1} ms in {:.0}% of {} impacts",
+            sm.id,
+            100.0 * mean,
+            100.0 * best,
+            100.0 * used / n,
+            100.0 * used_closed / n,
+            100.0 * early as f64 / n,
+            red.len()
+        ));
+        rows.push((
+            t_ms,
+            vec![mean, best, used / n, used_closed / n, early as f64 / n],
+        ));
+    }
+    Ok(Table {
+        name: "decision_earlier_action".into(),
+        title: format!(
+            "What earlier action gains: the strategy maps' outcomes over their {} impacts (valve lag {:.0} ms)",
+            nodes.len(),
+            first.options.valve_lag_s * 1e3
+        ),
+        x_label: "the valve acts from (ms after contact)".into(),
+        y_label: "share".into(),
+        columns: vec![
+            "peak-force reduction (whole impact), mean".into(),
+            "peak-force reduction, best tenth of the impacts".into(),
+            "stroke used (of the rig's), recommended strategy".into(),
+            "stroke used, closed valve".into(),
+            "share of the impacts whose closed-valve peak comes before then".into(),
+        ],
+        rows,
+        distributions: lines,
+    })
 }

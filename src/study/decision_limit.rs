@@ -292,66 +292,78 @@ pub fn outcomes(
 
 /// The decision instants over `n` held-out impacts inside the map's range at `noise` (a
 /// fraction of each channel's RMS): the bound's earliest instant from the force alone and with
-/// the acceleration, and the anytime identification's decision under the same rule, impact by
-/// impact (rows sorted by the force bound).
+/// the acceleration, and the anytime identification's decision under the same rule by each
+/// estimator (`bins`, `waveform` with the acceleration), impact by impact (rows sorted by the
+/// force bound).
 pub fn study(map: &MapFile, n: usize, noise: f64, seed: u64) -> Table {
     let rule = AnytimeOptions::default();
+    let waveform = AnytimeOptions {
+        estimator: anytime::Estimator::Waveform,
+        ..rule
+    };
     let meas = Measurement {
         force_noise: noise,
         acceleration_noise: noise,
         ..Measurement::default()
     };
-    let mut rows: Vec<[f64; 3]> = default_impacts(n, seed)
+    let decided = |trace: &crate::identify::TraceInput, o: &AnytimeOptions| {
+        anytime::identify(trace, map, o)
+            .ok()
+            .and_then(|id| id.decision.map(|d| d.time_s))
+            .unwrap_or(f64::NAN)
+    };
+    let mut rows: Vec<[f64; 4]> = default_impacts(n, seed)
         .into_par_iter()
         .enumerate()
         .filter_map(|(k, imp)| {
             let force = bound(&map.rig, &imp, &meas, STUDY_PRETRIGGER_S, false).ok()?;
             let both = bound(&map.rig, &imp, &meas, STUDY_PRETRIGGER_S, true).ok()?;
             let trace = measure(&map.rig, &imp, &meas, k).ok()?;
-            let achieved = anytime::identify(&trace, map, &rule)
-                .ok()
-                .and_then(|id| id.decision.map(|d| d.time_s))
-                .unwrap_or(f64::NAN);
             Some([
                 force.earliest(&imp, &rule).unwrap_or(f64::NAN),
                 both.earliest(&imp, &rule).unwrap_or(f64::NAN),
-                achieved,
+                decided(&trace, &rule),
+                decided(&trace, &waveform),
             ])
         })
         .collect();
     rows.sort_by(|a, b| a[0].total_cmp(&b[0]));
-    let ratios: Vec<f64> = rows
-        .iter()
-        .map(|r| r[2] / r[0])
-        .filter(|x| x.is_finite())
-        .collect();
     let median = |mut x: Vec<f64>| {
         x.sort_by(f64::total_cmp);
         x.get(x.len() / 2).copied().unwrap_or(f64::NAN)
     };
-    let m_ratio = median(ratios.clone());
-    let m_bound = median(
+    let column_ms = |j: usize| {
+        median(
+            rows.iter()
+                .map(|r| r[j] * 1e3)
+                .filter(|x| x.is_finite())
+                .collect(),
+        )
+    };
+    // Decision over the bound each estimator is measured against: the force's for `bins`
+    // (it reads the force alone), the force and acceleration's for `waveform`.
+    let ratios = |j: usize, b: usize| -> Vec<f64> {
         rows.iter()
-            .map(|r| r[0] * 1e3)
+            .map(|r| r[j] / r[b])
             .filter(|x| x.is_finite())
-            .collect(),
-    );
-    let m_both = median(
-        rows.iter()
-            .map(|r| r[1] * 1e3)
-            .filter(|x| x.is_finite())
-            .collect(),
-    );
-    let m_done = median(
-        rows.iter()
-            .map(|r| r[2] * 1e3)
-            .filter(|x| x.is_finite())
-            .collect(),
+            .collect()
+    };
+    let (bins_ratio, wave_ratio) = (ratios(2, 0), ratios(3, 1));
+    let (nb, nw) = (bins_ratio.len(), wave_ratio.len());
+    let summary = format!(
+        "median: bound {:.2} ms (force), {:.2} ms (with the acceleration); decision {:.2} ms (bins), {:.2} ms (waveform); median decision / bound {:.2} (bins / force bound, {nb} impacts), {:.2} (waveform / force and acceleration bound, {nw} impacts), {:.2} (waveform / force bound)",
+        column_ms(0),
+        column_ms(1),
+        column_ms(2),
+        column_ms(3),
+        median(bins_ratio),
+        median(wave_ratio),
+        median(ratios(3, 0)),
     );
     Table {
         name: format!("decision_limit_{:.0}pct", noise * 100.0),
         title: format!(
-            "Earliest decision the samples allow (Cramér-Rao) and the anytime decision, {} held-out impacts, {:.0}% noise",
+            "Earliest decision the samples allow (Cramér-Rao) and the anytime decisions, {} held-out impacts, {:.0}% noise",
             rows.len(),
             noise * 100.0
         ),
@@ -360,17 +372,15 @@ pub fn study(map: &MapFile, n: usize, noise: f64, seed: u64) -> Table {
         columns: vec![
             "bound, force".into(),
             "bound, force and acceleration".into(),
-            "anytime decision".into(),
+            "anytime decision, bins estimator".into(),
+            "anytime decision, waveform estimator".into(),
         ],
         rows: rows
             .iter()
             .enumerate()
             .map(|(i, r)| (i as f64, r.iter().map(|t| t * 1e3).collect()))
             .collect(),
-        distributions: vec![format!(
-            "median: bound {m_bound:.2} ms (force), {m_both:.2} ms (with the acceleration), anytime decision {m_done:.2} ms; median of decision / bound {m_ratio:.2} over {} impacts",
-            ratios.len()
-        )],
+        distributions: vec![summary],
     }
 }
 

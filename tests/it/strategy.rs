@@ -331,3 +331,76 @@ fn an_early_decision_acts_from_the_decision_with_the_nearest_map() {
         "{decided_at:?}"
     );
 }
+
+/// The decision study's earlier-action table reads the strategy maps' own outcomes: the
+/// closed valve it simulates over the whole impact agrees with each map's closed prediction
+/// after the map's instant, and an early map's valve cannot lower the peak that came before
+/// its instant.
+#[test]
+fn the_earlier_action_table_agrees_with_the_maps_it_reads() {
+    use impactometer::maps::Range;
+    use impactometer::strategy::closed_history;
+    use impactometer::study::decision::earlier_action;
+    let grid = StrategyGrid {
+        pressure_nodes_pa: vec![20_000.0, 200_000.0],
+        mass_kg: Range {
+            min: 15.0,
+            max: 50.0,
+            count: 2,
+        },
+        velocity_m_s: Range {
+            min: 1.5,
+            max: 3.0,
+            count: 2,
+        },
+    };
+    let maps: Vec<StrategyMap> = [0.003, 0.015]
+        .iter()
+        .map(|&t| {
+            let opts = StrategyOptions {
+                decision_time_s: t,
+                ..StrategyOptions::default()
+            };
+            StrategyMap::build("small", &Rig::default(), &opts, &grid, || {}).unwrap()
+        })
+        .collect();
+    for sm in &maps {
+        let t = sm.options.decision_time_s;
+        for [p, m, v] in sm.nodes() {
+            let c = closed_history(&rig_at(p), m, v).unwrap();
+            let k = c.time_s.partition_point(|&x| x < t);
+            let after = c.contact_force_n[k..].iter().copied().fold(0.0, f64::max);
+            let map = sm.recommend(p, m, v).closed.peak_force_n;
+            assert!(
+                (after - map).abs() <= 1e-3 * map,
+                "{p} Pa {m} kg {v} m/s from {t}: {after} vs {map}"
+            );
+        }
+    }
+    let refs: Vec<&StrategyMap> = maps.iter().rev().collect();
+    let table = earlier_action(&refs).unwrap();
+    assert_eq!(
+        table.rows.iter().map(|r| r.0).collect::<Vec<_>>(),
+        vec![3.0, 15.0]
+    );
+    for (_, ys) in &table.rows {
+        assert!(ys[..2].iter().all(|r| (0.0..1.0).contains(r)), "{ys:?}");
+        assert!(ys[1] >= ys[0]);
+        // The closed valve uses the same stroke whatever the instant.
+        assert!((ys[3] - table.rows[0].1[3]).abs() < 1e-4, "{ys:?}");
+    }
+    // Maps of another grid are refused, naming the map.
+    let other = StrategyMap::build(
+        "other",
+        &Rig::default(),
+        &StrategyOptions::default(),
+        &StrategyGrid {
+            pressure_nodes_pa: vec![100_000.0],
+            ..grid.clone()
+        },
+        || {},
+    )
+    .unwrap();
+    let e = earlier_action(&[&maps[0], &other]).unwrap_err();
+    assert!(e.contains("'other'"), "{e}");
+}
