@@ -712,3 +712,79 @@ fn assert_same_samples(name: &str, read: &Value) {
         "{name}: {read}"
     );
 }
+
+/// `estimator` through the HTTP door: `waveform` in the query or the body gives the library's
+/// decision; a value that is not one is refused naming the field and the accepted values, in
+/// the query and in the body; the query and the body disagreeing is refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_estimator_is_taken_and_checked_at_the_http_door() {
+    use impactometer::identify::anytime::{self, AnytimeOptions, Estimator};
+    let srv = start(Config::default()).await;
+    let bytes = std::fs::read(FIXTURE).unwrap();
+    let trace: Value = serde_json::from_slice(&bytes).unwrap();
+    let input: impactometer::identify::TraceInput = serde_json::from_slice(&bytes).unwrap();
+    let lib = anytime::identify(
+        &input,
+        &crate::common::reference(),
+        &AnytimeOptions {
+            estimator: Estimator::Waveform,
+            ..AnytimeOptions::default()
+        },
+    )
+    .unwrap();
+    let want = serde_json::to_value(lib.decision.as_ref().unwrap()).unwrap();
+    let post = |path: &'static str, body: Value| {
+        let addr = srv.addr;
+        async move {
+            send(
+                addr,
+                "POST",
+                path,
+                &[("Content-Type", "application/json")],
+                &serde_json::to_vec(&body).unwrap(),
+            )
+            .await
+        }
+    };
+    let mut with_body = trace.clone();
+    with_body["estimator"] = json!("waveform");
+    for r in [
+        post("/v1/identify?estimator=waveform", trace.clone()).await,
+        post("/v1/identify", with_body.clone()).await,
+        post("/v1/identify?estimator=waveform", with_body.clone()).await,
+    ] {
+        assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+        let v = r.json();
+        assert_eq!(v["decision"], want);
+        assert_eq!(v["mass_kg"].as_f64(), Some(lib.mass_kg));
+        assert_eq!(v["velocity_m_s"].as_f64(), Some(lib.velocity_m_s));
+        assert_eq!(v["decision_time_s"].as_f64(), Some(lib.decision_time_s));
+    }
+    // The waveform estimator decides differently from the bins one on this trace.
+    let bins = post("/v1/identify?estimator=bins", trace.clone())
+        .await
+        .json();
+    assert_ne!(bins["decision"]["estimates"], want["estimates"]);
+    // Not an estimator: in the query, then in the body.
+    let mut foo = trace.clone();
+    foo["estimator"] = json!("foo");
+    for r in [
+        post("/v1/identify?estimator=foo", trace.clone()).await,
+        post("/v1/identify", foo).await,
+    ] {
+        assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.body));
+        assert_eq!(r.header("content-type"), Some("application/problem+json"));
+        let p = r.json();
+        assert_eq!(p["field"], "estimator", "{p}");
+        let text = p["detail"].as_str().unwrap();
+        assert!(
+            text.contains("foo") && text.contains("`bins`") && text.contains("`waveform`"),
+            "{p}"
+        );
+    }
+    // The query and the body disagreeing.
+    let r = post("/v1/identify?estimator=bins", with_body).await;
+    let p = r.problem(422, "/problems/invalid-field");
+    assert_eq!(p["field"], "estimator", "{p}");
+    drop(srv.stop);
+}
