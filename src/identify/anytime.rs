@@ -599,7 +599,12 @@ impl Run {
         }
         let waveform = self.rule.options.estimator == Estimator::Waveform;
         let last = self.instants.as_ref().and_then(|v| v.last().copied());
-        let n = last.map_or(force.len(), |l| l.min(force.len()));
+        // The calibration's path (no stopping) keeps reading the whole trace, as the
+        // committed maps' per-bin factors were measured.
+        let n = match last {
+            Some(l) if self.stops => l.min(force.len()),
+            _ => force.len(),
+        };
         let ended = last.is_none_or(|l| force.len() < l);
         let got = if waveform && (self.instants.is_none() || force.is_empty()) {
             None
@@ -607,9 +612,15 @@ impl Run {
             // An estimate even when these samples complete no bin beyond the last estimate's
             // (which the rule did not take): the decision is made on them, then, with the
             // same bins.
-            let prior = std::mem::take(&mut self.rule.estimates);
+            let prior = if self.stops {
+                std::mem::take(&mut self.rule.estimates)
+            } else {
+                Vec::new()
+            };
             let got = self.estimate_at(map, force, accel, fs, pressure, n);
-            self.rule.estimates = prior;
+            if self.stops {
+                self.rule.estimates = prior;
+            }
             got?
         };
         if let Some((e, Some(feat), te)) = got {
