@@ -203,7 +203,7 @@ fn corrupt_strategy_maps_are_rejected_with_the_file_name() {
 
 /// The strategy maps of earlier decision instants shipped in maps/strategies/ are what
 /// `strategy-map build --decision-time-s` makes (byte for byte), and the service recommends
-/// from the one whose valve acts earliest at or after an identification's decision.
+/// from the one whose valve acts nearest an identification's decision (a tie to the later).
 #[test]
 fn the_act_time_strategy_maps_are_rebuilt_exactly_and_chosen_by_the_decision() {
     use impactometer::service::{Limits, Service};
@@ -212,6 +212,7 @@ fn the_act_time_strategy_maps_are_rebuilt_exactly_and_chosen_by_the_decision() {
     let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/maps/strategies");
     let mut loaded = Vec::new();
     for (file, t) in [
+        ("reference-act-3ms", 0.003),
         ("reference-act-5ms", 0.005),
         ("reference-act-7_5ms", 0.0075),
         ("reference-act-10ms", 0.01),
@@ -247,10 +248,13 @@ fn the_act_time_strategy_maps_are_rebuilt_exactly_and_chosen_by_the_decision() {
     let svc = Service::with_strategy_maps(Vec::new(), loaded, Limits::local());
     let rig = impactometer::rig::Rig::default();
     for (decided, want) in [
+        (0.002, 0.003),
+        (0.0035, 0.003),
         (0.0042, 0.005),
         (0.0066, 0.0075),
         (0.0075, 0.0075),
-        (0.012, 0.015),
+        (0.012, 0.01),
+        (0.0125, 0.015),
         (0.0193, 0.0193),
         (0.025, 0.0193),
     ] {
@@ -262,4 +266,141 @@ fn the_act_time_strategy_maps_are_rebuilt_exactly_and_chosen_by_the_decision() {
         svc.strategy_map().unwrap().options,
         StrategyOptions::default()
     );
+}
+
+/// Through the door: an anytime decision's recommendation comes from the strategy map whose
+/// valve acts nearest the decision; the valve never acts before the decision, and when it acts
+/// later than its map assumed the note says so and names the map.
+#[test]
+fn an_early_decision_acts_from_the_decision_with_the_nearest_map() {
+    use impactometer::identify::anytime::{AnytimeOptions, Estimator};
+    use impactometer::service::{IdentifyOptions, Limits, Service};
+    let svc = Service::with_strategy_maps(
+        vec![crate::common::reference()],
+        crate::common::strategy_maps(),
+        Limits::local(),
+    );
+    let input: impactometer::identify::TraceInput =
+        serde_json::from_slice(&crate::common::fixture("trace-30kg-0.2m-150kPa.json")).unwrap();
+    let act_times = [0.003, 0.005, 0.0075, 0.01, 0.015, 0.0193];
+    let mut decided_at = Vec::new();
+    for (estimator, deadline) in [
+        (Estimator::Waveform, 0.0035),
+        (Estimator::Waveform, 0.0042),
+        (Estimator::Bins, 0.0035),
+        (Estimator::Bins, 0.011),
+    ] {
+        let opts = IdentifyOptions {
+            anytime: Some(AnytimeOptions {
+                mass_tolerance: 1e-4,
+                velocity_tolerance: 1e-5,
+                deadline_s: Some(deadline),
+                estimator,
+            }),
+            ..IdentifyOptions::default()
+        };
+        let out = svc.identify(&input, &opts).unwrap();
+        let d = out.identification.decision_time_s;
+        let rec = out.valve_strategy.expect("a recommendation");
+        let nearest = act_times
+            .iter()
+            .copied()
+            .min_by(|a, b| {
+                ((a - d).abs(), -a)
+                    .partial_cmp(&((b - d).abs(), -b))
+                    .unwrap()
+            })
+            .unwrap();
+        assert!(
+            rec.act_at_s >= d - 1e-12,
+            "acts at {} before deciding at {d}",
+            rec.act_at_s
+        );
+        assert!(
+            (rec.act_at_s - d.max(nearest)).abs() < 1e-12,
+            "{estimator:?} {d}: {rec:?}"
+        );
+        if d > nearest + 1e-6 {
+            assert!(rec.note.contains("strategy map 'reference"), "{}", rec.note);
+        }
+        decided_at.push((d, nearest));
+    }
+    // The case of the issue: a decision at 3.5 ms acts with the 3 ms map, from 3.5 ms.
+    assert!(
+        decided_at.iter().any(|&(d, t)| t == 0.003 && d > 0.003),
+        "{decided_at:?}"
+    );
+}
+
+/// The decision study's earlier-action table reads the strategy maps' own outcomes: the
+/// closed valve it simulates over the whole impact agrees with each map's closed prediction
+/// after the map's instant, and an early map's valve cannot lower the peak that came before
+/// its instant.
+#[test]
+fn the_earlier_action_table_agrees_with_the_maps_it_reads() {
+    use impactometer::maps::Range;
+    use impactometer::strategy::closed_history;
+    use impactometer::study::decision::earlier_action;
+    let grid = StrategyGrid {
+        pressure_nodes_pa: vec![20_000.0, 200_000.0],
+        mass_kg: Range {
+            min: 15.0,
+            max: 50.0,
+            count: 2,
+        },
+        velocity_m_s: Range {
+            min: 1.5,
+            max: 3.0,
+            count: 2,
+        },
+    };
+    let maps: Vec<StrategyMap> = [0.003, 0.015]
+        .iter()
+        .map(|&t| {
+            let opts = StrategyOptions {
+                decision_time_s: t,
+                ..StrategyOptions::default()
+            };
+            StrategyMap::build("small", &Rig::default(), &opts, &grid, || {}).unwrap()
+        })
+        .collect();
+    for sm in &maps {
+        let t = sm.options.decision_time_s;
+        for [p, m, v] in sm.nodes() {
+            let c = closed_history(&rig_at(p), m, v).unwrap();
+            let k = c.time_s.partition_point(|&x| x < t);
+            let after = c.contact_force_n[k..].iter().copied().fold(0.0, f64::max);
+            let map = sm.recommend(p, m, v).closed.peak_force_n;
+            assert!(
+                (after - map).abs() <= 1e-3 * map,
+                "{p} Pa {m} kg {v} m/s from {t}: {after} vs {map}"
+            );
+        }
+    }
+    let refs: Vec<&StrategyMap> = maps.iter().rev().collect();
+    let table = earlier_action(&refs).unwrap();
+    assert_eq!(
+        table.rows.iter().map(|r| r.0).collect::<Vec<_>>(),
+        vec![3.0, 15.0]
+    );
+    for (_, ys) in &table.rows {
+        assert!(ys[..2].iter().all(|r| (0.0..1.0).contains(r)), "{ys:?}");
+        assert!(ys[1] >= ys[0]);
+        // The closed valve uses the same stroke whatever the instant.
+        assert!((ys[3] - table.rows[0].1[3]).abs() < 1e-4, "{ys:?}");
+    }
+    // Maps of another grid are refused, naming the map.
+    let other = StrategyMap::build(
+        "other",
+        &Rig::default(),
+        &StrategyOptions::default(),
+        &StrategyGrid {
+            pressure_nodes_pa: vec![100_000.0],
+            ..grid.clone()
+        },
+        || {},
+    )
+    .unwrap();
+    let e = earlier_action(&[&maps[0], &other]).unwrap_err();
+    assert!(e.contains("'other'"), "{e}");
 }
