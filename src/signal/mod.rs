@@ -7,6 +7,7 @@ pub mod analysis;
 pub mod ar;
 pub mod cfc;
 pub mod hum;
+pub mod lti;
 
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
