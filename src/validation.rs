@@ -10,6 +10,7 @@
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
+use crate::identify::chain::Chain;
 use crate::identify::TraceInput;
 use crate::rig::{velocity_from_drop_height, Rig};
 use crate::signal::{self, Noise};
@@ -86,9 +87,24 @@ pub fn measure(
     meas: &Measurement,
     k: usize,
 ) -> Result<TraceInput, crate::SimError> {
+    measure_through(rig, imp, meas, k, &Chain::default())
+}
+
+/// [`measure`] through the dynamics of `chain` (its analog links at the simulator's high
+/// rate before the DAQ's sampling, its software filter after the noise; the gains are not
+/// applied: the trace is what a lab gives after dividing by its sensitivities).
+pub fn measure_through(
+    rig: &Rig,
+    imp: &Impact,
+    meas: &Measurement,
+    k: usize,
+    chain: &Chain,
+) -> Result<TraceInput, crate::SimError> {
     let mut r = *rig;
     r.initial_gauge_pressure_pa = imp.pressure_pa;
-    let sim_rate = 50_000.0f64.max(meas.sample_rate_hz);
+    let base_rate = 50_000.0f64.max(meas.sample_rate_hz);
+    let over = chain.oversampling(base_rate);
+    let sim_rate = base_rate * over as f64;
     let sim = simulate::run_with(
         &r,
         (imp.mass_kg, imp.velocity_m_s),
@@ -106,7 +122,12 @@ pub fn measure(
     let offset = rng.random_range(-20.0..20.0);
     // Contact falls anywhere between two samples: shift the sampling grid by a random phase.
     let mut trace = signal::with_pretrigger(&sim.trace, pre);
-    if (meas.sample_rate_hz - sim_rate).abs() > 1e-9 {
+    if over > 1 {
+        chain.apply_analog(&mut trace)?;
+        trace = signal::decimate(&trace, over);
+        trace.sample_rate_hz = base_rate;
+    }
+    if (meas.sample_rate_hz - base_rate).abs() > 1e-9 {
         trace = signal::resample_trace(&trace, meas.sample_rate_hz);
     }
     signal::add_noise(
@@ -117,10 +138,14 @@ pub fn measure(
             seed: rng.random(),
         },
     );
+    let mut force: Vec<f64> = trace.contact_force_n.iter().map(|f| f + offset).collect();
+    let mut accel = trace.piston_acceleration_m_s2;
+    chain.software(&mut force, meas.sample_rate_hz, "chain.software_filter")?;
+    chain.software(&mut accel, meas.sample_rate_hz, "chain.software_filter")?;
     Ok(TraceInput {
         sample_rate_hz: meas.sample_rate_hz,
-        force_n: trace.contact_force_n.iter().map(|f| f + offset).collect(),
-        piston_acceleration_m_s2: Some(trace.piston_acceleration_m_s2),
+        force_n: force,
+        piston_acceleration_m_s2: Some(accel),
         initial_gauge_pressure_pa: Some(imp.pressure_pa),
     })
 }

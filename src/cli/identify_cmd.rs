@@ -108,6 +108,11 @@ pub struct AnalysisArgs {
     /// spectrum weighting the fit).
     #[arg(long)]
     pub mains_hz: Option<f64>,
+    /// The measurement chain (JSON file, the body's `chain` object: sensitivities and their
+    /// tolerances, sensor resonance, front-end and anti-alias filters, converter, software
+    /// filter, mains frequency; see docs/identification.md). With `--mains-hz` both must agree.
+    #[arg(long)]
+    pub chain: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -135,9 +140,10 @@ impl AnalysisArgs {
             known_mass_sigma_kg: self.known_mass_sigma_kg,
             known_velocity_m_s: self.known_velocity_m_s,
             known_velocity_sigma_m_s: self.known_velocity_sigma_m_s,
-            chain: self
-                .mains_hz
-                .map(|f| impactometer::identify::chain::Chain { mains_hz: Some(f) }),
+            chain: self.mains_hz.map(|f| impactometer::identify::chain::Chain {
+                mains_hz: Some(f),
+                ..Default::default()
+            }),
             ..base
         }
     }
@@ -229,7 +235,14 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         ),
         ..Default::default()
     };
-    let params = analysis.apply(params);
+    let mut params = analysis.apply(params);
+    if let Some(c) = super::read_chain(&analysis.chain)? {
+        let merged = match params.chain {
+            Some(q) => q.merged(&c).map_err(|e| format!("--chain: {e}"))?,
+            None => c,
+        };
+        params.chain = Some(merged);
+    }
     let service = impactometer::service::Service::with_strategy_maps(
         loaded,
         load_strategy_maps(&maps_dir)?,

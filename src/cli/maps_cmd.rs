@@ -28,6 +28,11 @@ pub enum MapCommand {
         /// Drop-height axis MIN,MAX,N (m), converted to evenly spaced velocities.
         #[arg(long, value_parser = parse_axis)]
         drop_height_m: Option<(f64, f64, usize)>,
+        /// Measurement chain file (JSON, the identification's `chain` object): the map is
+        /// built for its dynamics (sensor, front end, anti-alias, software filter), so that
+        /// traces through that chain are compared like with like. Default: the ideal chain.
+        #[arg(long)]
+        chain: Option<PathBuf>,
         /// Which share of the grid to build.
         #[command(flatten)]
         shard: ShardArgs,
@@ -55,9 +60,13 @@ pub fn run(command: MapCommand) -> Result<(), String> {
             pressure_pa,
             mass_kg,
             drop_height_m,
+            chain,
             shard,
         } => {
             let shard = shard.resolve()?;
+            if chain.is_some() && from_traces.is_some() {
+                return Err("--chain: a map from labelled traces is the lab's own chain already; --chain is for simulated maps".into());
+            }
             if shard.is_some() && from_traces.is_some() {
                 return Err("--shard: only simulated maps are built in shards".into());
             }
@@ -67,7 +76,8 @@ pub fn run(command: MapCommand) -> Result<(), String> {
             let map = match from_traces {
                 Some(p) => from_traces_file(&id, &rig, &cfg, &p)?,
                 None => {
-                    let spec = simulation_spec(&rig, pressure_pa, mass_kg, drop_height_m)?;
+                    let mut spec = simulation_spec(&rig, pressure_pa, mass_kg, drop_height_m)?;
+                    spec.chain = map_chain(&chain)?;
                     if let Some((k, n)) = shard {
                         let shard = maps::Shard { index: k, count: n };
                         return write_shard(&id, &rig, &cfg, &spec, shard, &output, t0);
@@ -177,10 +187,31 @@ fn simulation_spec(
     Ok(spec)
 }
 
-/// The description a simulated map carries: its axes' ranges.
+/// The chain's dynamics a map is built for (`None`: the ideal chain), from `--chain`; says
+/// on stderr what of the file a map does not use.
+fn map_chain(path: &Option<PathBuf>) -> Result<Option<identify::chain::Chain>, String> {
+    let Some(c) = read_chain(path)? else {
+        return Ok(None);
+    };
+    let d = c.dynamics();
+    if d != c {
+        eprintln!(
+            "note: the map is built for the chain's dynamics only; its sensitivities, converter and mains frequency are declared on each identification"
+        );
+    }
+    Ok((!d.is_ideal()).then_some(d))
+}
+
+/// The description a simulated map carries: its axes' ranges (and its chain's dynamics).
 fn description(spec: &SimulationSpec) -> String {
+    let chain = spec.chain.map_or(String::new(), |c| {
+        format!(
+            ", for the chain {}",
+            serde_json::to_string(&c).unwrap_or_default()
+        )
+    });
     format!(
-        "simulated response map: {}-{} kPa, {}-{} kg, {:.3}-{:.3} m/s",
+        "simulated response map: {}-{} kPa, {}-{} kg, {:.3}-{:.3} m/s{chain}",
         spec.pressure_nodes_pa[0] / 1e3,
         spec.pressure_nodes_pa[spec.pressure_nodes_pa.len() - 1] / 1e3,
         spec.mass_kg.min,

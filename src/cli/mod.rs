@@ -534,6 +534,18 @@ pub fn read_rig(path: &Option<PathBuf>) -> Result<Rig, String> {
     }
 }
 
+/// A measurement chain file (JSON, the identification's `chain` object), validated.
+pub fn read_chain(path: &Option<PathBuf>) -> Result<Option<identify::chain::Chain>, String> {
+    let Some(p) = path else {
+        return Ok(None);
+    };
+    let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+    let c: identify::chain::Chain =
+        serde_json::from_str(&text).map_err(|e| format!("{}: chain: {e}", p.display()))?;
+    c.validate().map_err(|e| format!("{}: {e}", p.display()))?;
+    Ok(Some(c))
+}
+
 pub fn write_out(output: &Option<PathBuf>, text: &str) -> Result<(), String> {
     match output {
         Some(p) => std::fs::write(p, text).map_err(|e| format!("{}: {e}", p.display())),

@@ -13,6 +13,7 @@ use crate::identify::features::{self, FeatureConfig};
 use crate::identify::peak_to_peak::{self, Calibration, Labelled};
 use crate::identify::response_map::{Axis, ResponseMap};
 use crate::rig::Rig;
+use crate::signal::Trace;
 use crate::simulate::{self, StopRule, ValveSpec};
 
 /// A node's contact force and piston acceleration, what the peak-to-peak calibration reads.
@@ -61,24 +62,13 @@ fn simulate_node(
         let (ip, im, iv) = (node / (nm * nv), (node / nv) % nm, node % nv);
         let mut r = *rig;
         r.initial_gauge_pressure_pa = ps[ip];
-        let sim = simulate::run_with(
-            &r,
-            (ms[im], vs[iv]),
-            &ValveSpec::Closed,
-            &simulate::Recording {
-                duration_s: spec.simulated_s(),
-                sample_rate_hz: spec.sample_rate_hz,
-                stop: StopRule::Duration,
-            },
-            &spec.tolerances,
-        )
-        .map_err(|e| {
+        let at = |e: String| {
             BuildError(format!(
                 "node p = {} Pa, m = {} kg, v = {} m/s: {e}",
                 ps[ip], ms[im], vs[iv]
             ))
-        })?;
-        let trace = crate::signal::with_pretrigger(&sim.trace, spec.pretrigger_s);
+        };
+        let trace = node_trace(&r, (ms[im], vs[iv]), spec).map_err(at)?;
         let mut f =
             features::extract(&trace.contact_force_n, spec.sample_rate_hz, cfg).map_err(|e| {
                 BuildError(format!(
@@ -93,6 +83,51 @@ fn simulate_node(
             (trace.contact_force_n, trace.piston_acceleration_m_s2),
         ))
     })
+}
+
+/// A node's trace as the map's chain delivers it (the ideal chain: as simulated): simulated
+/// at the chain's oversampled rate, the pre-trigger prepended, the force and acceleration
+/// through the chain's analog links, every k-th sample kept, then its software filter.
+fn node_trace(rig: &Rig, impact: (f64, f64), spec: &SimulationSpec) -> Result<Trace, String> {
+    let fs = spec.sample_rate_hz;
+    let chain = spec.chain.unwrap_or_default();
+    let k = chain.oversampling(fs);
+    let sim = simulate::run_with(
+        rig,
+        impact,
+        &ValveSpec::Closed,
+        &simulate::Recording {
+            duration_s: spec.simulated_s(),
+            sample_rate_hz: fs * k as f64,
+            stop: StopRule::Duration,
+        },
+        &spec.tolerances,
+    )
+    .map_err(|e| e.to_string())?;
+    if spec.chain.is_none() {
+        return Ok(crate::signal::with_pretrigger(
+            &sim.trace,
+            spec.pretrigger_s,
+        ));
+    }
+    // The pre-trigger a whole number of the map's samples, so that the kept samples fall on
+    // the ideal map's instants.
+    let pre = (spec.pretrigger_s * fs).round() / fs;
+    let mut fine = crate::signal::with_pretrigger(&sim.trace, pre);
+    chain.apply_analog(&mut fine).map_err(|e| e.to_string())?;
+    let mut trace = crate::signal::decimate(&fine, k);
+    trace.sample_rate_hz = fs;
+    chain
+        .software(&mut trace.contact_force_n, fs, "chain.software_filter")
+        .map_err(|e| e.to_string())?;
+    chain
+        .software(
+            &mut trace.piston_acceleration_m_s2,
+            fs,
+            "chain.software_filter",
+        )
+        .map_err(|e| e.to_string())?;
+    Ok(trace)
 }
 
 /// Simulates `nodes` (in parallel) and returns their features, in the order given.

@@ -106,6 +106,10 @@ pub struct SimulationSpec {
     pub pretrigger_s: f64,
     /// Integrator tolerances.
     pub tolerances: Tolerances,
+    /// The measurement chain's dynamics the map is built for (sensor, front end, anti-alias,
+    /// software filter: [`crate::identify::chain::Chain::dynamics`]); absent: the ideal chain.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chain: Option<crate::identify::chain::Chain>,
 }
 
 impl SimulationSpec {
@@ -128,6 +132,7 @@ impl SimulationSpec {
             duration_s: 0.06,
             pretrigger_s: 0.002,
             tolerances: Tolerances::default(),
+            chain: None,
         }
     }
 
@@ -145,7 +150,10 @@ impl SimulationSpec {
             .max(0.0)
             .ceil() as u64
             + 2;
-        let per_trace = samples * 11 * 8 * 2;
+        let k = self
+            .chain
+            .map_or(1, |c| c.oversampling(self.sample_rate_hz)) as u64;
+        let per_trace = samples * 11 * 8 * (2 * k + 1);
         let subset = (self.scenarios().min(125) as u64) * samples * 2 * 8;
         let feats = self.scenarios() as u64 * features as u64 * 8 * 2;
         threads.max(1) as u64 * per_trace + subset + feats
@@ -179,6 +187,24 @@ impl SimulationSpec {
                 return Err(format!(
                     "{name}: count must be {need} to 200 over a non-empty range"
                 ));
+            }
+        }
+        if let Some(c) = &self.chain {
+            c.validate().map_err(|e| e.to_string())?;
+            if c.dynamics() != *c {
+                return Err("chain: a map is built for the chain's dynamics only (sensor, front_end, daq.anti_alias, software_filter); leave out sensitivities, the converter and mains_hz".into());
+            }
+            for ch in [
+                crate::identify::chain::Channel::Force,
+                crate::identify::chain::Channel::Acceleration,
+            ] {
+                let k = c.oversampling(self.sample_rate_hz) as f64;
+                c.analog(ch, self.sample_rate_hz * k)
+                    .map_err(|e| e.to_string())?;
+            }
+            if let Some(cfc) = c.software_filter {
+                crate::signal::cfc::coefficients(self.sample_rate_hz, cfc, Default::default())
+                    .map_err(|e| format!("chain.software_filter: {}", e.message))?;
             }
         }
         if self.scenarios() > 200_000 {
@@ -287,6 +313,17 @@ pub struct MapFile {
     pub generation: Generation,
     /// The file's checksum.
     pub checksum: String,
+}
+
+impl MapFile {
+    /// The measurement chain's dynamics the map was built for (the ideal chain for a map of
+    /// measurements or one built without a chain).
+    pub fn chain(&self) -> crate::identify::chain::Chain {
+        match &self.generation {
+            Generation::Simulation { settings, .. } => settings.chain.unwrap_or_default(),
+            Generation::Measurements { .. } => Default::default(),
+        }
+    }
 }
 
 impl crate::identify::HasReference for MapFile {

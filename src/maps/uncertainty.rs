@@ -24,7 +24,7 @@ use rayon::prelude::*;
 use crate::identify::features::{FeatureSet, F_FIRST_PEAK};
 use crate::identify::{self, Method, Options, UncertaintyCalibration};
 use crate::rig::drop_height_from_velocity;
-use crate::validation::{measure, random_impacts, Impact, Measurement};
+use crate::validation::{measure_through, random_impacts, Impact, Measurement};
 
 use super::MapFile;
 
@@ -118,7 +118,7 @@ impl Sample {
             seed: 4_242 + k as u64,
             ..Measurement::default()
         };
-        let t = measure(&map.rig, imp, &meas, k).ok()?;
+        let t = measure_through(&map.rig, imp, &meas, k, &map.chain()).ok()?;
         let mut z = [None; 3];
         for (i, set) in SETS.iter().enumerate() {
             let opts = Options {

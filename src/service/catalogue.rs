@@ -25,6 +25,28 @@ impl Service {
             })
     }
 
+    /// The map `id`; without one, the default map, or when it was built for other dynamics
+    /// than `chain`'s (`identify::chain::Chain::dynamics`), a loaded map of the same rig built
+    /// for them (the first by id), if any.
+    pub fn map_for(
+        &self,
+        id: Option<&str>,
+        chain: &crate::identify::chain::Chain,
+    ) -> Result<Arc<MapFile>, ServiceError> {
+        let default = self.map(id)?;
+        let want = chain.dynamics();
+        if id.is_some() || default.chain() == want {
+            return Ok(default);
+        }
+        let maps = self.maps.read().unwrap_or_else(|p| p.into_inner());
+        let best = maps
+            .values()
+            .filter(|m| m.rig == default.rig && m.chain() == want)
+            .min_by(|a, b| a.id.cmp(&b.id))
+            .cloned();
+        Ok(best.unwrap_or(default))
+    }
+
     /// Summaries of every loaded map, by id.
     pub fn list_maps(&self) -> Vec<MapInfo> {
         let maps = self.maps.read().unwrap_or_else(|p| p.into_inner());

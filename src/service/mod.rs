@@ -31,6 +31,7 @@ use crate::strategy::{self, Recommendation, StrategyOptions};
 
 mod analysis;
 mod catalogue;
+pub mod chain;
 mod dto;
 mod params;
 mod recording;
@@ -330,7 +331,7 @@ impl Service {
         input: &TraceInput,
         opts: &IdentifyOptions,
     ) -> Result<IdentifyOutcome, ServiceError> {
-        let map = self.map(opts.map_id.as_deref())?;
+        let map = self.map_for(opts.map_id.as_deref(), &opts.chain)?;
         self.identify_on(&map, input, opts)
     }
 
@@ -377,6 +378,9 @@ impl Service {
             }
             None => input,
         };
+        // The declared gains undone and the software filter applied (`service::chain`).
+        let prepared = chain::prepare(input, &opts.chain)?;
+        let input = prepared.as_ref().unwrap_or(input);
         // A declared chain: the hum estimated from the baseline and removed, the noise
         // spectrum for the features' weights (`identify::chain`). Undeclared hum is named.
         let conditioned = identify::chain::condition(input, &opts.chain, &map.features)?;
@@ -433,6 +437,9 @@ impl Service {
             }
         }
         out.identification.warnings.extend(unit_warnings);
+        out.identification
+            .warnings
+            .extend(chain::mismatch(&opts.chain, map));
         if let Some(choice) = &opts.analysis {
             let whole = conditioned.as_ref().map_or(input, |c| &c.whole);
             out.analysis = analysis::analysis(whole, &mut out.identification, &joint, choice);

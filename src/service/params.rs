@@ -193,9 +193,7 @@ impl IdentifyParams {
                 from,
             )?,
             chain: match (self.chain, other.chain) {
-                (Some(a), Some(b)) => Some(Chain {
-                    mains_hz: same("chain.mains_hz", &a.mains_hz, &b.mains_hz, from)?,
-                }),
+                (Some(a), Some(b)) => Some(a.merged(&b)?),
                 (a, b) => a.or(b),
             },
         })
@@ -296,7 +294,7 @@ impl Service {
         let default_anytime = match default {
             DefaultDecide::Window => false,
             DefaultDecide::AnytimeWhereItApplies => {
-                let map = self.map(p.map_id.as_deref())?;
+                let map = self.map_for(p.map_id.as_deref(), &p.chain.unwrap_or_default())?;
                 options.method != Method::PeakToPeak
                     && options.feature_set == FeatureSet::Waveform
                     && anytime::pressure_of(

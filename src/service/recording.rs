@@ -132,7 +132,7 @@ impl Service {
         opts: &IdentifyOptions,
     ) -> Result<Vec<ImpactWindow>, ServiceError> {
         input.validate()?;
-        let map = self.map(opts.map_id.as_deref())?;
+        let map = self.map_for(opts.map_id.as_deref(), &opts.chain)?;
         let cfg = identify::extraction_config(
             &map.features,
             opts.options.method,
@@ -181,7 +181,7 @@ impl Service {
         if let [w] = windows.as_mut_slice() {
             (w.start, w.end) = (0, input.force_n.len());
         }
-        let map = self.map(opts.map_id.as_deref())?;
+        let map = self.map_for(opts.map_id.as_deref(), &opts.chain)?;
         let mut out = Vec::with_capacity(windows.len());
         for (index, window) in windows.into_iter().enumerate() {
             if crate::cancel::requested() {

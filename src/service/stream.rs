@@ -369,7 +369,7 @@ impl Service {
         let channels = channel_count(&start.channels)?;
         let stream_id = stream_id_of(start, &origin)?;
         let params = start.params();
-        let map = self.map(params.map_id.as_deref())?;
+        let map = self.map_for(params.map_id.as_deref(), &params.chain.unwrap_or_default())?;
         let resolved = self.resolve(&params, DefaultDecide::AnytimeWhereItApplies, Vec::new())?;
         let (how, tags) = (resolved.options, resolved.tags);
         let pressure = match &how.anytime {

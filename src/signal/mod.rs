@@ -287,6 +287,20 @@ pub fn with_pretrigger(trace: &Trace, pretrigger_s: f64) -> Trace {
     out
 }
 
+/// Every `k`-th sample of every channel of `trace`, from the first (the rate divided by `k`).
+pub fn decimate(trace: &Trace, k: usize) -> Trace {
+    let k = k.max(1);
+    if k == 1 {
+        return trace.clone();
+    }
+    let n = trace.len().div_ceil(k);
+    let mut out = Trace::with_capacity(trace.sample_rate_hz / k as f64, n);
+    for (dst, src) in out.columns_mut().into_iter().zip(trace.columns()) {
+        dst.extend(src.iter().step_by(k));
+    }
+    out
+}
+
 /// Lanczos window size (lobes) of [`resample`].
 const LANCZOS_A: f64 = 3.0;
 

@@ -208,9 +208,10 @@ impl IdentifyQuery {
             known_mass_sigma_kg: self.known_mass_sigma_kg,
             known_velocity_m_s: self.known_velocity_m_s,
             known_velocity_sigma_m_s: self.known_velocity_sigma_m_s,
-            chain: self
-                .mains_hz
-                .map(|f| crate::identify::chain::Chain { mains_hz: Some(f) }),
+            chain: self.mains_hz.map(|f| crate::identify::chain::Chain {
+                mains_hz: Some(f),
+                ..Default::default()
+            }),
         }
     }
 

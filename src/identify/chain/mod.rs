@@ -36,39 +36,8 @@ use crate::error::InvalidField;
 use crate::signal::ar::{self, ArModel};
 use crate::signal::hum::{self, Harmonic, HumFit};
 
-/// The measurement chain a request declares. For now the site's mains frequency; the other
-/// links of the chain (sensitivities, filters, the sensor's resonance, the converter) are to
-/// be added to this object.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-#[serde(deny_unknown_fields)]
-pub struct Chain {
-    /// The site's mains frequency (Hz): 50 or 60. Hum at it and its harmonics is estimated
-    /// from the pre-trigger baseline and removed, and the baseline's noise spectrum weights
-    /// the fit.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub mains_hz: Option<f64>,
-}
-
-impl Chain {
-    /// Validates the declaration; names the field.
-    pub fn validate(&self) -> Result<(), InvalidField> {
-        if let Some(f) = self.mains_hz {
-            if f != 50.0 && f != 60.0 {
-                return Err(InvalidField::new(
-                    "chain.mains_hz",
-                    format!("got {f}, accepted: 50 or 60 (Hz)"),
-                ));
-            }
-        }
-        Ok(())
-    }
-
-    /// True when nothing is declared (the ideal chain: today's identification).
-    pub fn is_ideal(&self) -> bool {
-        self.mains_hz.is_none()
-    }
-}
+mod declared;
+pub use declared::{Chain, Channel, ChannelChain, Daq};
 
 /// What the identification removed and how it weighted the noise, as the answer reports it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -642,11 +611,15 @@ mod tests {
     #[test]
     fn the_chain_is_validated_naming_the_field() {
         assert!(Chain::default().validate().is_ok() && Chain::default().is_ideal());
+        let at = |f| Chain {
+            mains_hz: Some(f),
+            ..Chain::default()
+        };
         for f in [50.0, 60.0] {
-            assert!(Chain { mains_hz: Some(f) }.validate().is_ok());
+            assert!(at(f).validate().is_ok());
         }
         for f in [0.0, 55.0, f64::NAN, -50.0] {
-            let e = Chain { mains_hz: Some(f) }.validate().unwrap_err();
+            let e = at(f).validate().unwrap_err();
             assert_eq!(e.field, "chain.mains_hz");
         }
         let e = serde_json::from_str::<Chain>(r#"{"mains": 50}"#).unwrap_err();

@@ -1,0 +1,43 @@
+//! What the door does with a declared measurement chain beyond the hum (`identify::chain`):
+//! the map built for the chain's dynamics chosen when the request names none, the gains
+//! undone and the software filter applied to the trace, and the warning of a chain that
+//! differs from its map's.
+
+use crate::error::InvalidField;
+use crate::identify::chain::Chain;
+use crate::identify::TraceInput;
+use crate::maps::MapFile;
+
+/// The warning's tag: a declared chain whose dynamics differ from the map's.
+pub const CHAIN_MISMATCH: &str = "chain-mismatch";
+
+/// The warning of a declared chain whose dynamics differ from `map`'s, with the fix; `None`
+/// when they agree.
+pub fn mismatch(chain: &Chain, map: &MapFile) -> Option<String> {
+    let d = chain.dynamics_difference(&map.chain())?;
+    Some(format!(
+        "{CHAIN_MISMATCH}: the trace's measurement chain is not the one map '{}' was built for ({d}): the features are compared unlike with like and the answer may be biased; build a map for it with `impactometer map build --chain CHAIN.json` (the chain's dynamics) and load it",
+        map.id
+    ))
+}
+
+/// `input` with the chain's gains undone and its software filter applied (`None`: nothing
+/// to do, the trace is used as it is).
+pub fn prepare(input: &TraceInput, chain: &Chain) -> Result<Option<TraceInput>, InvalidField> {
+    let gains = chain.force.sensitivity != 1.0 || chain.acceleration.sensitivity != 1.0;
+    if !gains && chain.software_filter.is_none() {
+        return Ok(None);
+    }
+    input.validate()?;
+    let mut out = input.clone();
+    let fs = out.sample_rate_hz;
+    chain.undo_gains(
+        &mut out.force_n,
+        out.piston_acceleration_m_s2.as_deref_mut(),
+    );
+    chain.software(&mut out.force_n, fs, "chain.software_filter")?;
+    if let Some(a) = out.piston_acceleration_m_s2.as_mut() {
+        chain.software(a, fs, "chain.software_filter")?;
+    }
+    Ok(Some(out))
+}
