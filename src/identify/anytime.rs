@@ -620,6 +620,7 @@ impl Run {
             warnings,
             decision: Some(decision),
             chain: None,
+            budget: None,
         })
     }
 }

@@ -216,6 +216,7 @@ impl<'a> Case<'a> {
             warnings,
             decision: None,
             chain: None,
+            budget: None,
         })
     }
 
@@ -315,6 +316,7 @@ impl<'a> Case<'a> {
             warnings,
             decision: None,
             chain: None,
+            budget: None,
         })
     }
 }

@@ -345,6 +345,10 @@ pub struct Identification {
     /// noise model); absent without a chain.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub chain: Option<chain::ChainReport>,
+    /// The uncertainty budget (noise, the chain's declared sensitivity tolerances, total),
+    /// when the chain declares a tolerance.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub budget: Option<chain::Budget>,
 }
 
 /// What a client can branch on: does the map's rig explain the trace?
@@ -432,7 +436,7 @@ fn reduced_chi_square(idx: &[usize], measured: &[f64], map: &[f64], feat: &Featu
 /// Relative floor of a feature's sigma in the fit (interpolation between map nodes).
 const FIT_MODEL_FLOOR: f64 = 0.005;
 
-fn energy_and_uncertainty(m: f64, v: f64, cov: &Matrix2<f64>) -> (f64, Uncertainty) {
+pub(crate) fn energy_and_uncertainty(m: f64, v: f64, cov: &Matrix2<f64>) -> (f64, Uncertainty) {
     let e = 0.5 * m * v * v;
     let (sm2, sv2, cmv) = (cov[(0, 0)].max(0.0), cov[(1, 1)].max(0.0), cov[(0, 1)]);
     let (de_dm, de_dv) = (0.5 * v * v, m * v);

@@ -484,6 +484,12 @@ impl Service {
                 id.chain = Some(report);
             }
             id.warnings.extend(hum_warning.clone());
+            identify::chain::budget::add_sensitivities(
+                &mut id,
+                &opts.chain,
+                &map.map,
+                &map.features,
+            );
             id
         });
         // A trace that cannot be identified while it hums says so too.

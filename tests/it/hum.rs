@@ -154,6 +154,7 @@ fn run(seed: u64, n: usize) -> (Figures, Figures) {
     let declared = IdentifyOptions {
         chain: Chain {
             mains_hz: Some(50.0),
+            ..Chain::default()
         },
         ..IdentifyOptions::default()
     };
@@ -275,6 +276,7 @@ fn a_bad_mains_frequency_is_refused_naming_the_field() {
     let p = impactometer::service::IdentifyParams {
         chain: Some(Chain {
             mains_hz: Some(55.0),
+            ..Chain::default()
         }),
         ..Default::default()
     };
@@ -290,6 +292,7 @@ fn a_bad_mains_frequency_is_refused_naming_the_field() {
     let p = impactometer::service::IdentifyParams {
         chain: Some(Chain {
             mains_hz: Some(60.0),
+            ..Chain::default()
         }),
         ..Default::default()
     };
@@ -313,6 +316,7 @@ fn a_bad_mains_frequency_is_refused_naming_the_field() {
     let declared = IdentifyOptions {
         chain: Chain {
             mains_hz: Some(50.0),
+            ..Chain::default()
         },
         ..IdentifyOptions::default()
     };
@@ -384,6 +388,7 @@ async fn every_entrance_takes_the_mains_frequency() {
     let declared = IdentifyOptions {
         chain: Chain {
             mains_hz: Some(60.0),
+            ..Chain::default()
         },
         ..IdentifyOptions::default()
     };
@@ -466,6 +471,7 @@ async fn every_entrance_takes_the_mains_frequency() {
         decide: Some(impactometer::identify::anytime::Decide::Window),
         chain: Some(Chain {
             mains_hz: Some(60.0),
+            ..Chain::default()
         }),
         ..Default::default()
     };

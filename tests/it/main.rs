@@ -16,6 +16,7 @@ mod budgets;
 mod calibrate_cli;
 mod calibration;
 mod calibration_api;
+mod chain;
 mod cli;
 mod clipping;
 mod coverage;

@@ -36,7 +36,9 @@ use crate::error::InvalidField;
 use crate::signal::ar::{self, ArModel};
 use crate::signal::hum::{self, Harmonic, HumFit};
 
+pub mod budget;
 mod declared;
+pub use budget::{Budget, BudgetTerm};
 pub use declared::{Chain, Channel, ChannelChain, Daq};
 
 /// What the identification removed and how it weighted the noise, as the answer reports it.
