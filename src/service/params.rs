@@ -78,7 +78,7 @@ pub struct IdentifyParams {
     /// Its one-sigma uncertainty (m/s; default 0: exact).
     #[serde(default)]
     pub known_velocity_sigma_m_s: Option<f64>,
-    /// The measurement chain (for now the mains frequency).
+    /// The measurement chain (the query gives only its mains frequency).
     #[serde(default)]
     pub chain: Option<Chain>,
 }

@@ -96,7 +96,8 @@ pub struct StreamStart {
     /// Its one-sigma uncertainty (m/s; default 0: exact).
     #[serde(default)]
     pub known_velocity_sigma_m_s: Option<f64>,
-    /// The measurement chain (for now the site's mains frequency, 50 or 60 Hz).
+    /// The measurement chain (the identification body's `chain`: sensitivities, sensor,
+    /// filters, converter, software filter, mains frequency).
     #[serde(default)]
     pub chain: Option<crate::identify::chain::Chain>,
 }

@@ -76,9 +76,11 @@ pub struct IdentifyRequest {
     /// Its one-sigma uncertainty (m/s; default 0: exact).
     #[serde(default)]
     pub known_velocity_sigma_m_s: Option<f64>,
-    /// The measurement chain between the impact and the samples (for now the site's mains
-    /// frequency: `{"mains_hz": 50}` removes 50 Hz hum and its harmonics and weights the
-    /// baseline's noise spectrum); default: the ideal chain.
+    /// The measurement chain between the impact and the samples: per channel the sensitivity
+    /// and its tolerance, the sensor's resonance and the front-end filter, the DAQ's
+    /// anti-alias filter and converter, a software CFC filter, the mains frequency
+    /// (`{"mains_hz": 50}` removes 50 Hz hum and weights the baseline's noise spectrum); see
+    /// docs/identification.md. Default: the ideal chain.
     #[serde(default)]
     pub chain: Option<crate::identify::chain::Chain>,
 }
@@ -162,7 +164,8 @@ pub struct IdentifyQuery {
     /// Its one-sigma uncertainty (m/s; default 0: exact).
     pub known_velocity_sigma_m_s: Option<f64>,
     /// The site's mains frequency, 50 or 60 (Hz): the chain's `mains_hz` (hum removed from
-    /// the baseline's estimate, the noise spectrum weighting the fit).
+    /// the baseline's estimate, the noise spectrum weighting the fit). The query carries only
+    /// this part of the chain; the rest is the JSON body's `chain`.
     pub mains_hz: Option<f64>,
     /// The body is a recording of several impacts (a test series, a stream saved to disk):
     /// each impact is found and identified in its own window, and the answer is
