@@ -131,6 +131,7 @@ fn bench(c: &mut Criterion) {
         let declared = IdentifyOptions {
             chain: Chain {
                 mains_hz: Some(50.0),
+                ..Chain::default()
             },
             ..IdentifyOptions::default()
         };
@@ -145,6 +146,52 @@ fn bench(c: &mut Criterion) {
             b.iter(|| {
                 service
                     .identify(black_box(&hum), &declared)
+                    .expect("identifies")
+            })
+        });
+    }
+    {
+        // The door on the standard trace, without and with a declared chain (gains and their
+        // tolerances, a front end, the CFC 1000 software filter): the gains undone, the filter
+        // applied, the budget computed, the map's chain compared.
+        use impactometer::identify::chain::{Chain, ChannelChain};
+        use impactometer::service::{IdentifyOptions, Limits, Service};
+        use impactometer::signal::lti::{FilterKind, LowPass};
+        let service = Service::new(vec![map.clone()], None, Limits::local());
+        let plain = IdentifyOptions::default();
+        let declared = IdentifyOptions {
+            chain: Chain {
+                force: ChannelChain {
+                    sensitivity: 1.02,
+                    sensitivity_sigma: 0.01,
+                    front_end: Some(LowPass {
+                        kind: FilterKind::Butterworth,
+                        order: 4,
+                        cutoff_hz: 5000.0,
+                    }),
+                    ..ChannelChain::default()
+                },
+                acceleration: ChannelChain {
+                    sensitivity: 0.97,
+                    sensitivity_sigma: 0.01,
+                    ..ChannelChain::default()
+                },
+                software_filter: Some(impactometer::signal::cfc::Cfc::Cfc1000),
+                ..Chain::default()
+            },
+            ..IdentifyOptions::default()
+        };
+        g.bench_function("door_50ms_no_chain", |b| {
+            b.iter(|| {
+                service
+                    .identify(black_box(&trace), &plain)
+                    .expect("identifies")
+            })
+        });
+        g.bench_function("door_50ms_declared_chain", |b| {
+            b.iter(|| {
+                service
+                    .identify(black_box(&trace), &declared)
                     .expect("identifies")
             })
         });
