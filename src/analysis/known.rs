@@ -209,7 +209,7 @@ pub fn refine(
     c: &mut Conditioned,
     known: &Known,
     input: &TraceInput,
-    rig: &Rig,
+    (rig, chain): (&Rig, &crate::identify::chain::Chain),
     id: &Identification,
 ) -> Result<(), String> {
     let stated = |e: Option<Estimate>| {
@@ -232,6 +232,7 @@ pub fn refine(
         noise_rms_n: id.features.noise_rms_n,
         known_mass: km,
         known_velocity: kv,
+        chain: chain.dynamics(),
     };
     let f = waveform_fit::fit(input, &rig, &start)?;
     c.joint = Joint {
@@ -353,7 +354,8 @@ mod tests {
             };
             let mut c = condition(&prior, &known).expect("valid").expect("known");
             let gauss = c.joint;
-            refine(&mut c, &known, &input, &map.rig, &id).expect("the waveform fit");
+            refine(&mut c, &known, &input, (&map.rig, &Default::default()), &id)
+                .expect("the waveform fit");
             for (j, e) in [prior, gauss, c.joint].iter().enumerate() {
                 let err = (e.mass_kg.value - imp.mass_kg).abs();
                 sums[j] += err / imp.mass_kg;

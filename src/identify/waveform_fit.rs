@@ -128,6 +128,10 @@ pub struct FitStart {
     pub known_mass: Option<Stated>,
     /// The stated velocity, if any.
     pub known_velocity: Option<Stated>,
+    /// The measurement chain's dynamics the trace went through: the model is passed through
+    /// its analog links at the model's own rate and its software filter at the trace's, as
+    /// the trace was (the ideal chain: nothing).
+    pub chain: super::chain::Chain,
 }
 
 /// The waveform fit's answer.
@@ -221,6 +225,9 @@ struct Problem<'a> {
     noise_gain: f64,
     /// Simulations run so far.
     simulations: std::cell::Cell<usize>,
+    /// The chain's analog links at the model's rate, and the chain (its software filter).
+    analog: crate::signal::lti::Cascade,
+    chain: super::chain::Chain,
 }
 
 /// The cost along the valley around a point: the lead quantity (0 mass, 1 velocity; `None`
@@ -268,6 +275,7 @@ impl Problem<'_> {
         self.simulations.set(self.simulations.get() + 1);
         let mut x = vec![0.0; (PRE_S * self.fine).round() as usize];
         x.extend(model_force(self.rig, m, v, self.fine, self.dur)?);
+        self.analog.apply(&mut x);
         Ok(x)
     }
 
@@ -292,6 +300,10 @@ impl Problem<'_> {
         let x: Vec<f64> = (0..self.i_end)
             .map(|i| at(i as f64 / self.fs - t0 + PRE_S))
             .collect();
+        let mut x = x;
+        self.chain
+            .software(&mut x, self.fs, "chain.software_filter")
+            .map_err(|e| e.message)?;
         let f = cfc::filter(&x, self.fs, LOWPASS).map_err(|e| e.message)?;
         Ok(f[self.i0..self.i1].to_vec())
     }
@@ -519,7 +531,13 @@ pub fn fit(input: &TraceInput, rig: &Rig, start: &FitStart) -> Result<WaveformFi
         noise_gain: cfc::noise_gain(fs, LOWPASS, cfc::Convention::SaeJ211)
             .map_err(|e| e.message)?,
         simulations: std::cell::Cell::new(0),
+        analog: Default::default(),
+        chain: start.chain,
     };
+    pb.analog = start
+        .chain
+        .analog(super::chain::Channel::Force, pb.fine)
+        .map_err(|e| e.to_string())?;
     let mut free = vec![2, 3];
     if start.known_velocity.is_none_or(|k| k.sigma > 0.0) {
         free.insert(0, 1);

@@ -17,14 +17,14 @@ pub(super) fn conditioned(
     identification: &mut Identification,
     known: &Known,
     input: &TraceInput,
-    rig: &Rig,
+    (rig, chain): (&Rig, &crate::identify::chain::Chain),
 ) -> Result<Option<Conditioned>, InvalidField> {
     let Some(mut c) = condition(&Joint::of(identification), known)? else {
         return Ok(None);
     };
     // The trace's force fitted with the rig's model, the known quantities held or weighed:
     // what the map's features cannot weigh once one quantity is known.
-    if let Err(e) = refine(&mut c, known, input, rig, identification) {
+    if let Err(e) = refine(&mut c, known, input, (rig, chain), identification) {
         identification.warnings.push(format!(
             "the waveform fit with the stated values could not be made ({e}): the stated values condition the map's estimate by a Gaussian update"
         ));

@@ -416,7 +416,12 @@ impl Service {
             }
         }
         let mut identification = identified?;
-        let known = analysis::conditioned(&mut identification, &opts.known, input, &map.rig)?;
+        let known = analysis::conditioned(
+            &mut identification,
+            &opts.known,
+            input,
+            (&map.rig, &opts.chain),
+        )?;
         let joint = analysis::best_joint(&identification, known.as_ref());
         let valve_strategy = self.recommend_at(&map.rig, &mut identification, &joint);
         let mut out = IdentifyOutcome {
