@@ -2,6 +2,8 @@
 
 use super::*;
 
+// Parsed once per run: the size of its largest variant does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 pub enum MapCommand {
     /// Build a response map by simulation (default: the reference map) or from labelled traces.
@@ -77,7 +79,7 @@ pub fn run(command: MapCommand) -> Result<(), String> {
                 Some(p) => from_traces_file(&id, &rig, &cfg, &p)?,
                 None => {
                     let mut spec = simulation_spec(&rig, pressure_pa, mass_kg, drop_height_m)?;
-                    spec.chain = map_chain(&chain)?;
+                    spec.chain = map_chain(&chain)?.map(Box::new);
                     if let Some((k, n)) = shard {
                         let shard = maps::Shard { index: k, count: n };
                         return write_shard(&id, &rig, &cfg, &spec, shard, &output, t0);
@@ -204,7 +206,7 @@ fn map_chain(path: &Option<PathBuf>) -> Result<Option<identify::chain::Chain>, S
 
 /// The description a simulated map carries: its axes' ranges (and its chain's dynamics).
 fn description(spec: &SimulationSpec) -> String {
-    let chain = spec.chain.map_or(String::new(), |c| {
+    let chain = spec.chain.as_ref().map_or(String::new(), |c| {
         format!(
             ", for the chain {}",
             serde_json::to_string(&c).unwrap_or_default()

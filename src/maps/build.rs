@@ -90,7 +90,7 @@ fn simulate_node(
 /// through the chain's analog links, every k-th sample kept, then its software filter.
 fn node_trace(rig: &Rig, impact: (f64, f64), spec: &SimulationSpec) -> Result<Trace, String> {
     let fs = spec.sample_rate_hz;
-    let chain = spec.chain.unwrap_or_default();
+    let chain = spec.chain.as_deref().copied().unwrap_or_default();
     let k = chain.oversampling(fs);
     let sim = simulate::run_with(
         rig,

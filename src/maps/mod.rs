@@ -109,7 +109,7 @@ pub struct SimulationSpec {
     /// The measurement chain's dynamics the map is built for (sensor, front end, anti-alias,
     /// software filter: [`crate::identify::chain::Chain::dynamics`]); absent: the ideal chain.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub chain: Option<crate::identify::chain::Chain>,
+    pub chain: Option<Box<crate::identify::chain::Chain>>,
 }
 
 impl SimulationSpec {
@@ -152,6 +152,7 @@ impl SimulationSpec {
             + 2;
         let k = self
             .chain
+            .as_ref()
             .map_or(1, |c| c.oversampling(self.sample_rate_hz)) as u64;
         let per_trace = samples * 11 * 8 * (2 * k + 1);
         let subset = (self.scenarios().min(125) as u64) * samples * 2 * 8;
@@ -191,7 +192,7 @@ impl SimulationSpec {
         }
         if let Some(c) = &self.chain {
             c.validate().map_err(|e| e.to_string())?;
-            if c.dynamics() != *c {
+            if c.dynamics() != **c {
                 return Err("chain: a map is built for the chain's dynamics only (sensor, front_end, daq.anti_alias, software_filter); leave out sensitivities, the converter and mains_hz".into());
             }
             for ch in [
@@ -320,7 +321,9 @@ impl MapFile {
     /// measurements or one built without a chain).
     pub fn chain(&self) -> crate::identify::chain::Chain {
         match &self.generation {
-            Generation::Simulation { settings, .. } => settings.chain.unwrap_or_default(),
+            Generation::Simulation { settings, .. } => {
+                settings.chain.as_deref().copied().unwrap_or_default()
+            }
             Generation::Measurements { .. } => Default::default(),
         }
     }

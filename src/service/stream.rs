@@ -237,7 +237,7 @@ pub enum Step {
 #[derive(Debug)]
 pub struct PendingDecision {
     map: Arc<MapFile>,
-    how: IdentifyOptions,
+    how: Box<IdentifyOptions>,
     trace: TraceInput,
     source: Source,
     sample_index: u64,
@@ -520,7 +520,7 @@ impl StreamSession {
     fn pending(&self, sample_index: u64) -> PendingDecision {
         PendingDecision {
             map: self.map.clone(),
-            how: self.how.clone(),
+            how: Box::new(self.how.clone()),
             trace: self.ident.trace(self.start.initial_gauge_pressure_pa),
             source: Source {
                 door: self.origin.door,

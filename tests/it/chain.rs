@@ -38,7 +38,10 @@ fn spec(chain: Option<Chain>) -> SimulationSpec {
             max: velocity_from_drop_height(DROP.1),
             count: 6,
         },
-        chain: chain.map(|c| c.dynamics()).filter(|d| !d.is_ideal()),
+        chain: chain
+            .map(|c| c.dynamics())
+            .filter(|d| !d.is_ideal())
+            .map(Box::new),
         ..SimulationSpec::reference(&Rig::default())
     }
 }
@@ -119,8 +122,10 @@ struct Truth {
 /// Drop `imp` (mass, velocity) of the reference rig at [`PRESSURE`], seen through `truth`:
 /// 1-5 ms pre-trigger, 1% white noise on the force and the acceleration, a force offset.
 fn drop_through(imp: (f64, f64), truth: &Truth, rng: &mut rand_pcg::Pcg64) -> TraceInput {
-    let mut rig = Rig::default();
-    rig.initial_gauge_pressure_pa = PRESSURE;
+    let rig = Rig {
+        initial_gauge_pressure_pa: PRESSURE,
+        ..Rig::default()
+    };
     let sim = simulate::run_with(
         &rig,
         imp,

@@ -76,11 +76,11 @@ pub fn force_gain_coefficients(
         &mut out,
     );
     let (mut a, mut b) = (Matrix2::zeros(), Vector2::zeros());
-    for j in 0..k {
+    for (j, yj) in y.iter().enumerate() {
         let w = 1.0 / (t.scale[j] * t.scale[j]);
         let g = Vector2::new(out.d_mass[j], out.d_velocity[j]);
         a += w * g * g.transpose();
-        b += w * g * y[j];
+        b += w * g * *yj;
     }
     let s = a.try_inverse()? * b;
     s.iter().all(|v| v.is_finite()).then(|| [s[0], s[1]])

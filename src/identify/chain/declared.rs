@@ -274,7 +274,7 @@ impl Chain {
     /// at most 16 times `fs`); 1 without analog links.
     pub fn oversampling(&self, fs: f64) -> usize {
         let f = self.highest_hz();
-        if f == 0.0 || !(fs > 0.0) {
+        if f == 0.0 || fs.is_nan() || fs <= 0.0 {
             return 1;
         }
         ((200e3f64.max(20.0 * f) / fs).ceil() as usize).clamp(1, 16)
