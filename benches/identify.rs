@@ -152,11 +152,11 @@ fn bench(c: &mut Criterion) {
     }
     {
         // The door on the standard trace, without and with a declared chain (gains and their
-        // tolerances, a front end, the CFC 1000 software filter): the gains undone, the filter
-        // applied, the budget computed, the map's chain compared.
+        // tolerances, then also the CFC 1000 software filter): the gains undone, the filter
+        // applied, the budget computed, the map's chain compared. A chain's analog links cost
+        // nothing here: they are in the map built for them.
         use impactometer::identify::chain::{Chain, ChannelChain};
         use impactometer::service::{IdentifyOptions, Limits, Service};
-        use impactometer::signal::lti::{FilterKind, LowPass};
         let service = Service::new(vec![map.clone()], None, Limits::local());
         let plain = IdentifyOptions::default();
         let declared = IdentifyOptions {
@@ -164,11 +164,6 @@ fn bench(c: &mut Criterion) {
                 force: ChannelChain {
                     sensitivity: 1.02,
                     sensitivity_sigma: 0.01,
-                    front_end: Some(LowPass {
-                        kind: FilterKind::Butterworth,
-                        order: 4,
-                        cutoff_hz: 5000.0,
-                    }),
                     ..ChannelChain::default()
                 },
                 acceleration: ChannelChain {
@@ -188,7 +183,21 @@ fn bench(c: &mut Criterion) {
                     .expect("identifies")
             })
         });
-        g.bench_function("door_50ms_declared_chain", |b| {
+        let gains = IdentifyOptions {
+            chain: Chain {
+                software_filter: None,
+                ..declared.chain
+            },
+            ..IdentifyOptions::default()
+        };
+        g.bench_function("door_50ms_declared_chain_gains", |b| {
+            b.iter(|| {
+                service
+                    .identify(black_box(&trace), &gains)
+                    .expect("identifies")
+            })
+        });
+        g.bench_function("door_50ms_declared_chain_gains_cfc1000", |b| {
             b.iter(|| {
                 service
                     .identify(black_box(&trace), &declared)
