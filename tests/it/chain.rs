@@ -595,3 +595,107 @@ fn the_library_filters_match_the_continuous_time_model_here() {
         .fold(0.0, f64::max);
     assert!(worst < 1.0, "worst {worst} N of a 1000 N pulse");
 }
+
+#[test]
+fn the_command_line_builds_a_map_for_a_chain_and_identifies_with_it() {
+    let dir = std::env::temp_dir().join(format!("impactometer-chain-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let chain = dir.join("chain.json");
+    std::fs::write(
+        &chain,
+        r#"{"force": {"sensitivity": 1.0, "front_end": {"kind": "butterworth", "order": 4, "cutoff_hz": 1000}}}"#,
+    )
+    .unwrap();
+    let map = dir.join("fe.json");
+    let bin = || std::process::Command::new(env!("CARGO_BIN_EXE_impactometer"));
+    let out = bin()
+        .args([
+            "map",
+            "build",
+            "--id",
+            "fe",
+            "--pressure-pa",
+            "140000,160000,2",
+        ])
+        .args([
+            "--mass-kg",
+            "20,40,3",
+            "--drop-height-m",
+            "0.1,0.3,3",
+            "--chain",
+        ])
+        .arg(&chain)
+        .arg("-o")
+        .arg(&map)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(&map).unwrap()).unwrap();
+    assert_eq!(
+        m["generation"]["settings"]["chain"]["force"]["front_end"]["cutoff_hz"],
+        1000.0
+    );
+    let trace = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/trace-30kg-0.2m-150kPa.json"
+    );
+    let warnings = |args: &[&std::ffi::OsStr]| -> Vec<String> {
+        let out = bin()
+            .arg("identify")
+            .arg(trace)
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let id = if v.get("identification").is_some() {
+            &v["identification"]
+        } else {
+            &v
+        };
+        id["warnings"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|w| w.as_str().unwrap().to_string())
+            .collect()
+    };
+    let mismatch = |w: &[String]| w.iter().any(|w| w.starts_with("chain-mismatch"));
+    // The reference map was not built for the chain: said by name.
+    assert!(mismatch(&warnings(&[
+        "--chain".as_ref(),
+        chain.as_os_str()
+    ])));
+    // The map built for it: no warning.
+    assert!(!mismatch(&warnings(&[
+        "--map".as_ref(),
+        map.as_os_str(),
+        "--chain".as_ref(),
+        chain.as_os_str()
+    ])));
+    // A bad chain file is refused naming the field.
+    std::fs::write(
+        &chain,
+        r#"{"force": {"front_end": {"kind": "bessel", "order": 12, "cutoff_hz": 1000}}}"#,
+    )
+    .unwrap();
+    let out = bin()
+        .arg("identify")
+        .arg(trace)
+        .arg("--chain")
+        .arg(&chain)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("chain.force.front_end.order"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
