@@ -692,6 +692,7 @@ impl Run {
             warnings,
             decision: Some(decision),
             chain: None,
+            budget: None,
         })
     }
 }

@@ -96,7 +96,8 @@ pub struct StreamStart {
     /// Its one-sigma uncertainty (m/s; default 0: exact).
     #[serde(default)]
     pub known_velocity_sigma_m_s: Option<f64>,
-    /// The measurement chain (for now the site's mains frequency, 50 or 60 Hz).
+    /// The measurement chain (the identification body's `chain`: sensitivities, sensor,
+    /// filters, converter, software filter, mains frequency).
     #[serde(default)]
     pub chain: Option<crate::identify::chain::Chain>,
 }
@@ -236,7 +237,7 @@ pub enum Step {
 #[derive(Debug)]
 pub struct PendingDecision {
     map: Arc<MapFile>,
-    how: IdentifyOptions,
+    how: Box<IdentifyOptions>,
     trace: TraceInput,
     source: Source,
     sample_index: u64,
@@ -369,7 +370,7 @@ impl Service {
         let channels = channel_count(&start.channels)?;
         let stream_id = stream_id_of(start, &origin)?;
         let params = start.params();
-        let map = self.map(params.map_id.as_deref())?;
+        let map = self.map_for(params.map_id.as_deref(), &params.chain.unwrap_or_default())?;
         let resolved = self.resolve(&params, DefaultDecide::AnytimeWhereItApplies, Vec::new())?;
         let (how, tags) = (resolved.options, resolved.tags);
         let pressure = match &how.anytime {
@@ -519,7 +520,7 @@ impl StreamSession {
     fn pending(&self, sample_index: u64) -> PendingDecision {
         PendingDecision {
             map: self.map.clone(),
-            how: self.how.clone(),
+            how: Box::new(self.how.clone()),
             trace: self.ident.trace(self.start.initial_gauge_pressure_pa),
             source: Source {
                 door: self.origin.door,

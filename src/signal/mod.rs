@@ -7,6 +7,7 @@ pub mod analysis;
 pub mod ar;
 pub mod cfc;
 pub mod hum;
+pub mod lti;
 
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
@@ -282,6 +283,20 @@ pub fn with_pretrigger(trace: &Trace, pretrigger_s: f64) -> Trace {
     }
     for (dst, src) in out.columns_mut().into_iter().zip(trace.columns()) {
         dst.extend_from_slice(src);
+    }
+    out
+}
+
+/// Every `k`-th sample of every channel of `trace`, from the first (the rate divided by `k`).
+pub fn decimate(trace: &Trace, k: usize) -> Trace {
+    let k = k.max(1);
+    if k == 1 {
+        return trace.clone();
+    }
+    let n = trace.len().div_ceil(k);
+    let mut out = Trace::with_capacity(trace.sample_rate_hz / k as f64, n);
+    for (dst, src) in out.columns_mut().into_iter().zip(trace.columns()) {
+        dst.extend(src.iter().step_by(k));
     }
     out
 }
