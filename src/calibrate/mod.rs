@@ -45,6 +45,7 @@
 use nalgebra::DMatrix;
 
 use crate::error::SimError;
+use crate::identify::chain::Chain;
 use crate::identify::features::FeatureConfig;
 use crate::rig::{ContactModel, FrictionModel, Rig};
 use crate::solver::Tolerances;
@@ -143,6 +144,69 @@ pub fn field(rig: &Rig, path: &str) -> Option<f64> {
     field_mut(&mut r, path).map(|v| *v)
 }
 
+/// What a calibration fits: the rig and the measurement chain its drops were recorded
+/// through (issue 22, part 5: the labelled drops measure the chain too).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Model {
+    /// The rig.
+    pub rig: Rig,
+    /// The chain between the impact and the samples.
+    pub chain: Chain,
+}
+
+/// Chain fields that can be fitted (each a positive number; the link must be declared in the
+/// request's `chain` for its cutoff or resonance to be fitted: its kind and order stay).
+pub const FITTABLE_CHAIN: &[&str] = &[
+    "chain.force.sensitivity",
+    "chain.acceleration.sensitivity",
+    "chain.force.front_end.cutoff_hz",
+    "chain.acceleration.front_end.cutoff_hz",
+    "chain.force.sensor.natural_hz",
+    "chain.force.sensor.damping_ratio",
+    "chain.acceleration.sensor.natural_hz",
+    "chain.acceleration.sensor.damping_ratio",
+    "chain.daq.anti_alias.cutoff_hz",
+];
+
+/// The chain field at `path` (one of [`FITTABLE_CHAIN`]); `None` for another path or a link
+/// the chain does not declare.
+pub fn chain_field_mut<'c>(chain: &'c mut Chain, path: &str) -> Option<&'c mut f64> {
+    let rest = path.strip_prefix("chain.")?;
+    if let Some(r) = rest.strip_prefix("daq.anti_alias.") {
+        let a = chain.daq.as_mut()?.anti_alias.as_mut()?;
+        return (r == "cutoff_hz").then_some(&mut a.cutoff_hz);
+    }
+    let (channel, field) = rest.split_once('.')?;
+    let c = match channel {
+        "force" => &mut chain.force,
+        "acceleration" => &mut chain.acceleration,
+        _ => return None,
+    };
+    Some(match field {
+        "sensitivity" => &mut c.sensitivity,
+        "front_end.cutoff_hz" => &mut c.front_end.as_mut()?.cutoff_hz,
+        "sensor.natural_hz" => &mut c.sensor.as_mut()?.natural_hz,
+        "sensor.damping_ratio" => &mut c.sensor.as_mut()?.damping_ratio,
+        _ => return None,
+    })
+}
+
+/// The field at `path` of the model: a rig field ([`FITTABLE`]) or a chain field
+/// ([`FITTABLE_CHAIN`]).
+pub fn model_field_mut<'m>(model: &'m mut Model, path: &str) -> Option<&'m mut f64> {
+    if path.starts_with("chain.") {
+        chain_field_mut(&mut model.chain, path)
+    } else {
+        field_mut(&mut model.rig, path)
+    }
+}
+
+/// The value of the model's field at `path`.
+pub fn model_field(model: &Model, path: &str) -> Option<f64> {
+    let mut m = *model;
+    model_field_mut(&mut m, path).map(|v| *v)
+}
+
 /// The parameters fitted when none are named: the bumper's stiffness (and damping, unless
 /// the bumper is Hertzian), the piston mass and the seal friction of the rig's friction law.
 pub fn default_parameters(rig: &Rig) -> Vec<Parameter> {
@@ -179,13 +243,14 @@ pub fn calibrate(req: &CalibrationRequest) -> Result<CalibrationReport, Calibrat
     let s2 = best.chi2 / dof;
     let cov = Covariance::at(&pb, &best, s2)?;
     let theta_best = best.x[..p].to_vec();
-    let rig = pb.rig_at(&theta_best);
+    let fitted = pb.model_at(&theta_best);
     let parameters = fitted_parameters(&params, &pb, &theta_best, &cov);
     let mut warnings = Vec::new();
     let drop_reports = drop_reports(&drops, &best.r, &r_start, &mut warnings);
     design_warnings(&drops, &parameters, &mut warnings);
     Ok(CalibrationReport {
-        rig,
+        rig: fitted.rig,
+        chain: fitted.chain,
         parameters,
         correlation: cov.correlation,
         reduced_chi_square: s2,
@@ -211,7 +276,10 @@ fn problem<'a>(
         .map(|d| d.tau.len() * if d.accel.is_some() { 2 } else { 1 })
         .sum();
     Problem {
-        rig: req.rig,
+        model: Model {
+            rig: req.rig,
+            chain: req.chain,
+        },
         paths: params.iter().map(|x| x.0.clone()).collect(),
         start: params.iter().map(|x| x.1).collect(),
         lo: params.iter().map(|x| (x.2 / x.1).ln()).collect(),

@@ -5,10 +5,10 @@
 use nalgebra::DMatrix;
 use rayon::prelude::*;
 
-use super::{field_mut, LabelledDrop, FD_STEP, MAX_WINDOW_SAMPLES, TOLERANCES};
+use super::{model_field_mut, LabelledDrop, Model, FD_STEP, MAX_WINDOW_SAMPLES, TOLERANCES};
 use crate::error::{InvalidField, SimError};
+use crate::identify::chain::Channel;
 use crate::identify::features::{self, FeatureConfig};
-use crate::rig::Rig;
 use crate::simulate::{self, StopRule, ValveSpec};
 
 /// A drop ready for the objective: its measured window and alignment.
@@ -185,12 +185,13 @@ impl SimTrace {
     }
 }
 
-pub(super) fn simulate_drop(rig: &Rig, d: &Prepared) -> Result<SimTrace, SimError> {
-    let mut r = *rig;
+pub(super) fn simulate_drop(model: &Model, d: &Prepared) -> Result<SimTrace, SimError> {
+    let mut r = model.rig;
     r.initial_gauge_pressure_pa = d.pressure_pa;
     r.validate()?;
-    // Twice the DAQ's rate, interpolated by cubics at the shifted times: far below the noise.
-    let fs = 2.0 * d.fs;
+    // Twice the DAQ's rate, interpolated by cubics at the shifted times: far below the noise;
+    // faster when the chain has analog links, so that their digital cascades follow them.
+    let fs = d.fs * (model.chain.oversampling(d.fs).max(2) as f64);
     let sim = simulate::run_with(
         &r,
         (d.mass_kg, d.velocity_m_s),
@@ -216,11 +217,31 @@ pub(super) fn simulate_drop(rig: &Rig, d: &Prepared) -> Result<SimTrace, SimErro
                 .map(|i| (i as f64 - 0.5) / fs),
         )
         .collect();
+    // The drop as the chain delivered it: through the analog links from rest before contact
+    // (where both channels are zero), times each channel's sensitivity.
+    let through = |x: &[f64], channel: Channel| -> Result<Vec<f64>, SimError> {
+        let mut v = padded(x);
+        let c = &model.chain;
+        c.analog(channel, fs)
+            .map_err(|e| SimError::Integration {
+                t_s: 0.0,
+                reason: format!("{}: {}", e.field, e.message),
+            })?
+            .apply(&mut v);
+        let gain = match channel {
+            Channel::Force => c.force.sensitivity,
+            Channel::Acceleration => c.acceleration.sensitivity,
+        };
+        if gain != 1.0 {
+            v.iter_mut().for_each(|y| *y *= gain);
+        }
+        Ok(v)
+    };
     Ok(SimTrace {
         fs,
         pre_s: pre as f64 / fs,
-        force: padded(f),
-        accel: padded(&sim.trace.piston_acceleration_m_s2),
+        force: through(f, Channel::Force)?,
+        accel: through(&sim.trace.piston_acceleration_m_s2, Channel::Acceleration)?,
         contacts,
     })
 }
@@ -231,7 +252,7 @@ pub(super) fn simulate_drop(rig: &Rig, d: &Prepared) -> Result<SimTrace, SimErro
 /// that the objective is smooth in the rig parameters), and a correction o_d to the force
 /// offset the baseline gave (its error is common to every sample of the drop, not noise).
 pub(super) struct Problem<'a> {
-    pub(super) rig: Rig,
+    pub(super) model: Model,
     pub(super) paths: Vec<String>,
     pub(super) start: Vec<f64>,
     pub(super) lo: Vec<f64>,
@@ -279,14 +300,14 @@ impl Problem<'_> {
         self.paths.len()
     }
 
-    pub(super) fn rig_at(&self, theta: &[f64]) -> Rig {
-        let mut r = self.rig;
+    pub(super) fn model_at(&self, theta: &[f64]) -> Model {
+        let mut m = self.model;
         for (j, path) in self.paths.iter().enumerate() {
-            if let Some(v) = field_mut(&mut r, path) {
+            if let Some(v) = model_field_mut(&mut m, path) {
                 *v = self.start[j] * theta[j].exp();
             }
         }
-        r
+        m
     }
 
     pub(super) fn clamp(&self, x: &mut [f64]) {
@@ -301,20 +322,20 @@ impl Problem<'_> {
         }
     }
 
-    pub(super) fn simulate_all(&self, rig: &Rig) -> Result<Vec<SimTrace>, SimError> {
+    pub(super) fn simulate_all(&self, model: &Model) -> Result<Vec<SimTrace>, SimError> {
         self.sims
             .fetch_add(self.drops.len(), std::sync::atomic::Ordering::Relaxed);
         // Each worker joins the caller's cancellation scope (it is per thread).
         let token = crate::cancel::current();
         self.drops
             .par_iter()
-            .map(|d| crate::cancel::scope(token.as_ref(), || simulate_drop(rig, d)))
+            .map(|d| crate::cancel::scope(token.as_ref(), || simulate_drop(model, d)))
             .collect()
     }
 
     /// Where each drop's t_ref falls on its simulation at theta: the starting alignments.
     pub(super) fn alignments(&self, theta: &[f64]) -> Result<Vec<f64>, SimError> {
-        self.simulate_all(&self.rig_at(theta))?
+        self.simulate_all(&self.model_at(theta))?
             .iter()
             .map(|s| s.reference_s(&self.cfg))
             .collect()
@@ -350,7 +371,7 @@ impl Problem<'_> {
     /// All weighted residuals at x = (theta, c).
     pub(super) fn residuals(&self, x: &[f64]) -> Result<(Vec<f64>, Vec<SimTrace>), SimError> {
         let p = self.p();
-        let sims = self.simulate_all(&self.rig_at(&x[..p]))?;
+        let sims = self.simulate_all(&self.model_at(&x[..p]))?;
         Ok((self.residuals_of(&sims, &x[p..]), sims))
     }
 

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use super::problem::{prepare, simulate_drop};
 use super::CalibrationRequest;
 use crate::error::{InvalidField, SimError};
+use crate::identify::chain::Chain;
 use crate::identify::features::FeatureConfig;
 use crate::rig::Rig;
 
@@ -94,6 +95,10 @@ pub struct StartReport {
 pub struct CalibrationReport {
     /// The fitted rig (the starting rig with the fitted fields replaced).
     pub rig: Rig,
+    /// The fitted measurement chain (the request's with the fitted `chain.` fields replaced;
+    /// absent: the ideal chain).
+    #[serde(default, skip_serializing_if = "Chain::is_ideal")]
+    pub chain: Chain,
     /// The fitted parameters.
     pub parameters: Vec<FittedParameter>,
     /// Correlation matrix of the parameters, in `parameters` order.
@@ -137,16 +142,24 @@ pub struct Overlay {
     pub simulated_n: Vec<f64>,
 }
 
-/// The overlays of every drop of `req` at `rig` (for example the fitted one), each aligned
-/// as the calibration aligns it (the best shift for that rig).
-pub fn overlays(req: &CalibrationRequest, rig: &Rig) -> Result<Vec<Overlay>, CalibrateError> {
+/// The overlays of every drop of `req` at `rig` and `chain` (for example the fitted ones),
+/// each aligned as the calibration aligns it (the best shift for that rig).
+pub fn overlays(
+    req: &CalibrationRequest,
+    rig: &Rig,
+    chain: &Chain,
+) -> Result<Vec<Overlay>, CalibrateError> {
+    let model = super::Model {
+        rig: *rig,
+        chain: *chain,
+    };
     let cfg = FeatureConfig::default();
     req.drops
         .iter()
         .enumerate()
         .map(|(i, d)| {
             let p = prepare(d, i, req.window_s, &cfg)?;
-            let s = simulate_drop(rig, &p)?;
+            let s = simulate_drop(&model, &p)?;
             let mut c = s.reference_s(&cfg)?;
             // Gauss-Newton on the one alignment (the calibration's own nuisance parameter).
             for _ in 0..8 {

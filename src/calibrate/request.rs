@@ -5,9 +5,11 @@
 use serde::{Deserialize, Serialize};
 
 use super::{
-    default_parameters, field, FITTABLE, MAX_DROPS, MAX_ITERATIONS, MAX_PARAMETERS, MAX_STARTS,
+    default_parameters, model_field, Model, FITTABLE, FITTABLE_CHAIN, MAX_DROPS, MAX_ITERATIONS,
+    MAX_PARAMETERS, MAX_STARTS,
 };
 use crate::error::InvalidField;
+use crate::identify::chain::Chain;
 use crate::identify::TraceInput;
 use crate::rig::{Impact, Rig};
 
@@ -94,6 +96,11 @@ pub struct CalibrationRequest {
     /// reference rig's defaults).
     #[serde(default)]
     pub rig: Rig,
+    /// The measurement chain the drops were recorded through (default: the ideal chain). Its
+    /// links are simulated with the rig; a `chain.` field in `fit` is fitted like a rig field
+    /// (the link must be declared here: its kind and order stay as given).
+    #[serde(default, skip_serializing_if = "Chain::is_ideal")]
+    pub chain: Chain,
     /// The labelled drops.
     pub drops: Vec<LabelledDrop>,
     /// Parameters to fit; default: see [`default_parameters`].
@@ -115,6 +122,7 @@ impl CalibrationRequest {
     pub fn new(rig: Rig, drops: Vec<LabelledDrop>) -> CalibrationRequest {
         CalibrationRequest {
             rig,
+            chain: Chain::default(),
             drops,
             fit: Vec::new(),
             window_s: default_window(),
@@ -157,6 +165,10 @@ pub struct Manifest {
     /// Starting rig (partial JSON takes the reference rig's defaults).
     #[serde(default)]
     pub rig: Option<Rig>,
+    /// The measurement chain the drops were recorded through (see
+    /// [`CalibrationRequest::chain`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chain: Option<Chain>,
     /// The drops.
     pub drops: Vec<ManifestDrop>,
     /// Parameters to fit.
@@ -207,6 +219,7 @@ impl Manifest {
             });
         }
         let mut req = CalibrationRequest::new(self.rig.unwrap_or_default(), drops);
+        req.chain = self.chain.unwrap_or_default();
         req.fit = self.fit;
         if let Some(w) = self.window_s {
             req.window_s = w;
@@ -225,6 +238,11 @@ pub(super) fn check(
     req.rig
         .validate()
         .map_err(|e| InvalidField::new(format!("rig.{}", e.field), e.message))?;
+    req.chain.validate()?;
+    let model = Model {
+        rig: req.rig,
+        chain: req.chain,
+    };
     if req.drops.len() < 2 || req.drops.len() > MAX_DROPS {
         return Err(InvalidField::new(
             "drops",
@@ -269,10 +287,20 @@ pub(super) fn check(
     let mut out: Vec<(String, f64, f64, f64)> = Vec::new();
     for (j, p) in fit.iter().enumerate() {
         let at = |f: &str| format!("fit[{j}]{f}");
-        let Some(v) = field(&req.rig, &p.path) else {
+        let Some(v) = model_field(&model, &p.path) else {
+            let declared = if FITTABLE_CHAIN.contains(&p.path.as_str()) {
+                " (a chain link's field needs the link declared in `chain`)"
+            } else {
+                ""
+            };
             return Err(InvalidField::new(
                 at(".path"),
-                format!("got '{}', accepted: {}", p.path, FITTABLE.join(", ")),
+                format!(
+                    "got '{}'{declared}, accepted: {}, {}",
+                    p.path,
+                    FITTABLE.join(", "),
+                    FITTABLE_CHAIN.join(", ")
+                ),
             ));
         };
         if out.iter().any(|(q, ..)| q == &p.path) {

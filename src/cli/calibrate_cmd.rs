@@ -173,8 +173,8 @@ fn write_overlays(
     rep: &calibrate::CalibrationReport,
 ) -> Result<(), String> {
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let fitted = calibrate::overlays(req, &rep.rig).map_err(|e| e.to_string())?;
-    let start = calibrate::overlays(req, &req.rig).ok();
+    let fitted = calibrate::overlays(req, &rep.rig, &rep.chain).map_err(|e| e.to_string())?;
+    let start = calibrate::overlays(req, &req.rig, &req.chain).ok();
     for (k, o) in fitted.iter().enumerate() {
         let pts = |y: &[f64]| -> Vec<(f64, f64)> {
             o.time_ms.iter().copied().zip(y.iter().copied()).collect()

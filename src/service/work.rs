@@ -298,7 +298,13 @@ impl Service {
             return Ok((report, None));
         };
         let rig = report.rig;
-        let spec = SimulationSpec::reference(&rig);
+        // The maps are built for the fitted chain's dynamics (its gains are divided out at
+        // identification: a lab then declares the fitted chain).
+        let dynamics = report.chain.dynamics();
+        let spec = SimulationSpec {
+            chain: (!dynamics.is_ideal()).then_some(dynamics),
+            ..SimulationSpec::reference(&rig)
+        };
         let need =
             spec.memory_budget_bytes(self.limits.build_threads, FeatureConfig::default().len());
         if need > self.limits.max_build_memory_bytes {

@@ -18,7 +18,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 
 /// The chain model's own rate (Hz).
-const FINE: f64 = 400_000.0;
+pub(crate) const FINE: f64 = 400_000.0;
 /// The reduced map's pressure (Pa), mass (kg) and drop-height (m) ranges.
 const PRESSURE: f64 = 150_000.0;
 const MASS: (f64, f64) = (20.0, 40.0);
@@ -61,7 +61,7 @@ fn build(id: &str, chain: Option<Chain>) -> MapFile {
 /// One continuous-time link: y'' + c1 w y' + w^2 y = w^2 u (second order) or y' = w (u - y)
 /// (first order, `c1` = None), integrated by RK4 on the fine grid with the input linearly
 /// interpolated at the half steps, started at rest at the input's first value.
-fn link(u: &[f64], w: f64, c1: Option<f64>) -> Vec<f64> {
+pub(crate) fn link(u: &[f64], w: f64, c1: Option<f64>) -> Vec<f64> {
     let h = 1.0 / FINE;
     let mut out = Vec::with_capacity(u.len());
     let (mut y, mut v) = (u[0], 0.0);
@@ -87,7 +87,7 @@ fn link(u: &[f64], w: f64, c1: Option<f64>) -> Vec<f64> {
 
 /// An analog Butterworth low-pass of `order` at `fc` as second-order sections with damping
 /// 2 sin((2k - 1) pi / 2n) (and a first-order one for an odd order).
-fn butterworth(u: &[f64], order: usize, fc: f64) -> Vec<f64> {
+pub(crate) fn butterworth(u: &[f64], order: usize, fc: f64) -> Vec<f64> {
     let w = 2.0 * std::f64::consts::PI * fc;
     let mut y = u.to_vec();
     for k in 1..=order / 2 {

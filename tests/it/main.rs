@@ -17,6 +17,7 @@ mod calibrate_cli;
 mod calibration;
 mod calibration_api;
 mod chain;
+mod chain_calibration;
 mod cli;
 mod clipping;
 mod coverage;
