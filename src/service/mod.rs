@@ -363,32 +363,9 @@ impl Service {
             identify::clipping::ClipCheck::default()
         };
         // A run cut off and the samples before it give no answer: refused naming the run.
-        let excluded = clips.excluded.clone();
-        let refuse = |e: ServiceError| match (&excluded, e) {
-            (Some(x), e @ (ServiceError::Invalid(_) | ServiceError::Identify(_))) => {
-                ServiceError::Invalid(InvalidField::new(
-                    x.field.clone(),
-                    format!("{}; the samples before it give no answer: {e}", x.message),
-                ))
-            }
-            (_, e) => e,
-        };
-        let cut;
-        let input = match clips.keep {
-            Some(k) => {
-                cut = TraceInput {
-                    sample_rate_hz: input.sample_rate_hz,
-                    force_n: input.force_n[..k].to_vec(),
-                    piston_acceleration_m_s2: input
-                        .piston_acceleration_m_s2
-                        .as_ref()
-                        .map(|a| a[..k.min(a.len())].to_vec()),
-                    initial_gauge_pressure_pa: input.initial_gauge_pressure_pa,
-                };
-                &cut
-            }
-            None => input,
-        };
+        let refuse = |e: ServiceError| refused_after_cut(clips.excluded.as_ref(), e);
+        let cut = clips.keep.map(|k| cut_before(input, k));
+        let input = cut.as_ref().unwrap_or(input);
         // The declared gains undone and the software filter applied (`service::chain`).
         let prepared = chain::prepare(input, &opts.chain)?;
         let input = prepared.as_ref().unwrap_or(input);
@@ -651,5 +628,32 @@ impl Service {
                 None
             }
         }
+    }
+}
+
+/// `input` up to sample `k` (a clipped run's start: what is identified without it).
+fn cut_before(input: &TraceInput, k: usize) -> TraceInput {
+    TraceInput {
+        sample_rate_hz: input.sample_rate_hz,
+        force_n: input.force_n[..k].to_vec(),
+        piston_acceleration_m_s2: input
+            .piston_acceleration_m_s2
+            .as_ref()
+            .map(|a| a[..k.min(a.len())].to_vec()),
+        initial_gauge_pressure_pa: input.initial_gauge_pressure_pa,
+    }
+}
+
+/// An identification's refusal after a clipped run was cut off: it names the run (the
+/// samples before it gave no answer), and what those samples gave after it.
+fn refused_after_cut(excluded: Option<&InvalidField>, e: ServiceError) -> ServiceError {
+    match (excluded, e) {
+        (Some(x), e @ (ServiceError::Invalid(_) | ServiceError::Identify(_))) => {
+            ServiceError::Invalid(InvalidField::new(
+                x.field.clone(),
+                format!("{}; the samples before it give no answer: {e}", x.message),
+            ))
+        }
+        (_, e) => e,
     }
 }

@@ -302,7 +302,7 @@ impl Service {
         // identification: a lab then declares the fitted chain).
         let dynamics = report.chain.dynamics();
         let spec = SimulationSpec {
-            chain: (!dynamics.is_ideal()).then_some(dynamics),
+            chain: (!dynamics.is_ideal()).then(|| Box::new(dynamics)),
             ..SimulationSpec::reference(&rig)
         };
         let need =

@@ -160,7 +160,7 @@ fn calibrated(seed: u64) -> (calibrate::CalibrationReport, Rig) {
 
 #[test]
 fn calibration_recovers_a_sensitivity_slip_and_a_front_end_cutoff_beside_the_rig() {
-    for seed in [7u64, 2_026_121_8] {
+    for seed in [7u64, 20_261_218] {
         let (rep, truth) = calibrated(seed);
         let value = |path: &str| rep.parameters.iter().find(|p| p.path == path).unwrap();
         let rig_err = |path: &str| {
