@@ -362,22 +362,19 @@ impl Service {
         } else {
             identify::clipping::ClipCheck::default()
         };
-        let cut;
-        let input = match clips.keep {
-            Some(k) => {
-                cut = TraceInput {
-                    sample_rate_hz: input.sample_rate_hz,
-                    force_n: input.force_n[..k].to_vec(),
-                    piston_acceleration_m_s2: input
-                        .piston_acceleration_m_s2
-                        .as_ref()
-                        .map(|a| a[..k.min(a.len())].to_vec()),
-                    initial_gauge_pressure_pa: input.initial_gauge_pressure_pa,
-                };
-                &cut
+        // A run cut off and the samples before it give no answer: refused naming the run.
+        let excluded = clips.excluded.clone();
+        let refuse = |e: ServiceError| match (&excluded, e) {
+            (Some(x), e @ (ServiceError::Invalid(_) | ServiceError::Identify(_))) => {
+                ServiceError::Invalid(InvalidField::new(
+                    x.field.clone(),
+                    format!("{}; the samples before it give no answer: {e}", x.message),
+                ))
             }
-            None => input,
+            (_, e) => e,
         };
+        let cut = clips.keep.map(|k| cut_at(input, k));
+        let input = cut.as_ref().unwrap_or(input);
         // The declared gains undone and the software filter applied (`service::chain`).
         let prepared = chain::prepare(input, &opts.chain)?;
         let input = prepared.as_ref().unwrap_or(input);
@@ -394,7 +391,7 @@ impl Service {
             Ok(id) => id.boundary.any() || id.fit.is_none_or(|f| f.verdict == FitVerdict::Mismatch),
         };
         let unit_warnings = if doubtful {
-            identify::plausibility::check_trace(input, &map.map)?
+            identify::plausibility::check_trace(input, &map.map).map_err(|e| refuse(e.into()))?
         } else {
             Vec::new()
         };
@@ -412,10 +409,10 @@ impl Service {
                     "{}: {} (the response map used only the force)",
                     e.field, e.message
                 )),
-                _ => return Err(e.into()),
+                _ => return Err(refuse(e.into())),
             }
         }
-        let mut identification = identified?;
+        let mut identification = identified.map_err(|e| refuse(e.into()))?;
         let known = analysis::conditioned(
             &mut identification,
             &opts.known,
@@ -635,5 +632,18 @@ impl Service {
                 None
             }
         }
+    }
+}
+
+/// The first `k` samples of `input` (a clipped run cut off).
+fn cut_at(input: &TraceInput, k: usize) -> TraceInput {
+    TraceInput {
+        sample_rate_hz: input.sample_rate_hz,
+        force_n: input.force_n[..k].to_vec(),
+        piston_acceleration_m_s2: input
+            .piston_acceleration_m_s2
+            .as_ref()
+            .map(|a| a[..k.min(a.len())].to_vec()),
+        initial_gauge_pressure_pa: input.initial_gauge_pressure_pa,
     }
 }
