@@ -332,6 +332,14 @@ fn explain(rule: StopRule, e: &Estimate, o: &AnytimeOptions) -> String {
     }
 }
 
+/// An estimate on a prefix: the estimate, the prefix's features when the answer can be made
+/// from them, and the waveform track's estimate (waveform estimator only).
+type Estimated = (
+    Estimate,
+    Option<Features>,
+    Option<super::track::TrackEstimate>,
+);
+
 /// The response map's answer over the first peak and the complete bins of `feat`, with the
 /// map's calibrated covariance for that many bins, the map's features there, and the feature
 /// indices and values used.
@@ -503,7 +511,6 @@ impl Run {
 
     /// The estimator's estimate on the first `n` samples of `force`, with the prefix's
     /// features when the answer can be made from them, and the track's estimate (waveform).
-    #[allow(clippy::type_complexity)]
     fn estimate_at(
         &mut self,
         map: &Reference,
@@ -512,14 +519,7 @@ impl Run {
         fs: f64,
         pressure: f64,
         n: usize,
-    ) -> Result<
-        Option<(
-            Estimate,
-            Option<Features>,
-            Option<super::track::TrackEstimate>,
-        )>,
-        IdentifyError,
-    > {
+    ) -> Result<Option<Estimated>, IdentifyError> {
         Ok(match self.rule.options.estimator {
             Estimator::Bins => estimate(map, &force[..n], fs, pressure, self.rule.bins())?
                 .map(|(e, f)| (e, Some(f), None)),
@@ -529,7 +529,6 @@ impl Run {
 
     /// The waveform track's estimate on the first `n` samples, with the prefix's features
     /// when the rule may fire on it (within the tolerances, or the last instant).
-    #[allow(clippy::type_complexity)]
     fn waveform_estimate(
         &mut self,
         map: &Reference,
@@ -538,11 +537,7 @@ impl Run {
         fs: f64,
         pressure: f64,
         n: usize,
-    ) -> Option<(
-        Estimate,
-        Option<Features>,
-        Option<super::track::TrackEstimate>,
-    )> {
+    ) -> Option<Estimated> {
         let accel = accel.filter(|a| a.len() >= n);
         let trigger = self.trigger;
         let track = self.track.get_or_insert_with(|| {

@@ -296,12 +296,7 @@ impl Track {
             ch.s = Arc::from(&nom.1[..len]);
         }
         lin.theta = theta;
-        lin.a = M5::zeros();
-        lin.b = V5::zeros();
-        lin.rr = 0.0;
-        lin.used = 0;
-        self.accumulate(&mut lin, force, accel, n);
-        self.lin = Some(lin);
+        self.resum(lin, force, accel, n);
         Some(())
     }
 
@@ -312,6 +307,12 @@ impl Track {
             return;
         };
         lin.theta[2..].copy_from_slice(&theta[2..]);
+        self.resum(lin, force, accel, n);
+    }
+
+    /// The normal equations of `lin` summed afresh over the first `n` samples at its `theta`;
+    /// it becomes the track's linearisation.
+    fn resum(&mut self, mut lin: Linearisation, force: &[f64], accel: Option<&[f64]>, n: usize) {
         lin.a = M5::zeros();
         lin.b = V5::zeros();
         lin.rr = 0.0;
