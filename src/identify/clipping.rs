@@ -24,6 +24,7 @@
 //! Pure: no I/O. The door ([`crate::service::Service::identify_on`]) decides what a clipped
 //! channel means for the answer.
 
+use super::chain::Daq;
 use super::features::{self, noise_rms, FeatureConfig, TRIGGER_BASELINE};
 use super::TraceInput;
 use crate::error::InvalidField;
@@ -50,8 +51,12 @@ pub struct Clip {
     pub level: f64,
     /// `true` at the maximum, `false` at the minimum.
     pub high: bool,
-    /// The run a smooth top of the same curvature would give (samples).
+    /// The run a smooth top of the same curvature would give (samples); 0 for a run at a
+    /// declared range.
     pub expected_run: f64,
+    /// The declared converter range the run reaches (the channel's unit), if it was found
+    /// there ([`at_range`]) rather than by its shape ([`detect`]).
+    pub declared_range: Option<f64>,
 }
 
 impl Clip {
@@ -67,6 +72,17 @@ impl Clip {
 
     /// The run as the door words it: samples, times at `fs` and the level.
     pub fn describe(&self, fs: f64, unit: &str) -> String {
+        if let Some(r) = self.declared_range {
+            return format!(
+                "clipped: {} samples {}..{} ({:.6}-{:.6} s) reach the declared converter range {}{r} {unit} (chain.daq): the channel was over-ranged",
+                self.len(),
+                self.first,
+                self.last,
+                self.first as f64 / fs,
+                self.last as f64 / fs,
+                if self.high { "+" } else { "-" },
+            );
+        }
         format!(
             "clipped: {} samples {}..{} ({:.6}-{:.6} s) hold its {} {:.6} {unit} (a smooth top would hold it for about {:.0}): the channel was over-ranged",
             self.len(),
@@ -172,6 +188,7 @@ fn clipped_top(x: &[f64], sign: f64, baseline: f64, sigma: f64, res: f64) -> Opt
         level: top,
         high: true,
         expected_run: if flat { expected } else { expected_equal },
+        declared_range: None,
     })
 }
 
@@ -218,6 +235,77 @@ pub fn detect(x: &[f64], both_sides: bool) -> Option<Clip> {
     })
 }
 
+/// How near the declared full scale a sample counts as at it: half a code (2 range / 2^bits)
+/// with the converter's bits declared, else this fraction of the range.
+pub const RANGE_TOLERANCE: f64 = 1e-6;
+
+/// A channel at a declared converter range `range` (reading -range to +range; only +range
+/// unless `both_sides`): the first run of samples within half a code of the full scale, the
+/// earliest of either sign. A converter past its range reports its extreme code, so even one
+/// sample there means the signal went beyond what was recorded. Samples *beyond* the range
+/// by more than half a code contradict the declaration: an error naming `field` (the
+/// declared range is the converter's full scale in the channel's reported unit, before the
+/// sensitivity is undone).
+pub fn at_range(
+    x: &[f64],
+    range: f64,
+    bits: Option<u32>,
+    both_sides: bool,
+    field: &str,
+) -> Result<Option<Clip>, InvalidField> {
+    let tol = match bits {
+        Some(b) => range / 2f64.powi(b as i32),
+        None => RANGE_TOLERANCE * range,
+    };
+    let lowest = if both_sides {
+        -range
+    } else {
+        f64::NEG_INFINITY
+    };
+    if let Some((i, v)) = x
+        .iter()
+        .enumerate()
+        .find(|(_, v)| v.is_finite() && (**v > range + tol || (both_sides && **v < -range - tol)))
+    {
+        return Err(InvalidField::new(
+            field,
+            format!(
+                "sample {i} reads {v}, beyond the declared full scale {range}: accepted, the converter's range in the channel's reported unit (it reads -range to +range), at least the trace's largest magnitude"
+            ),
+        ));
+    }
+    let at = |v: f64| v >= range - tol || v <= lowest + tol;
+    let Some(first) = x.iter().position(|v| at(*v)) else {
+        return Ok(None);
+    };
+    let high = x[first] > 0.0;
+    let same = |v: f64| {
+        if high {
+            v >= range - tol
+        } else {
+            v <= lowest + tol
+        }
+    };
+    let last = first + x[first..].iter().take_while(|v| same(**v)).count() - 1;
+    Ok(Some(Clip {
+        first,
+        last,
+        level: x[first],
+        high,
+        expected_run: 0.0,
+        declared_range: Some(range),
+    }))
+}
+
+/// The earlier of two runs (either may be missing): the second (the declared range's) when
+/// it starts before the first ends (the same run, named by what is known of it).
+fn earlier(a: Option<Clip>, b: Option<Clip>) -> Option<Clip> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(if b.first <= a.last { b } else { a }),
+        (a, b) => a.or(b),
+    }
+}
+
 /// The force field's name (what the errors name).
 pub const FORCE_FIELD: &str = "force_n";
 /// The acceleration field's name.
@@ -251,9 +339,26 @@ pub fn read_until(force: &[f64], fs: f64, cfg: &FeatureConfig) -> usize {
 /// Checks the force (at its maximum) and the acceleration (at both extremes) for a clipped
 /// run ([`detect`]). A clipped force where the identification reads it is refused, naming
 /// the channel, the samples, their times and the level; a run after what the identification
-/// reads is excluded (the trace cut before it) and named in a warning.
-pub fn check_trace(input: &TraceInput, cfg: &FeatureConfig) -> Result<ClipCheck, InvalidField> {
+/// reads is excluded (the trace cut before it) and named in a warning. With the converter's
+/// ranges declared (`daq`), a run at a range counts too ([`at_range`]), whatever its shape.
+pub fn check_trace(
+    input: &TraceInput,
+    cfg: &FeatureConfig,
+    daq: Option<&Daq>,
+) -> Result<ClipCheck, InvalidField> {
     let fs = input.sample_rate_hz;
+    let bits = daq.and_then(|d| d.bits);
+    let force_at = match daq.and_then(|d| d.force_range_n) {
+        Some(r) => at_range(&input.force_n, r, bits, false, "chain.daq.force_range_n")?,
+        None => None,
+    };
+    let accel_at = match (
+        daq.and_then(|d| d.acceleration_range_m_s2),
+        input.piston_acceleration_m_s2.as_deref(),
+    ) {
+        (Some(r), Some(a)) => at_range(a, r, bits, true, "chain.daq.acceleration_range_m_s2")?,
+        _ => None,
+    };
     let end = read_until(&input.force_n, fs, cfg);
     let mut out = ClipCheck::default();
     let excluded = |field: &str, c: &Clip, unit: &str| {
@@ -263,7 +368,7 @@ pub fn check_trace(input: &TraceInput, cfg: &FeatureConfig) -> Result<ClipCheck,
             c.first
         )
     };
-    if let Some(c) = detect(&input.force_n, false) {
+    if let Some(c) = earlier(detect(&input.force_n, false), force_at) {
         if c.first < end {
             return Err(InvalidField::new(
                 FORCE_FIELD,
@@ -277,11 +382,11 @@ pub fn check_trace(input: &TraceInput, cfg: &FeatureConfig) -> Result<ClipCheck,
         out.warnings.push(excluded(FORCE_FIELD, &c, "N"));
         out.keep = Some(c.first);
     }
-    if let Some(c) = input
+    let accel = input
         .piston_acceleration_m_s2
         .as_deref()
-        .and_then(|a| detect(a, true))
-    {
+        .and_then(|a| detect(a, true));
+    if let Some(c) = earlier(accel, accel_at) {
         if c.first < end {
             out.acceleration = Some(InvalidField::new(
                 ACCEL_FIELD,
@@ -404,7 +509,7 @@ mod tests {
         // A clipped pulse where the identification reads: refused naming the field.
         let mut x = pulse(5000.0, 400, 5.0, 0.0, 3);
         x.iter_mut().for_each(|v| *v = v.min(4000.0));
-        let e = check_trace(&trace(x), &cfg).unwrap_err();
+        let e = check_trace(&trace(x), &cfg, None).unwrap_err();
         assert_eq!(e.field, FORCE_FIELD);
         assert!(e.message.contains("clipped: ") && e.message.contains("4000"));
         // A smooth first pulse, then a larger one clipped long after the window.
@@ -415,13 +520,61 @@ mod tests {
         for (k, v) in second.iter().enumerate().skip(200).take(400) {
             x[end + 1000 + k - 200] += v.min(4500.0);
         }
-        let c = check_trace(&trace(x), &cfg).unwrap();
+        let c = check_trace(&trace(x), &cfg, None).unwrap();
         let keep = c.keep.expect("cut before the clipped run");
         assert!(keep >= end && keep < end + 1400, "{keep} {end}");
         assert!(c.warnings[0].starts_with(FORCE_FIELD) && c.warnings[0].contains("excluded"));
         assert!(c.acceleration.is_none());
         // Whole: nothing to say.
-        let c = check_trace(&trace(pulse(5000.0, 400, 5.0, 0.0, 6)), &cfg).unwrap();
+        let c = check_trace(&trace(pulse(5000.0, 400, 5.0, 0.0, 6)), &cfg, None).unwrap();
         assert_eq!(c, ClipCheck::default());
+    }
+
+    #[test]
+    fn a_declared_range_names_a_run_at_it_whatever_its_shape() {
+        // A pulse whose top touches the full scale for two samples: too short for the
+        // shape's criteria, but at the declared range.
+        let mut x = pulse(5000.0, 400, 5.0, 0.0, 3);
+        let top = x.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let range = top - 10.0;
+        for v in x.iter_mut() {
+            *v = v.min(range);
+        }
+        let c = at_range(&x, range, None, false, "f")
+            .unwrap()
+            .expect("at the range");
+        assert_eq!(c.declared_range, Some(range));
+        assert!(x[c.first..=c.last].iter().all(|v| *v == range));
+        assert!(c.describe(50e3, "N").contains("declared converter range +"));
+        // Below the range by more than half a code: nothing.
+        let mut y = pulse(5000.0, 400, 5.0, 0.0, 3);
+        let peak = y.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        assert_eq!(
+            at_range(&y, peak * 1.01, Some(16), false, "f").unwrap(),
+            None
+        );
+        // Beyond it: the declaration is named.
+        y[300] = peak * 2.0;
+        let e = at_range(&y, peak * 1.01, Some(16), false, "chain.daq.force_range_n").unwrap_err();
+        assert_eq!(e.field, "chain.daq.force_range_n");
+        // The minimum only when asked.
+        let neg: Vec<f64> = x.iter().map(|v| -v).collect();
+        assert_eq!(at_range(&neg, range, None, false, "f").ok().flatten(), None);
+        assert!(at_range(&neg, range, None, true, "f")
+            .unwrap()
+            .is_some_and(|c| !c.high));
+        // Through the trace check: refused inside the read window, naming the range.
+        let cfg = FeatureConfig::default();
+        let daq = Daq {
+            force_range_n: Some(range),
+            ..Daq::default()
+        };
+        let e = check_trace(&trace(x), &cfg, Some(&daq)).unwrap_err();
+        assert_eq!(e.field, FORCE_FIELD);
+        assert!(
+            e.message.contains("declared converter range"),
+            "{}",
+            e.message
+        );
     }
 }

@@ -358,7 +358,7 @@ impl Service {
         // identification reads it is refused naming the samples; a run after that is cut off
         // and named (see `identify::clipping`).
         let clips = if input.validate().is_ok() {
-            identify::clipping::check_trace(input, &map.features)?
+            identify::clipping::check_trace(input, &map.features, opts.chain.daq.as_ref())?
         } else {
             identify::clipping::ClipCheck::default()
         };

@@ -232,3 +232,88 @@ async fn a_clipped_force_is_a_422_naming_the_field() {
     assert!(s.contains(FORCE) && s.contains("clipped: "), "{p}");
     drop(srv.stop);
 }
+
+/// The converter's range declared (`chain.daq.force_range_n`, 16 bits): a force whose top
+/// reaches the range for only a few samples (the clip at 98.5-99.9% of its peak, after the
+/// noise, at the converter's codes) is named clipped at the declared range, whatever its
+/// shape; the same drops whole, with the range above their peak, get the answers they get
+/// undeclared, bit for bit; a sample beyond the declared range names the declaration.
+#[test]
+fn a_force_at_the_declared_converter_range_is_named() {
+    use impactometer::identify::chain::{Chain, Daq};
+    let map = reference();
+    let service = Service::new(vec![map.clone()], None, Limits::local());
+    let seed = 20_261_218;
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+    let declared = |range: f64| IdentifyOptions {
+        chain: Chain {
+            daq: Some(Daq {
+                bits: Some(16),
+                force_range_n: Some(range),
+                ..Daq::default()
+            }),
+            ..Chain::default()
+        },
+        ..IdentifyOptions::default()
+    };
+    let code = |range: f64, v: f64| {
+        let lsb = 2.0 * range / 65536.0;
+        (v.clamp(-range, range) / lsb).round() * lsb
+    };
+    let (mut named, mut shape_named, mut n) = (0, 0, 0);
+    for (k, imp) in default_impacts(24, seed).iter().enumerate() {
+        let measured = measure(&map.rig, imp, &Measurement::default(), 1200 + k).unwrap();
+        let top = measured
+            .force_n
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
+        // Clipped: the converter's range just under the peak.
+        let range = rng.random_range(0.985..0.999) * top;
+        let clipped = TraceInput {
+            force_n: measured.force_n.iter().map(|v| code(range, *v)).collect(),
+            ..measured.clone()
+        };
+        n += 1;
+        let r = service.identify(&clipped, &declared(range));
+        assert!(
+            flagged(&r, FORCE) && !good(&r),
+            "{imp:?} at {range:.1} N: {r:?}"
+        );
+        assert!(
+            matches!(&r, Err(ServiceError::Invalid(e)) if e.message.contains("declared converter range")),
+            "{r:?}"
+        );
+        named += 1;
+        shape_named += usize::from(flagged(
+            &service.identify(&clipped, &IdentifyOptions::default()),
+            FORCE,
+        ));
+        // Whole: the range above the peak changes nothing.
+        let range = rng.random_range(1.05..2.0) * top;
+        let whole = TraceInput {
+            force_n: measured.force_n.iter().map(|v| code(range, *v)).collect(),
+            ..measured.clone()
+        };
+        let a = service.identify(&whole, &declared(range)).unwrap();
+        let b = service
+            .identify(&whole, &IdentifyOptions::default())
+            .unwrap();
+        assert_eq!(
+            a.identification.mass_kg, b.identification.mass_kg,
+            "{imp:?}"
+        );
+        assert_eq!(a.identification.velocity_m_s, b.identification.velocity_m_s);
+        assert!(!mentions_clipping(&Ok(a)));
+        // Beyond the declared range: the declaration is at fault.
+        match service.identify(&whole, &declared(0.9 * top)) {
+            Err(ServiceError::Invalid(e)) => {
+                assert_eq!(e.field, "chain.daq.force_range_n", "{e:?}")
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+    println!(
+        "declared range: {named}/{n} named at the range; undeclared, the shape alone named {shape_named}/{n}"
+    );
+}
