@@ -205,6 +205,75 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    {
+        // The software filter like with like: two reduced maps of the same spec (one
+        // pressure, 6 x 6 nodes), one built for CFC 1000 (`map build --chain`), and the door on
+        // a trace inside them, without a chain on the first and with CFC 1000 declared on the
+        // second (the door picks the map built for it; no mismatch path).
+        use impactometer::identify::chain::Chain;
+        use impactometer::rig::velocity_from_drop_height;
+        use impactometer::service::{IdentifyOptions, Limits, Service};
+        let cfc = Chain {
+            software_filter: Some(impactometer::signal::cfc::Cfc::Cfc1000),
+            ..Chain::default()
+        };
+        let reduced = |id: &str, chain: Option<&Chain>| {
+            let spec = SimulationSpec {
+                pressure_nodes_pa: vec![150_000.0],
+                mass_kg: Range {
+                    min: 20.0,
+                    max: 40.0,
+                    count: 6,
+                },
+                velocity_m_s: Range {
+                    min: velocity_from_drop_height(0.1),
+                    max: velocity_from_drop_height(0.3),
+                    count: 6,
+                },
+                chain: chain.map(|c| Box::new(c.dynamics())),
+                ..SimulationSpec::reference(&Rig::default())
+            };
+            maps::build_from_simulation(
+                id,
+                "bench",
+                &Rig::default(),
+                &Default::default(),
+                &spec,
+                || {},
+            )
+            .expect("reduced map")
+        };
+        let ideal = Service::new(vec![reduced("ideal", None)], None, Limits::local());
+        let filtered = Service::new(vec![reduced("cfc1000", Some(&cfc))], None, Limits::local());
+        let imp = Impact {
+            pressure_pa: 150_000.0,
+            mass_kg: 29.3,
+            velocity_m_s: velocity_from_drop_height(0.21),
+        };
+        let t = measure(&Rig::default(), &imp, &Measurement::default(), 5).expect("trace");
+        let with_cfc = IdentifyOptions {
+            chain: cfc,
+            ..IdentifyOptions::default()
+        };
+        let plain = IdentifyOptions::default();
+        assert!(filtered
+            .identify(&t, &with_cfc)
+            .expect("identifies")
+            .identification
+            .warnings
+            .iter()
+            .all(|w| !w.contains("chain-mismatch")));
+        g.bench_function("door_reduced_map_no_chain", |b| {
+            b.iter(|| ideal.identify(black_box(&t), &plain).expect("identifies"))
+        });
+        g.bench_function("door_reduced_cfc1000_map_cfc1000_declared", |b| {
+            b.iter(|| {
+                filtered
+                    .identify(black_box(&t), &with_cfc)
+                    .expect("identifies")
+            })
+        });
+    }
     g.bench_function("feature_extraction_only", |b| {
         b.iter(|| {
             features::extract(black_box(&trace.force_n), 50_000.0, &map.features).expect("features")

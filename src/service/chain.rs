@@ -35,9 +35,21 @@ pub fn prepare(input: &TraceInput, chain: &Chain) -> Result<Option<TraceInput>, 
         &mut out.force_n,
         out.piston_acceleration_m_s2.as_deref_mut(),
     );
-    chain.software(&mut out.force_n, fs, "chain.software_filter")?;
-    if let Some(a) = out.piston_acceleration_m_s2.as_mut() {
-        chain.software(a, fs, "chain.software_filter")?;
+    match (chain.software_filter, out.piston_acceleration_m_s2.as_mut()) {
+        // Both channels through the filter side by side (one pass's time).
+        (Some(c), Some(a)) => {
+            let (f, g) = crate::signal::cfc::filter_pair(
+                &out.force_n,
+                a,
+                fs,
+                c,
+                ["force_n", "piston_acceleration_m_s2"],
+            )
+            .map_err(|e| InvalidField::new("chain.software_filter", e.message))?;
+            out.force_n = f;
+            *a = g;
+        }
+        _ => chain.software(&mut out.force_n, fs, "chain.software_filter")?,
     }
     Ok(Some(out))
 }

@@ -266,56 +266,147 @@ pub fn filter_with(
     cfc: Cfc,
     convention: Convention,
 ) -> Result<Vec<f64>, InvalidField> {
+    let c = checked(x, "force_n", sample_rate_hz, cfc, convention)?;
+    let mut tab = extended(x, sample_rate_hz);
+    passes([&mut tab], &c);
+    Ok(trimmed(tab, x.len(), sample_rate_hz))
+}
+
+/// [`filter`] of two channels of the same length at once (the force and the piston
+/// acceleration): the same answer as two calls, in about the time of one (the two
+/// recursions run side by side). `fields` name the channels in the errors.
+pub fn filter_pair(
+    a: &[f64],
+    b: &[f64],
+    sample_rate_hz: f64,
+    cfc: Cfc,
+    fields: [&str; 2],
+) -> Result<(Vec<f64>, Vec<f64>), InvalidField> {
+    let convention = Convention::SaeJ211;
+    if a.len() != b.len() {
+        return Err(InvalidField::new(
+            fields[1],
+            format!(
+                "got {} samples, accepted: as many as {} ({})",
+                b.len(),
+                fields[0],
+                a.len()
+            ),
+        ));
+    }
+    let c = checked(a, fields[0], sample_rate_hz, cfc, convention)?;
+    checked(b, fields[1], sample_rate_hz, cfc, convention)?;
+    let (mut ta, mut tb) = (extended(a, sample_rate_hz), extended(b, sample_rate_hz));
+    passes([&mut ta, &mut tb], &c);
+    let n = a.len();
+    Ok((
+        trimmed(ta, n, sample_rate_hz),
+        trimmed(tb, n, sample_rate_hz),
+    ))
+}
+
+/// The coefficients, after checking `x` (its length and finite samples, named `field`).
+fn checked(
+    x: &[f64],
+    field: &str,
+    sample_rate_hz: f64,
+    cfc: Cfc,
+    convention: Convention,
+) -> Result<Coefficients, InvalidField> {
     let n = x.len();
     if n < MIN_SAMPLES {
         return Err(InvalidField::new(
-            "force_n",
+            field,
             format!("got {n} samples, accepted for a CFC filter: at least {MIN_SAMPLES}"),
         ));
     }
     if let Some(i) = x.iter().position(|v| !v.is_finite()) {
         return Err(InvalidField::new(
-            format!("force_n[{i}]"),
+            format!("{field}[{i}]"),
             "not a finite number",
         ));
     }
-    let c = coefficients(sample_rate_hz, cfc, convention)?;
+    coefficients(sample_rate_hz, cfc, convention)
+}
+
+/// Samples added at either end: as ISO 6487 Annex A (and pyisomme) count them, truncated,
+/// not rounded.
+fn added(n: usize, sample_rate_hz: f64) -> usize {
+    // 0.01 / dt, not 0.01 fs: the two round differently, and the count is truncated.
     let dt = 1.0 / sample_rate_hz;
-    // The count as ISO 6487 Annex A (and pyisomme) compute it: truncated, not rounded.
-    let n_add = (0.01 / dt).max(100.0).min((n - 1) as f64) as usize;
-    let total = n + 2 * n_add;
-    let mut tab = vec![0.0; total];
+    (0.01 / dt).max(100.0).min((n - 1) as f64) as usize
+}
+
+/// `x` extended at both ends by its point reflections (the module docs).
+fn extended(x: &[f64], sample_rate_hz: f64) -> Vec<f64> {
+    let n = x.len();
+    let n_add = added(n, sample_rate_hz);
+    let mut tab = vec![0.0; n + 2 * n_add];
     tab[n_add..n_add + n].copy_from_slice(x);
     for i in 0..n_add {
         tab[n_add - i - 1] = 2.0 * x[0] - x[i + 1];
         tab[n + n_add + i] = 2.0 * x[n - 1] - x[n - i - 2];
     }
-    let last = total - 1;
-    // Forward.
-    let y0 = tab[..10].iter().fold(0.0, |s, v| s + v) / 10.0;
-    let (mut x1, mut x0) = (tab[0], tab[1]);
-    tab[0] = y0;
-    tab[1] = y0;
-    for i in 2..=last {
-        let x2 = x1;
-        x1 = x0;
-        x0 = tab[i];
-        tab[i] = c.b0 * x0 + c.b1 * x1 + c.b2 * x2 + c.a1 * tab[i - 1] + c.a2 * tab[i - 2];
-    }
-    // Backward.
-    let y0 = (0..10).fold(0.0, |s, k| s + tab[last - k]) / 10.0;
-    let (mut x1, mut x0) = (tab[last], tab[last - 1]);
-    tab[last] = y0;
-    tab[last - 1] = y0;
-    for i in (0..=last - 2).rev() {
-        let x2 = x1;
-        x1 = x0;
-        x0 = tab[i];
-        tab[i] = c.b0 * x0 + c.b1 * x1 + c.b2 * x2 + c.a1 * tab[i + 1] + c.a2 * tab[i + 2];
-    }
+    tab
+}
+
+/// The filtered extended buffer cut back to the input's `n` samples.
+fn trimmed(mut tab: Vec<f64>, n: usize, sample_rate_hz: f64) -> Vec<f64> {
+    let n_add = added(n, sample_rate_hz);
     tab.truncate(n_add + n);
     tab.drain(..n_add);
-    Ok(tab)
+    tab
+}
+
+/// The forward and the backward two-pole pass over each buffer (all of one length), in
+/// place, each started from the mean of its first (last) 10 samples. The outputs are carried
+/// in registers, the terms summed in the order of J211-1's equation (and pyisomme's: the poles
+/// lie near 1, so another order moves a CFC 60 output at 25 kHz by 1e-5 of its range), and
+/// `K` buffers run side by side.
+// The sample index runs over K buffers at once: an index, not an iterator.
+#[allow(clippy::needless_range_loop)]
+fn passes<const K: usize>(tabs: [&mut Vec<f64>; K], c: &Coefficients) {
+    let total = tabs[0].len();
+    debug_assert!(tabs.iter().all(|t| t.len() == total));
+    let last = total - 1;
+    let step = |x: [f64; 3], y1: f64, y2: f64| {
+        c.b0 * x[0] + c.b1 * x[1] + c.b2 * x[2] + c.a1 * y1 + c.a2 * y2
+    };
+    let mut x = [[0.0; 3]; K];
+    let mut y = [[0.0; 2]; K];
+    let mut tabs = tabs;
+    for (k, t) in tabs.iter_mut().enumerate() {
+        let y0 = t[..10].iter().sum::<f64>() / 10.0;
+        x[k] = [t[1], t[0], 0.0];
+        y[k] = [y0, y0];
+        t[0] = y0;
+        t[1] = y0;
+    }
+    for i in 2..=last {
+        for k in 0..K {
+            let xi = tabs[k][i];
+            x[k] = [xi, x[k][0], x[k][1]];
+            let out = step(x[k], y[k][0], y[k][1]);
+            y[k] = [out, y[k][0]];
+            tabs[k][i] = out;
+        }
+    }
+    for (k, t) in tabs.iter_mut().enumerate() {
+        let y0 = (0..10).map(|j| t[last - j]).sum::<f64>() / 10.0;
+        x[k] = [t[last - 1], t[last], 0.0];
+        y[k] = [y0, y0];
+        t[last] = y0;
+        t[last - 1] = y0;
+    }
+    for i in (0..=last - 2).rev() {
+        for k in 0..K {
+            let xi = tabs[k][i];
+            x[k] = [xi, x[k][0], x[k][1]];
+            let out = step(x[k], y[k][0], y[k][1]);
+            y[k] = [out, y[k][0]];
+            tabs[k][i] = out;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -521,5 +612,30 @@ mod tests {
             "force_n[7]"
         );
         assert!(Cfc::from_class_hz(100.0).is_err());
+    }
+
+    #[test]
+    fn two_channels_at_once_are_filtered_as_each_alone() {
+        let a: Vec<f64> = (0..3000)
+            .map(|i| ((i as f64) * 0.013).sin() * 100.0 + (i % 7) as f64)
+            .collect();
+        let b: Vec<f64> = (0..3000)
+            .map(|i| ((i as f64) * 0.0021).cos() * 3.0 - (i % 5) as f64)
+            .collect();
+        for cfc in [Cfc::Cfc60, Cfc::Cfc1000] {
+            let (fa, fb) = filter_pair(&a, &b, 50e3, cfc, ["a", "b"]).unwrap();
+            assert_eq!(fa, filter(&a, 50e3, cfc).unwrap());
+            assert_eq!(fb, filter(&b, 50e3, cfc).unwrap());
+        }
+        let e = filter_pair(&a, &b[..10], 50e3, Cfc::Cfc60, ["a", "b"]).unwrap_err();
+        assert_eq!(e.field, "b");
+        let mut c = b.clone();
+        c[5] = f64::NAN;
+        assert_eq!(
+            filter_pair(&a, &c, 50e3, Cfc::Cfc60, ["a", "b"])
+                .unwrap_err()
+                .field,
+            "b[5]"
+        );
     }
 }
