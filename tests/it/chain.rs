@@ -428,10 +428,20 @@ fn check_targets(what: &str, f: &Figures, mass_target: f64) {
 fn declared_chains_meet_the_targets_on_two_seeds() {
     let t0 = std::time::Instant::now();
     let service = service();
-    // Seed 11 is the one the figures were developed on; 23 was not looked at before.
-    for seed in [11, 23] {
+    // Drops per category (CHAIN_DROPS for a larger set by hand).
+    let n = std::env::var("CHAIN_DROPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20);
+    // Seed 11 is the one the figures were developed on; 23 was not looked at before
+    // (CHAIN_SEEDS, comma-separated, for others).
+    let seeds: Vec<u64> = std::env::var("CHAIN_SEEDS")
+        .ok()
+        .map(|v| v.split(',').filter_map(|s| s.trim().parse().ok()).collect())
+        .unwrap_or(vec![11, 23]);
+    for seed in seeds {
         for (what, truth, chain) in categories() {
-            let f = category(&service, &truth, &chain, seed, 20);
+            let f = category(&service, &truth, &chain, seed, n);
             let what = format!("seed {seed}, {what}, declared");
             eprintln!("{}", f.line(&what));
             let mut target: f64 = 0.015;
@@ -440,7 +450,7 @@ fn declared_chains_meet_the_targets_on_two_seeds() {
                     anti_alias: None,
                     ..truth
                 };
-                let at_rate = category(&service, &ideal, &Chain::default(), seed, 20);
+                let at_rate = category(&service, &ideal, &Chain::default(), seed, n);
                 eprintln!(
                     "{}",
                     at_rate.line(&format!(
@@ -698,4 +708,135 @@ fn the_command_line_builds_a_map_for_a_chain_and_identifies_with_it() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("chain.force.front_end.order"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The chain in the query (`?chain=` a URL-encoded JSON object): for a CSV file body, the one
+/// way to declare it; the same answer as the library with that chain; merged with
+/// `mains_hz` and the body's chain, a field given twice must agree; a bad chain names its
+/// field.
+#[cfg(feature = "server")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_query_declares_the_chain_for_a_file_body() {
+    use crate::common::{send, start};
+    use impactometer::api::Config;
+    use impactometer::validation::{measure, Impact, Measurement};
+    let map = crate::common::reference();
+    let imp = Impact {
+        mass_kg: 27.0,
+        velocity_m_s: velocity_from_drop_height(0.2),
+        pressure_pa: 150e3,
+    };
+    let mut t = measure(&map.rig, &imp, &Measurement::default(), 77).unwrap();
+    // A +2% force gain, declared with a 1% tolerance.
+    t.force_n.iter_mut().for_each(|v| *v *= 1.02);
+    let chain = Chain {
+        force: with_force(1.02, 0.01),
+        ..Chain::default()
+    };
+    let service = Service::new(vec![map.clone()], None, Limits::local());
+    let lib = service
+        .identify(
+            &t,
+            &IdentifyOptions {
+                chain,
+                ..IdentifyOptions::default()
+            },
+        )
+        .unwrap()
+        .identification;
+    let mut csv = String::from("force_n,piston_acceleration_m_s2\n");
+    for (f, a) in t
+        .force_n
+        .iter()
+        .zip(t.piston_acceleration_m_s2.as_ref().unwrap())
+    {
+        csv.push_str(&format!("{f},{a}\n"));
+    }
+    let enc = |s: &str| {
+        s.bytes()
+            .map(|b| match b {
+                b'a'..=b'z' | b'A'..=b'Z' | b'0'..=b'9' | b'-' | b'_' | b'.' => {
+                    (b as char).to_string()
+                }
+                _ => format!("%{b:02X}"),
+            })
+            .collect::<String>()
+    };
+    let srv = start(Config::default()).await;
+    let post = |q: String, ct: &'static str, body: Vec<u8>| {
+        let addr = srv.addr;
+        async move {
+            send(
+                addr,
+                "POST",
+                &format!("/v1/identify?sample_rate_hz=50000&initial_gauge_pressure_pa=150000&record=false&{q}"),
+                &[("Content-Type", ct)],
+                &body,
+            )
+            .await
+        }
+    };
+    let json = serde_json::to_string(&chain).unwrap();
+    let r = post(
+        format!("chain={}", enc(&json)),
+        "text/csv",
+        csv.clone().into_bytes(),
+    )
+    .await;
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let v = r.json();
+    assert_eq!(v["mass_kg"].as_f64(), Some(lib.mass_kg), "{v}");
+    assert_eq!(
+        v["uncertainty"]["mass_kg"].as_f64(),
+        Some(lib.uncertainty.mass_kg)
+    );
+    assert!(v["budget"].to_string().contains("force_sensitivity"), "{v}");
+    // Undeclared, the CSV's answer is another.
+    let u = post(String::new(), "text/csv", csv.clone().into_bytes())
+        .await
+        .json();
+    assert_ne!(u["mass_kg"], v["mass_kg"]);
+    // With mains_hz: merged; the same field twice disagreeing: refused naming it.
+    let both = post(
+        format!("mains_hz=50&chain={}", enc(r#"{"mains_hz": 60}"#)),
+        "text/csv",
+        csv.clone().into_bytes(),
+    )
+    .await;
+    let p = both.problem(422, "/problems/invalid-field");
+    assert_eq!(p["field"], "chain.mains_hz", "{p}");
+    // A body's chain and the query's, different: refused.
+    let mut body = serde_json::to_value(&t).unwrap();
+    body["chain"] = serde_json::json!({"force": {"sensitivity": 1.05}});
+    let r = post(
+        format!("chain={}", enc(&json)),
+        "application/json",
+        serde_json::to_vec(&body).unwrap(),
+    )
+    .await;
+    let p = r.problem(422, "/problems/invalid-field");
+    assert!(p["field"].as_str().unwrap().starts_with("chain"), "{p}");
+    // Bad chains name their field.
+    for (q, field) in [
+        (
+            r#"{"force": {"front_end": {"kind": "butterworth", "order": 9, "cutoff_hz": 1000}}}"#,
+            "chain.force.front_end.order",
+        ),
+        (
+            r#"{"force": {"sensitivty": 1.02}}"#,
+            "chain.force.sensitivty",
+        ),
+        ("not json", "chain"),
+        (r#"{"mains_hz": 50} {}"#, "chain"),
+    ] {
+        let r = post(
+            format!("chain={}", enc(q)),
+            "text/csv",
+            csv.clone().into_bytes(),
+        )
+        .await;
+        let p = r.problem(422, "/problems/invalid-field");
+        assert_eq!(p["field"], field, "{q}: {p}");
+    }
+    drop(srv.stop);
 }

@@ -167,6 +167,11 @@ pub struct IdentifyQuery {
     /// the baseline's estimate, the noise spectrum weighting the fit). The query carries only
     /// this part of the chain; the rest is the JSON body's `chain`.
     pub mains_hz: Option<f64>,
+    /// The whole measurement chain as a JSON object (URL-encoded), the body's `chain`'s form,
+    /// e.g. `{"force":{"front_end":{"kind":"butterworth","order":4,"cutoff_hz":1000}}}`: for
+    /// a file body (CSV, UFF, TDMS, MAT, MDF4) the one way to declare it. With `mains_hz` or
+    /// the body's `chain`, a field given twice must agree.
+    pub chain: Option<String>,
     /// The body is a recording of several impacts (a test series, a stream saved to disk):
     /// each impact is found and identified in its own window, and the answer is
     /// `{"impacts": [...]}` (a `RecordingResponse`), one identification per impact; each
@@ -189,9 +194,51 @@ impl IdentifyQuery {
         }
     }
 
+    /// The query's chain: `chain` (JSON, field errors named `chain.PATH`) merged with
+    /// `mains_hz`.
+    fn chain(&self) -> Result<Option<crate::identify::chain::Chain>, ApiError> {
+        use crate::identify::chain::Chain;
+        let declared = match &self.chain {
+            None => None,
+            Some(text) => {
+                let mut de = serde_json::Deserializer::from_str(text);
+                let c: Chain = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+                        let path = e.path().to_string();
+                        let field = if path == "." || path.is_empty() {
+                            "chain".to_string()
+                        } else {
+                            format!("chain.{path}")
+                        };
+                        ApiError::invalid(
+                            &field,
+                            format!(
+                                "{}: accepted, the chain as a JSON object (URL-encoded), as the body's `chain`",
+                                e.into_inner()
+                            ),
+                        )
+                    })?;
+                de.end().map_err(|e| {
+                    ApiError::invalid(
+                        "chain",
+                        format!("{e}: accepted, one JSON object and nothing after it"),
+                    )
+                })?;
+                Some(c)
+            }
+        };
+        let mains = self.mains_hz.map(|f| Chain {
+            mains_hz: Some(f),
+            ..Default::default()
+        });
+        Ok(match (mains, declared) {
+            (Some(m), Some(c)) => Some(m.merged(&c)?),
+            (m, c) => m.or(c),
+        })
+    }
+
     /// The query's identification options (labels split at commas).
-    fn params(&self) -> IdentifyParams {
-        IdentifyParams {
+    fn params(&self) -> Result<IdentifyParams, ApiError> {
+        Ok(IdentifyParams {
             map_id: self.map_id.clone(),
             method: self.method,
             feature_set: self.feature_set,
@@ -211,11 +258,8 @@ impl IdentifyQuery {
             known_mass_sigma_kg: self.known_mass_sigma_kg,
             known_velocity_m_s: self.known_velocity_m_s,
             known_velocity_sigma_m_s: self.known_velocity_sigma_m_s,
-            chain: self.mains_hz.map(|f| crate::identify::chain::Chain {
-                mains_hz: Some(f),
-                ..Default::default()
-            }),
-        }
+            chain: self.chain()?,
+        })
     }
 
     /// The parameter names (from the OpenAPI description, so the list cannot drift).
@@ -359,7 +403,7 @@ impl axum::extract::FromRequest<Arc<AppState>> for TraceBody {
                     ));
                 }
             }
-            let params = r.params().merge(q.params(), "query")?;
+            let params = r.params().merge(q.params()?, "query")?;
             let input = TraceInput {
                 sample_rate_hz: r.sample_rate_hz,
                 force_n: r.force_n,
@@ -373,7 +417,7 @@ impl axum::extract::FromRequest<Arc<AppState>> for TraceBody {
             let format = body_format(&mime, &bytes);
             let (input, md) = crate::ingest::read(format, &bytes, &opts)?;
             drop(bytes);
-            let mut params = q.params();
+            let mut params = q.params()?;
             // The test id the file states, when the request gives none.
             if params.test_id.is_none() {
                 params.test_id = md.test_id.clone();
