@@ -516,6 +516,11 @@ pub struct UncertaintyCalibration {
 }
 
 impl UncertaintyCalibration {
+    /// The factors (mass, velocity) on the noise-derived sigma of a batch answer by `set`.
+    pub fn set_factor(&self, set: FeatureSet) -> [f64; 2] {
+        self.response_map[Self::set_index(set)]
+    }
+
     fn set_index(set: FeatureSet) -> usize {
         match set {
             FeatureSet::Waveform => 0,

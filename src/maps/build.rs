@@ -131,7 +131,7 @@ fn node_trace(rig: &Rig, impact: (f64, f64), spec: &SimulationSpec) -> Result<Tr
 }
 
 /// Simulates `nodes` (in parallel) and returns their features, in the order given.
-fn simulate_nodes<P: Fn() + Sync>(
+pub(super) fn simulate_nodes<P: Fn() + Sync>(
     rig: &Rig,
     cfg: &FeatureConfig,
     spec: &SimulationSpec,
@@ -150,7 +150,11 @@ fn simulate_nodes<P: Fn() + Sync>(
         .collect()
 }
 
-fn validate_build(rig: &Rig, cfg: &FeatureConfig, spec: &SimulationSpec) -> Result<(), BuildError> {
+pub(super) fn validate_build(
+    rig: &Rig,
+    cfg: &FeatureConfig,
+    spec: &SimulationSpec,
+) -> Result<(), BuildError> {
     rig.validate().map_err(|e| BuildError(format!("rig.{e}")))?;
     cfg.validate().map_err(|e| BuildError(e.to_string()))?;
     spec.validate().map_err(BuildError)
@@ -236,7 +240,9 @@ fn finish_map(
         generation: Generation::Simulation {
             settings: spec.clone(),
             built_by: format!("impactometer {}", env!("CARGO_PKG_VERSION")),
+            calibration: None,
         },
+        parameter_derivatives: Vec::new(),
         checksum: String::new(),
     };
     let mut map = map.normalized().map_err(|e| BuildError(e.to_string()))?;

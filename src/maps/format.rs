@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use super::calibrated::{self, DerivativeDoc};
 use super::{Generation, MapError, MapFile, FORMAT, FORMAT_VERSION};
 use crate::identify::features::{self, FeatureConfig};
 use crate::identify::peak_to_peak::Calibration;
@@ -42,6 +43,8 @@ struct Document {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     uncertainty: Option<UncertaintyCalibration>,
     generation: Generation,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    parameter_derivatives: Vec<DerivativeDoc>,
     checksum: String,
 }
 
@@ -169,6 +172,20 @@ impl MapFile {
                 anytime: u.anytime.iter().map(|r| r.map(round_sig)).collect(),
             }),
             generation: self.generation.clone(),
+            parameter_derivatives: self
+                .parameter_derivatives
+                .iter()
+                .map(|d| DerivativeDoc {
+                    path: d.path.clone(),
+                    step: round_sig(d.step),
+                    values: d
+                        .map
+                        .values
+                        .iter()
+                        .map(|&v| v.is_finite().then(|| round_sig6(v as f64)))
+                        .collect(),
+                })
+                .collect(),
             checksum: String::new(),
         };
         doc.checksum = checksum_of(&doc)?;
@@ -244,6 +261,11 @@ impl MapFile {
         if doc.values.iter().flatten().any(|v| !v.is_finite()) {
             return Err(err("values must be finite numbers or null".into()));
         }
+        let calibration = match &doc.generation {
+            Generation::Simulation { calibration, .. } => calibration.as_ref(),
+            Generation::Measurements { .. } => None,
+        };
+        calibrated::check(calibration, &doc.parameter_derivatives, expected_len).map_err(err)?;
         let nodes = expected_len / k;
         for node in 0..nodes {
             if doc.values[node * k + features::F_FIRST_PEAK].is_none() {
@@ -252,25 +274,35 @@ impl MapFile {
                 )));
             }
         }
+        let on_grid = |values: Vec<Option<f64>>| ResponseMap {
+            pressure: Axis(doc.axes.initial_gauge_pressure_pa.clone()),
+            mass: Axis(doc.axes.mass_kg.clone()),
+            velocity: Axis(doc.axes.velocity_m_s.clone()),
+            features: k,
+            values: values
+                .into_iter()
+                .map(|v| v.map_or(f32::NAN, |x| x as f32))
+                .collect(),
+        };
+        let parameter_derivatives = doc
+            .parameter_derivatives
+            .into_iter()
+            .map(|d| super::ParameterDerivative {
+                path: d.path,
+                step: d.step,
+                map: on_grid(d.values),
+            })
+            .collect();
         Ok(MapFile {
             id: doc.id,
             description: doc.description,
             rig: doc.rig,
             features: doc.features.config,
-            map: ResponseMap {
-                pressure: Axis(doc.axes.initial_gauge_pressure_pa),
-                mass: Axis(doc.axes.mass_kg),
-                velocity: Axis(doc.axes.velocity_m_s),
-                features: k,
-                values: doc
-                    .values
-                    .into_iter()
-                    .map(|v| v.map_or(f32::NAN, |x| x as f32))
-                    .collect(),
-            },
+            map: on_grid(doc.values),
             peak_to_peak: doc.peak_to_peak,
             uncertainty: doc.uncertainty,
             generation: doc.generation,
+            parameter_derivatives,
             checksum: doc.checksum,
         })
     }

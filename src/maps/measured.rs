@@ -125,6 +125,7 @@ pub fn build_from_measurements(
         peak_to_peak: calibration,
         uncertainty: None,
         generation: Generation::Measurements { traces },
+        parameter_derivatives: Vec::new(),
         checksum: String::new(),
     };
     map.normalized().map_err(|e| BuildError(e.to_string()))

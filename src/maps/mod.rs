@@ -38,6 +38,7 @@ use crate::rig::{velocity_from_drop_height, Rig};
 use crate::solver::Tolerances;
 
 mod build;
+mod calibrated;
 mod format;
 mod measured;
 pub mod uncertainty;
@@ -46,6 +47,7 @@ pub use build::{
     build_from_simulation, build_shard, merge_parts, shard_nodes, MapPart, Shard, PART_FORMAT,
     PART_FORMAT_VERSION,
 };
+pub use calibrated::{build_calibrated, ParameterDerivative};
 pub(crate) use format::{checksum_of_value, open_envelope, round_sig, serialisation_error};
 pub use measured::build_from_measurements;
 
@@ -284,6 +286,10 @@ pub enum Generation {
         settings: SimulationSpec,
         /// Version of impactometer that built it.
         built_by: String,
+        /// The covariance of the calibration the rig (and chain) was fitted by, when the map
+        /// was built for a calibrated rig (`calibrate --build-maps`); absent otherwise.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        calibration: Option<crate::identify::chain::CalibrationCovariance>,
     },
     /// From labelled measured traces.
     Measurements {
@@ -312,6 +318,10 @@ pub struct MapFile {
     pub uncertainty: Option<UncertaintyCalibration>,
     /// Provenance.
     pub generation: Generation,
+    /// Per fitted parameter of the calibration in the provenance (gains excepted), the
+    /// features' derivative with respect to ln(parameter) on the map's grid; empty for a map
+    /// of an uncalibrated rig.
+    pub parameter_derivatives: Vec<ParameterDerivative>,
     /// The file's checksum.
     pub checksum: String,
 }
@@ -325,6 +335,14 @@ impl MapFile {
                 settings.chain.as_deref().copied().unwrap_or_default()
             }
             Generation::Measurements { .. } => Default::default(),
+        }
+    }
+
+    /// The calibration covariance of the map's rig, when it was built for a calibrated one.
+    pub fn calibration(&self) -> Option<&crate::identify::chain::CalibrationCovariance> {
+        match &self.generation {
+            Generation::Simulation { calibration, .. } => calibration.as_ref(),
+            Generation::Measurements { .. } => None,
         }
     }
 }

@@ -477,12 +477,7 @@ impl Service {
                 id.chain = Some(report);
             }
             id.warnings.extend(hum_warning.clone());
-            identify::chain::budget::add_sensitivities(
-                &mut id,
-                &opts.chain,
-                &map.map,
-                &map.features,
-            );
+            Self::attach_budget(&mut id, map, &opts.chain);
             id
         });
         // A trace that cannot be identified while it hums says so too.
@@ -490,6 +485,46 @@ impl Service {
             Some(w) => identify::chain::with_hum(e, w),
             None => e,
         })
+    }
+
+    /// The answer's uncertainty budget (`identify::chain::budget`): the map's calibration
+    /// factor for this answer (the anytime estimate's for its bins), the declared chain, and
+    /// the calibration covariance of the map's rig for a batch answer.
+    fn attach_budget(id: &mut Identification, map: &MapFile, chain: &identify::chain::Chain) {
+        let factor = map
+            .uncertainty
+            .as_ref()
+            .and_then(|u| match (&id.decision, id.feature_set) {
+                (Some(d), _) => Some(u.anytime_factor(d.bins)),
+                (None, Some(set)) => Some(u.set_factor(set)),
+                _ => None,
+            });
+        let calibration = map
+            .calibration()
+            .filter(|_| id.decision.is_none())
+            .map(|c| {
+                let maps = c
+                    .parameters
+                    .iter()
+                    .map(|p| {
+                        map.parameter_derivatives
+                            .iter()
+                            .find(|d| d.path == p.path)
+                            .map(|d| &d.map)
+                    })
+                    .collect();
+                (c, maps)
+            });
+        identify::chain::budget::attach(
+            id,
+            &identify::chain::budget::BudgetInput {
+                chain,
+                map: &map.map,
+                features: &map.features,
+                factor,
+                calibration,
+            },
+        );
     }
 
     /// [`Service::recommend`] for the mass and velocity of `joint` (the identification's own,

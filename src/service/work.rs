@@ -314,18 +314,16 @@ impl Service {
                 self.limits.max_build_memory_bytes >> 20
             )));
         }
-        let map = maps::build_from_simulation(
-            id,
-            &format!(
-                "built by simulation of a rig calibrated on {} labelled drops (reduced chi-square {:.3})",
-                report.drops.len(),
-                report.reduced_chi_square
-            ),
-            &rig,
-            &FeatureConfig::default(),
-            &spec,
-            || {},
-        )
+        let description = format!(
+            "built by simulation of a rig calibrated on {} labelled drops (reduced chi-square {:.3})",
+            report.drops.len(),
+            report.reduced_chi_square
+        );
+        let cfg = FeatureConfig::default();
+        let map = match calibration_covariance(&report) {
+            Some(c) => maps::build_calibrated(id, &description, &rig, &cfg, &spec, &c, || {}),
+            None => maps::build_from_simulation(id, &description, &rig, &cfg, &spec, || {}),
+        }
         .map_err(|e| ServiceError::build(e.0))?;
         let sm = StrategyMap::build(
             id,
@@ -337,4 +335,49 @@ impl Service {
         .map_err(ServiceError::build)?;
         Ok((report, Some((map, sm))))
     }
+}
+
+/// The covariance of a calibration's fitted fields that have a 1-sigma (those the drops did
+/// not depend on have none and are left out), as its map carries it; `None` without any.
+pub fn calibration_covariance(
+    report: &CalibrationReport,
+) -> Option<crate::identify::chain::CalibrationCovariance> {
+    let keep: Vec<usize> = (0..report.parameters.len())
+        .filter(|&j| {
+            let p = &report.parameters[j];
+            p.sigma.is_some_and(|s| s.is_finite()) && p.value > 0.0
+        })
+        .collect();
+    if keep.is_empty() {
+        return None;
+    }
+    let parameters = keep
+        .iter()
+        .map(|&j| {
+            let p = &report.parameters[j];
+            crate::identify::chain::CalibratedField {
+                path: p.path.clone(),
+                value: p.value,
+                sigma: p.sigma.unwrap_or(0.0),
+            }
+        })
+        .collect();
+    let correlation = keep
+        .iter()
+        .map(|&i| {
+            keep.iter()
+                .map(|&j| {
+                    let c = report.correlation.get(i).and_then(|r| r.get(j)).copied();
+                    c.filter(|c| c.is_finite())
+                        .unwrap_or(if i == j { 1.0 } else { 0.0 })
+                        .clamp(-1.0, 1.0)
+                })
+                .collect()
+        })
+        .collect();
+    Some(crate::identify::chain::CalibrationCovariance {
+        parameters,
+        correlation,
+        drops: report.drops.len(),
+    })
 }

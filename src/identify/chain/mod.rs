@@ -38,7 +38,7 @@ use crate::signal::hum::{self, Harmonic, HumFit};
 
 pub mod budget;
 mod declared;
-pub use budget::{Budget, BudgetTerm};
+pub use budget::{Budget, BudgetTerm, CalibratedField, CalibrationCovariance};
 pub use declared::{Chain, Channel, ChannelChain, Daq};
 
 /// What the identification removed and how it weighted the noise, as the answer reports it.
