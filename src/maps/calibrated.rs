@@ -3,12 +3,14 @@
 //! that each answer from the map propagates the calibration's uncertainty cheaply
 //! ([`crate::identify::chain::budget`]: one interpolation and a 2 x 2 solve per parameter).
 //!
-//! The derivative of node n's features Y_n with respect to theta = ln p is a forward
-//! difference of the map's own simulation, (Y_n(p (1 + h)) - Y_n(p)) / ln(1 + h), with the step
-//! h the parameter's own relative 1-sigma clamped to [0.5%, 20%]: the secant over the range
-//! the calibration leaves open, and far above the integrator's error control. A channel's gain
-//! needs none (its derivative is Y itself). Building the map then costs one more simulation of
-//! the grid per fitted rig or chain-dynamics parameter (docs/calibration.md has the figures).
+//! The derivative of node n's features Y_n with respect to theta = ln p is a central
+//! difference of the map's own simulation, (Y_n(p (1 + h)) - Y_n(p (1 - h))) / ln((1 + h) /
+//! (1 - h)), with the step h the parameter's own relative 1-sigma clamped to [0.5%, 20%]: the
+//! secant over the range the calibration leaves open (the features bend over it: the tangent,
+//! or a forward difference, overstated the mass's spread by 20-30% on the test's rig), and far
+//! above the integrator's error control. A channel's gain needs none (its derivative is Y
+//! itself). Building the map then costs two more simulations of the grid per fitted rig or
+//! chain-dynamics parameter (docs/calibration.md has the figures).
 
 use serde::{Deserialize, Serialize};
 
@@ -95,16 +97,20 @@ pub fn build_calibrated<P: Fn() + Sync>(
     let base = build_from_simulation(id, description, rig, cfg, spec, &progress)?;
     for p in calibration.parameters.iter().filter(|p| !is_gain(&p.path)) {
         let h = step_for(p.sigma / p.value);
-        let (r, s) = perturbed(rig, spec, &p.path, h)?;
-        validate_build(&r, cfg, &s)
-            .map_err(|e| BuildError(format!("{} scaled by {}: {}", p.path, 1.0 + h, e.0)))?;
-        let values = simulate_nodes(&r, cfg, &s, &all, &progress)?;
-        let ln = (1.0 + h).ln();
-        let d: Vec<f32> = values
-            .into_iter()
+        let mut ends = Vec::with_capacity(2);
+        for sign in [1.0, -1.0] {
+            let (r, s) = perturbed(rig, spec, &p.path, sign * h)?;
+            validate_build(&r, cfg, &s).map_err(|e| {
+                BuildError(format!("{} scaled by {}: {}", p.path, 1.0 + sign * h, e.0))
+            })?;
+            ends.push(simulate_nodes(&r, cfg, &s, &all, &progress)?);
+        }
+        let ln = (1.0 + h).ln() - (1.0 - h).ln();
+        let d: Vec<f32> = ends[0]
+            .iter()
             .flatten()
-            .zip(&base.map.values)
-            .map(|(a, &b)| ((a - b as f64) / ln) as f32)
+            .zip(ends[1].iter().flatten())
+            .map(|(a, b)| ((a - b) / ln) as f32)
             .collect();
         derivatives.push(ParameterDerivative {
             path: p.path.clone(),

@@ -49,6 +49,7 @@ mod recording;
 mod shards;
 mod strategy;
 mod stream;
+mod uncertainty_budget;
 mod units;
 #[cfg(feature = "server")]
 mod valve;

@@ -339,9 +339,86 @@ fn calibrated(
     )
 }
 
+/// With a calibration's derivatives, the factor on the stated noise-and-map covariance that
+/// takes out of its reduced chi-square widening the residual the rig's uncertainty explains:
+/// the residual r (weighted by the features' noise sigmas) projected off the span of the
+/// fit's Jacobian and the parameters' dY/dtheta, over k - 2 - P degrees of freedom, against
+/// the widening the answer applied (r off the Jacobian alone, over k - 2). `None` when it does
+/// not apply (not a response-map batch answer, whitened, or singular).
+fn widening_ratio(id: &Identification, input: &BudgetInput) -> Option<f64> {
+    let (cal, maps) = input.calibration.as_ref()?;
+    let set = id.feature_set?;
+    let whitened = id.chain.as_ref().is_some_and(|c| c.noise.whitened);
+    if id.method != Method::ResponseMap || id.decision.is_some() || whitened {
+        return None;
+    }
+    let idx = set.indices(input.features);
+    let k = idx.len();
+    let at = Point {
+        pressure_pa: id.initial_gauge_pressure_pa,
+        mass_kg: id.mass_kg,
+        velocity_m_s: id.velocity_m_s,
+    };
+    let eval = |m: &ResponseMap| {
+        let mut o = Sensitivity {
+            features: vec![0.0; k],
+            d_mass: vec![0.0; k],
+            d_velocity: vec![0.0; k],
+        };
+        m.eval(at, &idx, &mut o);
+        o
+    };
+    let model = eval(input.map);
+    let mut columns: Vec<Vec<f64>> = vec![model.d_mass.clone(), model.d_velocity.clone()];
+    for (j, p) in cal.parameters.iter().enumerate() {
+        match maps.get(j).copied().flatten() {
+            Some(d) => columns.push(eval(d).features),
+            None if p.path == "chain.force.sensitivity" => {
+                columns.push(idx.iter().map(|&i| id.features.values[i]).collect())
+            }
+            None => {}
+        }
+    }
+    let n = columns.len();
+    if k <= n {
+        return None;
+    }
+    let mut a = DMatrix::zeros(k, n);
+    let mut r = nalgebra::DVector::zeros(k);
+    for (j, &i) in idx.iter().enumerate() {
+        let y = id.features.values[i];
+        let sigma = id.features.sigmas[i].max(1e-4 * y.abs()).max(1e-12);
+        r[j] = (y - model.features[j]) / sigma;
+        for (c, col) in columns.iter().enumerate() {
+            a[(j, c)] = col[j] / sigma;
+        }
+    }
+    if !(r.iter().chain(a.iter()).all(|v| v.is_finite())) {
+        return None;
+    }
+    let off = |a: &DMatrix<f64>| -> Option<f64> {
+        let svd = a.clone().svd(true, true);
+        let x = svd.solve(&r, 1e-12).ok()?;
+        Some((&r - a * x).norm_squared())
+    };
+    let before = off(&a.columns(0, 2).into_owned())? / (k as f64 - 2.0).max(1.0);
+    let after = off(&a)? / (k - n) as f64;
+    Some(after.max(1.0) / before.max(1.0)).filter(|x| x.is_finite() && *x > 0.0)
+}
+
 /// Adds the chain's declared sensitivity tolerances and the map's calibration covariance to
 /// `id`'s uncertainty, and lists the budget (noise and map always; the others when present).
 pub fn attach(id: &mut Identification, input: &BudgetInput) {
+    let mut added = false;
+    if let Some(ratio) = widening_ratio(id, input).filter(|r| *r < 1.0) {
+        let (_, unc) = super::super::energy_and_uncertainty(
+            id.mass_kg,
+            id.velocity_m_s,
+            &(covariance(id) * ratio),
+        );
+        id.uncertainty = unc;
+        added = true;
+    }
     let mut terms = noise_and_map(id, input.factor);
     let mut cov = covariance(id);
     let (rig, chain, fitted_gain) = calibrated(id, input);
@@ -363,7 +440,6 @@ pub fn attach(id: &mut Identification, input: &BudgetInput) {
         }
         _ => {}
     }
-    let mut added = false;
     for (source, channel, sigma, s) in parts {
         if sigma <= 0.0 || fitted_gain[channel] {
             continue;
