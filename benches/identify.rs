@@ -296,5 +296,81 @@ fn bench(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench);
+/// The uncertainty budget of a calibrated map (issue 22, part 6), same run: the door on a
+/// reduced map (one pressure, 6 x 6) of the reference rig with and without a calibration of two
+/// rig fields in its provenance (the rig term: one interpolation and a 2 x 2 solve per field,
+/// and the residual's projection), and the two maps' build.
+fn budget(c: &mut Criterion) {
+    use impactometer::identify::chain::{CalibratedField, CalibrationCovariance};
+    use impactometer::rig::velocity_from_drop_height;
+    use impactometer::service::{IdentifyOptions, Limits, Service};
+    let rig = Rig::default();
+    let spec = SimulationSpec {
+        pressure_nodes_pa: vec![150_000.0],
+        mass_kg: Range {
+            min: 20.0,
+            max: 40.0,
+            count: 6,
+        },
+        velocity_m_s: Range {
+            min: velocity_from_drop_height(0.1),
+            max: velocity_from_drop_height(0.3),
+            count: 6,
+        },
+        ..SimulationSpec::reference(&rig)
+    };
+    let cal = CalibrationCovariance {
+        parameters: vec![
+            CalibratedField {
+                path: "contact.stiffness_n_m".into(),
+                value: rig.contact.stiffness_n_m,
+                sigma: 0.03 * rig.contact.stiffness_n_m,
+            },
+            CalibratedField {
+                path: "piston_mass_kg".into(),
+                value: rig.piston_mass_kg,
+                sigma: 0.03 * rig.piston_mass_kg,
+            },
+        ],
+        correlation: vec![vec![1.0, 0.5], vec![0.5, 1.0]],
+        drops: 12,
+    };
+    let cfg = Default::default();
+    let plain = maps::build_from_simulation("plain", "b", &rig, &cfg, &spec, || {}).expect("map");
+    let calibrated =
+        maps::build_calibrated("calibrated", "b", &rig, &cfg, &spec, &cal, || {}).expect("map");
+    let imp = Impact {
+        pressure_pa: 150_000.0,
+        mass_kg: 31.7,
+        velocity_m_s: 2.0,
+    };
+    let trace = measure(&rig, &imp, &Measurement::default(), 3).expect("trace");
+    let mut g = c.benchmark_group("budget");
+    for (name, m) in [
+        ("door_plain_map", plain),
+        ("door_calibrated_map", calibrated),
+    ] {
+        let service = Service::new(vec![m], None, Limits::local());
+        let opts = IdentifyOptions::default();
+        let out = service.identify(&trace, &opts).expect("identifies");
+        assert!(out.identification.budget.is_some());
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                service
+                    .identify(black_box(&trace), &opts)
+                    .expect("identifies")
+            })
+        });
+    }
+    g.sample_size(10);
+    g.bench_function("build_36_nodes_plain", |b| {
+        b.iter(|| maps::build_from_simulation("b", "b", &rig, &cfg, &spec, || {}).expect("builds"))
+    });
+    g.bench_function("build_36_nodes_calibrated_2_fields", |b| {
+        b.iter(|| maps::build_calibrated("b", "b", &rig, &cfg, &spec, &cal, || {}).expect("builds"))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench, budget);
 criterion_main!(benches);

@@ -494,6 +494,7 @@ function renderIdentification(r) {
     : "± one standard deviation (1σ), from the features' sensitivity and the measured noise, scaled by the map's calibration on held-out impacts (the 2σ interval holds the truth in about 95% of impacts).";
 
   renderAnalysis(r.analysis);
+  renderBudget(r);
 
   const facts = $("fit-facts");
   facts.textContent = "";
@@ -548,6 +549,46 @@ function renderIdentification(r) {
   bp.textContent = words.length ? words.join(" ") : "Inside the map's range in both mass and velocity.";
   bp.className = words.length ? "boundary-flag" : "boundary-ok";
   bp.dataset.flags = Object.entries(r.boundary).filter(([, v]) => v).map(([k]) => k).join(" ");
+}
+
+// The uncertainty budget of the answer (GUM-style: uncorrelated components added in
+// quadrature, the total the stated 1σ), beside the estimate.
+const BUDGET_SOURCES = {
+  noise: "Noise (the features' measured noise through the fit)",
+  map: "Map (interpolation, from its calibration on held-out impacts)",
+  force_sensitivity: "Chain: force sensitivity (declared tolerance)",
+  acceleration_sensitivity: "Chain: acceleration sensitivity (declared tolerance)",
+  chain: "Chain (the calibration's fitted chain fields)",
+  rig: "Rig (the calibration's fitted rig fields)",
+  total: "Total (the stated 1σ)",
+};
+
+function renderBudget(r) {
+  const body = $("budget-table").querySelector("tbody");
+  body.textContent = "";
+  const b = r.budget;
+  const rows = b ? [...b.terms, b.total] : [{ source: "total", mass_kg: r.uncertainty.mass_kg, velocity_m_s: r.uncertainty.velocity_m_s }];
+  const dm = decimalsForSigma(r.uncertainty.mass_kg, 2) + 1, dv = decimalsForSigma(r.uncertainty.velocity_m_s, 3) + 1;
+  for (const t of rows) {
+    const tr = document.createElement("tr");
+    tr.dataset.source = t.source;
+    if (t.source === "total") tr.className = "total";
+    const th = document.createElement("th");
+    th.scope = "row";
+    th.textContent = BUDGET_SOURCES[t.source] || t.source;
+    tr.appendChild(th);
+    for (const [v, d] of [[t.mass_kg, dm], [t.velocity_m_s, dv]]) {
+      const td = document.createElement("td");
+      td.className = "num";
+      td.textContent = Number.isFinite(v) ? v.toFixed(d) : "–";
+      td.dataset.value = String(v);
+      tr.appendChild(td);
+    }
+    body.appendChild(tr);
+  }
+  $("budget-note").textContent = b
+    ? "Each row one source of error, as a 1σ on the estimate; the total is their quadrature sum (correlated terms between mass and velocity are kept in the drop height and energy)."
+    : "This answer lists no budget: its 1σ is the total.";
 }
 
 // The instrumented-impact analysis of the answer (absent when the request opted out).

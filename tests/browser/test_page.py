@@ -224,6 +224,19 @@ class Suite:
         check(len(shown) >= 8, "analysis rows %r" % shown)
         for key, value in shown:
             check(value == self.expected["analysis"][key]["value"], "analysis %s %r, API %r" % (key, value, self.expected["analysis"][key]))
+        # the uncertainty budget beside the estimate: the answer's terms, then its total
+        rows = p.eval_on_selector_all(
+            "#budget-table tbody tr",
+            "rs => rs.map(r => [r.dataset.source, ...[...r.querySelectorAll('td')].map(d => Number(d.dataset.value))])")
+        budget = self.expected.get("budget")
+        check(budget is not None, "the answer has no budget: %r" % sorted(self.expected))
+        want = [[t["source"], t["mass_kg"], t["velocity_m_s"]] for t in budget["terms"] + [budget["total"]]]
+        check(rows == want, "budget rows %r, API %r" % (rows, want))
+        check(rows[-1][0] == "total" and rows[-1][1] == self.expected["uncertainty"]["mass_kg"],
+              "budget total %r, uncertainty %r" % (rows[-1], self.expected["uncertainty"]))
+        q = math.sqrt(sum(r[1] ** 2 for r in rows[:-1]))
+        check(abs(q / rows[-1][1] - 1) < 1e-9, "the terms %r do not add in quadrature to the total" % rows)
+        check(p.is_visible("#budget-table"), "the budget table is not shown")
 
     # 3
     def test_trace_plot_drawn(self):

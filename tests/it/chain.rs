@@ -494,7 +494,7 @@ fn an_undeclared_slip_within_the_declared_tolerance_is_covered() {
     let id = service.identify(&t, &opts).unwrap().identification;
     let b = id.budget.expect("a budget with a declared tolerance");
     let names: Vec<&str> = b.terms.iter().map(|t| t.source.as_str()).collect();
-    assert_eq!(names, ["noise", "force_sensitivity"]);
+    assert_eq!(names, ["noise", "map", "force_sensitivity"]);
     let q = |f: fn(&impactometer::identify::chain::BudgetTerm) -> f64| {
         b.terms.iter().map(|t| f(t).powi(2)).sum::<f64>().sqrt()
     };
@@ -502,12 +502,23 @@ fn an_undeclared_slip_within_the_declared_tolerance_is_covered() {
     assert!((q(|t| t.velocity_m_s) / b.total.velocity_m_s - 1.0).abs() < 1e-9);
     assert_eq!(b.total.mass_kg, id.uncertainty.mass_kg);
     // A 2% gain moves the mass by about 2% or more: the term is not negligible.
-    assert!(b.terms[1].mass_kg > 0.01 * id.mass_kg, "{b:?}");
+    assert!(b.terms[2].mass_kg > 0.01 * id.mass_kg, "{b:?}");
     let plain = service
         .identify(&t, &IdentifyOptions::default())
         .unwrap()
         .identification;
-    assert!(plain.budget.is_none());
+    // Without a tolerance the budget splits the same stated sigma into noise and map.
+    let b = plain.budget.expect("a budget");
+    let names: Vec<&str> = b.terms.iter().map(|t| t.source.as_str()).collect();
+    assert_eq!(names, ["noise", "map"]);
+    assert_eq!(b.total.mass_kg, plain.uncertainty.mass_kg);
+    let q = b
+        .terms
+        .iter()
+        .map(|t| t.mass_kg.powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!((q / b.total.mass_kg - 1.0).abs() < 1e-9, "{b:?}");
 }
 
 #[test]
