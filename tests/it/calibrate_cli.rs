@@ -119,6 +119,32 @@ fn calibrate_builds_the_lab_maps_and_identify_then_recommends_from_them() {
     }
     assert!(maps.join("lab.json").exists() && maps.join("strategies/lab.json").exists());
     assert!(maps.join("strategies/lab-act-7_5ms.json").exists());
+    // The lab map carries the calibration's covariance and a derivative per fitted field.
+    let lab: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(maps.join("lab.json")).unwrap()).unwrap();
+    let cal = &lab["generation"]["calibration"];
+    let paths: Vec<&str> = cal["parameters"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["path"].as_str().unwrap())
+        .collect();
+    let fitted: Vec<&str> = report["parameters"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|p| p["sigma"].is_number())
+        .map(|p| p["path"].as_str().unwrap())
+        .collect();
+    assert_eq!(paths, fitted, "{cal}");
+    assert_eq!(cal["correlation"].as_array().unwrap().len(), paths.len());
+    let derived: Vec<&str> = lab["parameter_derivatives"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d["path"].as_str().unwrap())
+        .collect();
+    assert_eq!(derived, paths);
 
     // An unlabelled drop of the lab's rig, identified with the lab map: mass and velocity
     // close, the fit good, and a valve strategy recommended from the lab's strategy map.
@@ -145,6 +171,14 @@ fn calibrate_builds_the_lab_maps_and_identify_then_recommends_from_them() {
     assert!(rel(v["mass_kg"].as_f64().unwrap(), 33.0) < 0.05, "{v}");
     assert_eq!(v["fit"]["verdict"], "good", "{v}");
     assert!(v["valve_strategy"].is_object(), "{v}");
+    // Its budget lists the calibrated rig's term.
+    let sources: Vec<&str> = v["budget"]["terms"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["source"].as_str().unwrap())
+        .collect();
+    assert_eq!(sources, ["noise", "map", "rig"], "{v}");
     assert!(
         !v["warnings"]
             .as_array()

@@ -147,6 +147,43 @@ fn a_calibrated_maps_answers_cover_drops_of_rigs_drawn_from_its_covariance() {
         .map(|d| d.path.as_str())
         .collect();
     assert_eq!(paths, ["contact.stiffness_n_m", "piston_mass_kg"]);
+    // A calibrated map whose derivatives do not match its calibration is refused by name.
+    for (edit, says) in [
+        (
+            Box::new(|d: &mut serde_json::Value| {
+                d["parameter_derivatives"].as_array_mut().unwrap().pop();
+            }) as Box<dyn Fn(&mut serde_json::Value)>,
+            "parameter_derivatives",
+        ),
+        (
+            Box::new(|d: &mut serde_json::Value| {
+                d["generation"]["calibration"]["correlation"][0][1] = 1.5.into();
+            }),
+            "calibration.correlation[0][1]",
+        ),
+        (
+            Box::new(|d: &mut serde_json::Value| {
+                d["parameter_derivatives"][0]["values"]
+                    .as_array_mut()
+                    .unwrap()
+                    .pop();
+            }),
+            "parameter_derivatives[contact.stiffness_n_m].values",
+        ),
+    ] {
+        let mut doc: serde_json::Value = serde_json::from_slice(&map.to_bytes().unwrap()).unwrap();
+        edit(&mut doc);
+        // The documented canonical form: checksum "", keys sorted, compact.
+        doc["checksum"] = "".into();
+        use sha2::Digest;
+        let sum: String = sha2::Sha256::digest(serde_json::to_vec(&doc).unwrap())
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        doc["checksum"] = format!("sha256:{sum}").into();
+        let e = MapFile::from_bytes(&serde_json::to_vec(&doc).unwrap(), "edited").unwrap_err();
+        assert!(e.problem.contains(says), "{e}");
+    }
     let cal = calibration(&Rig::default());
     // The same map without its calibration: today's answer (the residual's widening only).
     let mut plain_map = map.clone();
