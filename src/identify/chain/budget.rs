@@ -127,12 +127,12 @@ impl CalibrationCovariance {
                 "calibration.correlation: accepted a {n} x {n} matrix (one row per parameter)"
             ));
         }
-        for i in 0..n {
-            for j in 0..n {
-                let ok = c[i][j].is_finite()
-                    && c[i][j].abs() <= 1.0 + 1e-9
-                    && (c[i][j] - c[j][i]).abs() <= 1e-6
-                    && (i != j || (c[i][i] - 1.0).abs() <= 1e-6);
+        for (i, row) in c.iter().enumerate() {
+            for (j, &x) in row.iter().enumerate() {
+                let ok = x.is_finite()
+                    && x.abs() <= 1.0 + 1e-9
+                    && (x - c[j][i]).abs() <= 1e-6
+                    && (i != j || (x - 1.0).abs() <= 1e-6);
                 if !ok {
                     return Err(format!(
                         "calibration.correlation[{i}][{j}]: accepted a symmetric matrix of values in [-1, 1] with 1 on the diagonal"
