@@ -345,8 +345,9 @@ pub struct Identification {
     /// noise model); absent without a chain.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub chain: Option<chain::ChainReport>,
-    /// The uncertainty budget (noise, the chain's declared sensitivity tolerances, total),
-    /// when the chain declares a tolerance.
+    /// The uncertainty budget: its components (noise, map, the chain's declared sensitivity
+    /// tolerances, a calibrated map's rig and chain) and their total, the stated uncertainty;
+    /// every answer of the door lists one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub budget: Option<chain::Budget>,
 }
