@@ -50,6 +50,8 @@ const REL_STEP: f64 = 1e-3;
 const STEP_TOLERANCE: f64 = 0.1;
 /// Gauss-Newton iterations at most per estimate.
 const MAX_ITERATIONS: usize = 6;
+/// Contact-sample shifts tried at most per estimate ([`Track::update`]).
+const MAX_CONTACT_SHIFTS: usize = 4;
 /// The factor on the fit's own sigmas: the decision comes at the first estimate whose sigmas
 /// meet the rule, when the noise has made them smallest, and the partial waveform's fit is
 /// still nonlinear in the mass; measured on the development seeds (7 and 25, 60 held-out
@@ -321,6 +323,27 @@ impl Track {
         self.lin = Some(lin);
     }
 
+    /// The normalised residuals (force, acceleration) of the first `n` samples at the
+    /// current linearisation: what a diagnosis of the fit reads.
+    pub fn residuals(&self, force: &[f64], accel: Option<&[f64]>, n: usize) -> Vec<(f64, f64)> {
+        let Some(lin) = self.lin.as_ref() else {
+            return Vec::new();
+        };
+        let th = lin.theta;
+        let n = n.min(lin.covers).min(force.len());
+        (0..n)
+            .map(|i| {
+                let tau = i as f64 / self.fs - th[2];
+                let rf = (force[i] - th[3] - row(&lin.force, lin.dt, tau).0) / self.noise_f;
+                let ra = match (lin.accel.as_ref(), accel, self.noise_a) {
+                    (Some(ch), Some(a), Some(s)) => (a[i] - th[4] - row(ch, lin.dt, tau).0) / s,
+                    _ => 0.0,
+                };
+                (rf, ra)
+            })
+            .collect()
+    }
+
     /// Adds samples `lin.used..n` to the normal equations.
     fn accumulate(&self, lin: &mut Linearisation, force: &[f64], accel: Option<&[f64]>, n: usize) {
         let n = n.min(lin.covers).min(force.len());
@@ -377,8 +400,56 @@ impl Track {
             self.accumulate(&mut lin, force, accel, n);
             self.lin = Some(lin);
         }
+        let mut out = self.gauss_newton(force, accel, n, MAX_ITERATIONS)?;
+        // The model steps at contact (the bumper's damping): the cost jumps where a sample
+        // crosses the contact instant, which the sensitivities do not see. Gauss-Newton keeps
+        // the first sample in contact; the neighbouring choices are tried by their cost.
+        for _ in 0..MAX_CONTACT_SHIFTS {
+            let here = self.cost_at(self.theta, force, accel, n);
+            let best = [-1.0, 1.0]
+                .into_iter()
+                .map(|d| {
+                    let mut th = self.theta;
+                    th[2] += d / self.fs;
+                    (th, self.cost_at(th, force, accel, n))
+                })
+                .filter(|(th, _)| th[2] >= 0.0)
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            match best {
+                Some((th, c)) if c < here => {
+                    self.theta = th;
+                    self.realign(th, force, accel, n);
+                    out = self.gauss_newton(force, accel, n, MAX_ITERATIONS)?;
+                }
+                _ => {
+                    let th = self.theta;
+                    self.realign(th, force, accel, n);
+                    break;
+                }
+            }
+        }
+        Some(out)
+    }
+
+    /// The sum of squared normalised residuals over the first `n` samples at the contact
+    /// instant and offsets of `theta` (the linearisation's M1, V0); the linearisation is left
+    /// realigned there.
+    fn cost_at(&mut self, theta: [f64; 5], force: &[f64], accel: Option<&[f64]>, n: usize) -> f64 {
+        self.realign(theta, force, accel, n);
+        self.lin.as_ref().map_or(f64::INFINITY, |l| l.rr)
+    }
+
+    /// Up to `iterations` Gauss-Newton steps from the current linearisation, the first sample
+    /// in contact kept; the last estimate.
+    fn gauss_newton(
+        &mut self,
+        force: &[f64],
+        accel: Option<&[f64]>,
+        n: usize,
+        iterations: usize,
+    ) -> Option<TrackEstimate> {
         let mut out = None;
-        for it in 0..MAX_ITERATIONS {
+        for it in 0..iterations {
             let lin = self.lin.as_ref()?;
             let mut a = lin.a;
             if lin.accel.is_none() {
@@ -397,12 +468,16 @@ impl Track {
             if !next.iter().all(|x| x.is_finite()) {
                 return None;
             }
-            // Not before the baseline's end, not after the trigger's sample.
-            next[2] = next[2].max(0.0);
+            // The same first sample in contact: (k - 1, k] samples for the first sample k.
+            let k = (th[2] * self.fs).ceil();
+            next[2] = next[2]
+                .clamp((k - 1.0 + 1e-6) / self.fs, k / self.fs)
+                .max(0.0);
             let rows = lin.used * if lin.accel.is_some() { 2 } else { 1 };
             let chi2 =
                 (lin.rr - lin.b.dot(&delta)).max(0.0) / (rows.saturating_sub(5).max(1)) as f64;
-            let k = SIGMA_FACTOR;
+            // Sigmas that follow the residual: widened when the fit is worse than the noise.
+            let k = SIGMA_FACTOR * chi2.max(1.0).sqrt();
             let (sm, sv) = (cov[(0, 0)].sqrt(), cov[(1, 1)].sqrt());
             let moved_little = (next[0] - th[0]).abs() <= STEP_TOLERANCE * sm
                 && (next[1] - th[1]).abs() <= STEP_TOLERANCE * sv;
@@ -418,7 +493,7 @@ impl Track {
                 reduced_chi_square: chi2,
             });
             self.theta = next;
-            if small || it + 1 == MAX_ITERATIONS {
+            if small || it + 1 == iterations {
                 break;
             }
             if moved_little {

@@ -420,3 +420,148 @@ async fn a_decision_without_the_tolerances_is_the_windows_end_and_says_so() {
     }
     drop(srv.stop);
 }
+
+/// The waveform track of one impact (SEED, NOISE, K) estimate by estimate, free and with
+/// (M1, V0) pinned at the truth: the estimates, their reduced chi-square and the simulations.
+#[test]
+#[ignore = "figures on demand: SEED=9001 K=18 cargo test --test it waveform_track_path -- --ignored --nocapture"]
+fn waveform_track_path() {
+    use impactometer::identify::anytime::{instants_of, Estimator};
+    use impactometer::identify::features::trigger_index;
+    use impactometer::identify::track::Track;
+    use impactometer::validation::{default_impacts, measure, Measurement};
+    let m = map();
+    let env = |k: &str, d: f64| {
+        std::env::var(k)
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(d)
+    };
+    let (seed, noise, k) = (
+        env("SEED", 9001.0) as u64,
+        env("NOISE", 0.01),
+        env("K", 0.0) as usize,
+    );
+    let meas = Measurement {
+        force_noise: noise,
+        acceleration_noise: noise,
+        seed,
+        ..Measurement::default()
+    };
+    let imp = default_impacts(k + 1, seed)[k];
+    let t = measure(&m.rig, &imp, &meas, k).unwrap();
+    let fs = t.sample_rate_hz;
+    let trig = trigger_index(&t.force_n).unwrap();
+    let a = t.piston_acceleration_m_s2.as_deref();
+    let p = imp.pressure_pa;
+    let rm = &m.map;
+    let full = (
+        (rm.mass.min(), rm.mass.max()),
+        (rm.velocity.min(), rm.velocity.max()),
+    );
+    let (mt, vt) = (imp.mass_kg, imp.velocity_m_s);
+    let pinned = ((mt * 0.99999, mt * 1.00001), (vt * 0.99999, vt * 1.00001));
+    let mut free = Track::new(&m.rig, p, fs, full, &t.force_n, a, trig);
+    let mut pin = Track::new(&m.rig, p, fs, pinned, &t.force_n, a, trig);
+    println!("impact {k}: M {mt:.3} V {vt:.4} p {p:.0}");
+    for n in instants_of(Estimator::Waveform, trig, fs, &m.features)
+        .into_iter()
+        .take(60)
+    {
+        let (Some(e), Some(q)) = (free.update(&t.force_n, a, n), pin.update(&t.force_n, a, n))
+        else {
+            continue;
+        };
+        let res = free.residuals(&t.force_n, a, n);
+        let sq = |f: fn(&(f64, f64)) -> f64| res.iter().map(|r| f(r).powi(2)).sum::<f64>();
+        let (cf, ca) = (sq(|r| r.0), sq(|r| r.1));
+        let worst = (0..res.len())
+            .max_by(|&i, &j| {
+                let g = |r: &(f64, f64)| r.0.abs().max(r.1.abs());
+                g(&res[i]).total_cmp(&g(&res[j]))
+            })
+            .unwrap_or(0);
+        println!(
+            "  cost force {cf:.1} accel {ca:.1} over {} samples; worst at {worst}: {:.1} / {:.1}",
+            res.len(),
+            res.get(worst).map_or(0.0, |r| r.0),
+            res.get(worst).map_or(0.0, |r| r.1)
+        );
+        println!(
+            "  n {n:4} M {:7.3} ({:.3}) V {:.4} chi2 {:8.2} sims {:3} | at truth chi2 {:8.2} t0 {:.2}/{:.2}",
+            e.mass_kg,
+            e.mass_sigma_kg,
+            e.velocity_m_s,
+            e.reduced_chi_square,
+            free.simulations,
+            q.reduced_chi_square,
+            e.contact_s * fs,
+            q.contact_s * fs
+        );
+    }
+}
+
+/// The profile of the waveform fit's cost over the mass (SEED, NOISE, K, N: the sample
+/// count): the mass held at each value, the rest fitted, the reduced chi-square printed.
+#[test]
+#[ignore = "figures on demand: SEED=9001 K=18 N=319 cargo test --test it waveform_mass_profile -- --ignored --nocapture"]
+fn waveform_mass_profile() {
+    use impactometer::identify::anytime::{instants_of, Estimator};
+    use impactometer::identify::features::trigger_index;
+    use impactometer::identify::track::Track;
+    use impactometer::validation::{default_impacts, measure, Measurement};
+    let m = map();
+    let env = |k: &str, d: f64| {
+        std::env::var(k)
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(d)
+    };
+    let (seed, noise, k) = (
+        env("SEED", 9001.0) as u64,
+        env("NOISE", 0.01),
+        env("K", 0.0) as usize,
+    );
+    let meas = Measurement {
+        force_noise: noise,
+        acceleration_noise: noise,
+        seed,
+        ..Measurement::default()
+    };
+    let imp = default_impacts(k + 1, seed)[k];
+    let t = measure(&m.rig, &imp, &meas, k).unwrap();
+    let fs = t.sample_rate_hz;
+    let trig = trigger_index(&t.force_n).unwrap();
+    let a = t.piston_acceleration_m_s2.as_deref();
+    let upto = env("N", 300.0) as usize;
+    let rm = &m.map;
+    let vr = (rm.velocity.min(), rm.velocity.max());
+    println!("impact {k}: M {:.3} V {:.4}", imp.mass_kg, imp.velocity_m_s);
+    for j in -12..=4 {
+        let mk = imp.mass_kg * (1.0 + 0.01 * j as f64);
+        let mut tr = Track::new(
+            &m.rig,
+            imp.pressure_pa,
+            fs,
+            ((mk, mk), vr),
+            &t.force_n,
+            a,
+            trig,
+        );
+        let mut last = None;
+        for n in instants_of(Estimator::Waveform, trig, fs, &m.features) {
+            if n > upto {
+                break;
+            }
+            last = tr.update(&t.force_n, a, n).or(last);
+        }
+        if let Some(e) = last {
+            println!(
+                "  M {mk:7.3} ({j:+3}%) V {:.4} chi2 {:.5} t0 {:.3}",
+                e.velocity_m_s,
+                e.reduced_chi_square,
+                e.contact_s * fs
+            );
+        }
+    }
+}
