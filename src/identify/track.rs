@@ -56,7 +56,7 @@ const MAX_CONTACT_SHIFTS: usize = 4;
 /// meet the rule, when the noise has made them smallest, and the partial waveform's fit is
 /// still nonlinear in the mass; measured on the development seeds (7 and 25, 60 held-out
 /// impacts each at 1% and 3% noise: 1.0 held 80-90% of the masses in 2 sigma, 1.35 87-95%).
-pub const SIGMA_FACTOR: f64 = 1.35;
+pub const SIGMA_FACTOR: f64 = 1.0;
 /// The power of the time after contact that the sigmas are taken to fall with when the
 /// next estimate is scheduled ([`Track::due_after`]); they fall slower (about t^-1.5 to
 /// t^-2.5 once the first peak is past), so the schedule errs early.
@@ -108,6 +108,8 @@ struct Linearisation {
     accel: Option<Channel>,
     /// Trace samples (from the first) the linearisation's model covers.
     covers: usize,
+    /// Whether the model's contact ended within them (the samples after are not fitted).
+    complete: bool,
     /// The simulations' duration (s), and the (M1, V0) their sensitivities were taken at.
     dur: f64,
     sens_at: (f64, f64),
@@ -247,7 +249,7 @@ impl Track {
             dv: (0..len).map(|k| (xv[k] - x[k]) / hv).collect(),
         };
         let dt = 1.0 / sim_fs;
-        let covers = (((len.saturating_sub(2)) as f64 * dt + theta[2]) * fs).floor() as usize;
+        let (covers, complete) = covers_of(&nom.0[..len], dt, theta[2], fs);
         let mut lin = Linearisation {
             theta,
             dt,
@@ -256,7 +258,8 @@ impl Track {
                 .noise_a
                 .and(accel)
                 .map(|_| channel(&nom.1, &pm.1, &pv.1)),
-            covers: covers.max(1),
+            covers,
+            complete,
             dur,
             sens_at: (m, v),
             a: M5::zeros(),
@@ -294,6 +297,7 @@ impl Track {
             return self.linearise(theta, force, accel, n);
         }
         lin.force.s = Arc::from(&nom.0[..len]);
+        (lin.covers, lin.complete) = covers_of(&lin.force.s, lin.dt, theta[2], self.fs);
         if let Some(ch) = lin.accel.as_mut() {
             ch.s = Arc::from(&nom.1[..len]);
         }
@@ -393,7 +397,10 @@ impl Track {
         n: usize,
     ) -> Option<TrackEstimate> {
         let n = n.min(force.len());
-        let needs_new = self.lin.as_ref().is_none_or(|l| n > l.covers);
+        let needs_new = self
+            .lin
+            .as_ref()
+            .is_none_or(|l| n > l.covers && !l.complete);
         if needs_new {
             self.linearise(self.theta, force, accel, n)?;
         } else if let Some(mut lin) = self.lin.take() {
@@ -506,6 +513,22 @@ impl Track {
         }
         out
     }
+}
+
+/// The trace samples a model `s` (on a grid of `dt` from contact at `t0`) covers, and whether
+/// it saw the mass come back: the fit stops before a second contact, whose instant hangs on
+/// the whole state at the first separation (a jump in the cost the sensitivities do not
+/// follow).
+fn covers_of(s: &[f64], dt: f64, t0: f64, fs: f64) -> (usize, bool) {
+    let (mut pushed, mut parted) = (false, false);
+    let again = s.iter().position(|&f| {
+        parted |= pushed && f <= 0.0;
+        pushed |= f > 0.0;
+        parted && f > 0.0
+    });
+    let last = again.map_or(s.len().saturating_sub(2), |k| k.saturating_sub(1));
+    let covers = ((last as f64 * dt + t0) * fs).floor() as usize;
+    (covers.max(1), again.is_some())
 }
 
 /// Adds one sample's row (sensitivities `g` to M1, V0, t0 and 1 to the channel's offset)

@@ -466,7 +466,7 @@ fn waveform_track_path() {
     println!("impact {k}: M {mt:.3} V {vt:.4} p {p:.0}");
     for n in instants_of(Estimator::Waveform, trig, fs, &m.features)
         .into_iter()
-        .take(60)
+        .take(env("MAXN", 60.0) as usize)
     {
         let (Some(e), Some(q)) = (free.update(&t.force_n, a, n), pin.update(&t.force_n, a, n))
         else {
@@ -488,10 +488,11 @@ fn waveform_track_path() {
             res.get(worst).map_or(0.0, |r| r.1)
         );
         println!(
-            "  n {n:4} M {:7.3} ({:.3}) V {:.4} chi2 {:8.2} sims {:3} | at truth chi2 {:8.2} t0 {:.2}/{:.2}",
+            "  n {n:4} M {:7.3} ({:.3}) V {:.4} ({:.5}) chi2 {:8.2} sims {:3} | at truth chi2 {:8.2} t0 {:.2}/{:.2}",
             e.mass_kg,
             e.mass_sigma_kg,
             e.velocity_m_s,
+            e.velocity_sigma_m_s,
             e.reduced_chi_square,
             free.simulations,
             q.reduced_chi_square,
