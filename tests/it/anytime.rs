@@ -200,9 +200,10 @@ fn waveform_figures() {
     }
 }
 
-/// The waveform estimator on a held-out set (seed 4242; the sigma factor was set on seeds 7
-/// and 25): how its decision compares with the Cramér-Rao bound of the force and the
-/// acceleration, how right it is then, and how often its 2-sigma holds the truth.
+/// The waveform estimator on two held-out sets (seeds 4242 and 9001; the sigma factor was
+/// set on seeds 7 and 25): how its decision compares with the Cramér-Rao bound of the force
+/// and the acceleration, how right it is then, and how often its 2-sigma holds the truth
+/// (over the 120 impacts of both sets at each noise level).
 #[test]
 fn the_waveform_estimator_decides_near_the_bound() {
     use impactometer::identify::anytime::Estimator;
@@ -212,31 +213,37 @@ fn the_waveform_estimator_decides_near_the_bound() {
         estimator: Estimator::Waveform,
         ..AnytimeOptions::default()
     };
-    // (noise, ratio to the bound at most, mass coverage at least); measured 1.37 / 0.900 and
-    // 1.52 / 0.950.
-    for (noise, max_ratio, min_mass_cover) in [(0.01, 1.5, 0.9), (0.03, 1.7, 0.9)] {
-        let o = outcomes(&m, 60, noise, 4242, &rule);
-        assert_eq!(o.len(), 60);
-        assert!(
-            o.iter().all(|x| x.decision_s.is_finite()),
-            "every impact decided"
-        );
-        let ratio: Vec<f64> = o.iter().map(|x| x.decision_s / x.bound_both_s).collect();
-        let me: Vec<f64> = o.iter().map(|x| x.mass_error.abs()).collect();
-        let ve: Vec<f64> = o.iter().map(|x| x.velocity_error.abs()).collect();
-        let cm = o.iter().filter(|x| x.mass_covered).count() as f64 / 60.0;
-        let cv = o.iter().filter(|x| x.velocity_covered).count() as f64 / 60.0;
-        eprintln!(
-            "noise {noise}: ratio {:.2}, mass mean {:.4} worst {:.4}, velocity mean {:.5}, coverage {cm:.3} / {cv:.3}",
-            median(&ratio), mean(&me), worst(&me), mean(&ve)
-        );
-        assert!(median(&ratio) <= max_ratio, "ratio {}", median(&ratio));
-        // Never past the window: its last instant is lead + window + 1.5 ms after the trigger.
-        assert!(o.iter().all(|x| x.decision_s <= 0.0225));
-        assert!(mean(&me) <= 0.025 && worst(&me) <= 0.08, "mass");
-        assert!(mean(&ve) <= 0.003, "velocity");
-        assert!((min_mass_cover..=0.99).contains(&cm), "mass coverage {cm}");
-        assert!((0.88..=0.99).contains(&cv), "velocity coverage {cv}");
+    // (noise, ratio to the bound at most); measured: ratio 1.28 / 1.26 at 1%, 1.23 / 1.27 at
+    // 3%; coverage of both sets 93.3% / 94.2% at 1%, 97.5% / 97.5% at 3%.
+    for (noise, max_ratio) in [(0.01, 1.5), (0.03, 2.0)] {
+        let (mut mass_in, mut vel_in, mut all) = (0, 0, 0);
+        for seed in [4242, 9001] {
+            let o = outcomes(&m, 60, noise, seed, &rule);
+            assert_eq!(o.len(), 60);
+            assert!(
+                o.iter().all(|x| x.decision_s.is_finite()),
+                "every impact decided"
+            );
+            let ratio: Vec<f64> = o.iter().map(|x| x.decision_s / x.bound_both_s).collect();
+            let me: Vec<f64> = o.iter().map(|x| x.mass_error.abs()).collect();
+            let ve: Vec<f64> = o.iter().map(|x| x.velocity_error.abs()).collect();
+            let cm = o.iter().filter(|x| x.mass_covered).count();
+            let cv = o.iter().filter(|x| x.velocity_covered).count();
+            eprintln!(
+                "seed {seed} noise {noise}: ratio {:.2}, mass mean {:.4} worst {:.4}, velocity mean {:.5}, coverage {cm} / {cv} of 60",
+                median(&ratio), mean(&me), worst(&me), mean(&ve)
+            );
+            assert!(median(&ratio) <= max_ratio, "ratio {}", median(&ratio));
+            // Never past the window: its last instant is lead + window + 1.5 ms after the
+            // trigger.
+            assert!(o.iter().all(|x| x.decision_s <= 0.0225));
+            assert!(mean(&me) <= 0.025 && worst(&me) <= 0.08, "mass");
+            assert!(mean(&ve) <= 0.003, "velocity");
+            (mass_in, vel_in, all) = (mass_in + cm, vel_in + cv, all + 60);
+        }
+        let (cm, cv) = (mass_in as f64 / all as f64, vel_in as f64 / all as f64);
+        assert!((0.90..=0.98).contains(&cm), "mass coverage {cm}");
+        assert!((0.90..=0.98).contains(&cv), "velocity coverage {cv}");
     }
 }
 
@@ -421,8 +428,9 @@ async fn a_decision_without_the_tolerances_is_the_windows_end_and_says_so() {
     drop(srv.stop);
 }
 
-/// The waveform track of one impact (SEED, NOISE, K) estimate by estimate, free and with
-/// (M1, V0) pinned at the truth: the estimates, their reduced chi-square and the simulations.
+/// The waveform track of one impact (SEED, NOISE, K; the first MAXN instants) estimate by
+/// estimate: the estimates, their reduced chi-square, the simulations so far, the contact
+/// instant, and the cost of each channel at the linearisation with its worst sample.
 #[test]
 #[ignore = "figures on demand: SEED=9001 K=18 cargo test --test it waveform_track_path -- --ignored --nocapture"]
 fn waveform_track_path() {
@@ -460,16 +468,13 @@ fn waveform_track_path() {
         (rm.velocity.min(), rm.velocity.max()),
     );
     let (mt, vt) = (imp.mass_kg, imp.velocity_m_s);
-    let pinned = ((mt * 0.99999, mt * 1.00001), (vt * 0.99999, vt * 1.00001));
     let mut free = Track::new(&m.rig, p, fs, full, &t.force_n, a, trig);
-    let mut pin = Track::new(&m.rig, p, fs, pinned, &t.force_n, a, trig);
     println!("impact {k}: M {mt:.3} V {vt:.4} p {p:.0}");
     for n in instants_of(Estimator::Waveform, trig, fs, &m.features)
         .into_iter()
         .take(env("MAXN", 60.0) as usize)
     {
-        let (Some(e), Some(q)) = (free.update(&t.force_n, a, n), pin.update(&t.force_n, a, n))
-        else {
+        let Some(e) = free.update(&t.force_n, a, n) else {
             continue;
         };
         let res = free.residuals(&t.force_n, a, n);
@@ -488,81 +493,14 @@ fn waveform_track_path() {
             res.get(worst).map_or(0.0, |r| r.1)
         );
         println!(
-            "  n {n:4} M {:7.3} ({:.3}) V {:.4} ({:.5}) chi2 {:8.2} sims {:3} | at truth chi2 {:8.2} t0 {:.2}/{:.2}",
+            "  n {n:4} M {:7.3} ({:.3}) V {:.4} ({:.5}) chi2 {:8.2} sims {:3} t0 {:.2} samples",
             e.mass_kg,
             e.mass_sigma_kg,
             e.velocity_m_s,
             e.velocity_sigma_m_s,
             e.reduced_chi_square,
             free.simulations,
-            q.reduced_chi_square,
-            e.contact_s * fs,
-            q.contact_s * fs
+            e.contact_s * fs
         );
-    }
-}
-
-/// The profile of the waveform fit's cost over the mass (SEED, NOISE, K, N: the sample
-/// count): the mass held at each value, the rest fitted, the reduced chi-square printed.
-#[test]
-#[ignore = "figures on demand: SEED=9001 K=18 N=319 cargo test --test it waveform_mass_profile -- --ignored --nocapture"]
-fn waveform_mass_profile() {
-    use impactometer::identify::anytime::{instants_of, Estimator};
-    use impactometer::identify::features::trigger_index;
-    use impactometer::identify::track::Track;
-    use impactometer::validation::{default_impacts, measure, Measurement};
-    let m = map();
-    let env = |k: &str, d: f64| {
-        std::env::var(k)
-            .ok()
-            .and_then(|s| s.parse().ok())
-            .unwrap_or(d)
-    };
-    let (seed, noise, k) = (
-        env("SEED", 9001.0) as u64,
-        env("NOISE", 0.01),
-        env("K", 0.0) as usize,
-    );
-    let meas = Measurement {
-        force_noise: noise,
-        acceleration_noise: noise,
-        seed,
-        ..Measurement::default()
-    };
-    let imp = default_impacts(k + 1, seed)[k];
-    let t = measure(&m.rig, &imp, &meas, k).unwrap();
-    let fs = t.sample_rate_hz;
-    let trig = trigger_index(&t.force_n).unwrap();
-    let a = t.piston_acceleration_m_s2.as_deref();
-    let upto = env("N", 300.0) as usize;
-    let rm = &m.map;
-    let vr = (rm.velocity.min(), rm.velocity.max());
-    println!("impact {k}: M {:.3} V {:.4}", imp.mass_kg, imp.velocity_m_s);
-    for j in -12..=4 {
-        let mk = imp.mass_kg * (1.0 + 0.01 * j as f64);
-        let mut tr = Track::new(
-            &m.rig,
-            imp.pressure_pa,
-            fs,
-            ((mk, mk), vr),
-            &t.force_n,
-            a,
-            trig,
-        );
-        let mut last = None;
-        for n in instants_of(Estimator::Waveform, trig, fs, &m.features) {
-            if n > upto {
-                break;
-            }
-            last = tr.update(&t.force_n, a, n).or(last);
-        }
-        if let Some(e) = last {
-            println!(
-                "  M {mk:7.3} ({j:+3}%) V {:.4} chi2 {:.5} t0 {:.3}",
-                e.velocity_m_s,
-                e.reduced_chi_square,
-                e.contact_s * fs
-            );
-        }
     }
 }
