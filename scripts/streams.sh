@@ -3,6 +3,7 @@
 # 2-core machine without falling behind real time).
 #
 #   bash scripts/streams.sh [STREAMS] [SECONDS]
+#   ESTIMATOR=waveform bash scripts/streams.sh   # the stream's anytime estimator (default: the server's)
 #
 # Each stream replays a simulated trace (30 kg from 0.2 m, 150 kPa, 1% noise) at its real rate
 # in 10 ms binary blocks with `impactometer replay --realtime --binary`. A stream keeps up when
@@ -32,7 +33,7 @@ server=$!
 trap 'kill $server 2>/dev/null || true; rm -rf "$work"' EXIT
 sleep 1
 for i in $(seq 1 "$streams"); do
-  $bin replay "$work/trace.json" --url "ws://127.0.0.1:$port/v1/stream" --realtime --binary --block-samples 500 \
+  $bin replay "$work/trace.json" ${ESTIMATOR:+--estimator "$ESTIMATOR"} --url "ws://127.0.0.1:$port/v1/stream" --realtime --binary --block-samples 500 \
     >"$work/out.$i" 2>"$work/err.$i" &
 done
 wait $(jobs -p | grep -v "^$server$") 2>/dev/null || true

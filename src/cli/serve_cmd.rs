@@ -18,6 +18,7 @@ pub async fn replay(
     block: usize,
     realtime: bool,
     binary: bool,
+    estimator: Option<&str>,
 ) -> Result<(), String> {
     use futures_util::{SinkExt, StreamExt};
     use tokio_tungstenite::tungstenite::Message;
@@ -31,7 +32,10 @@ pub async fn replay(
     if accel.is_some() {
         channels.push("piston_acceleration_m_s2");
     }
-    let start = serde_json::json!({"sample_rate_hz": fs, "channels": channels, "initial_gauge_pressure_pa": input.initial_gauge_pressure_pa});
+    let mut start = serde_json::json!({"sample_rate_hz": fs, "channels": channels, "initial_gauge_pressure_pa": input.initial_gauge_pressure_pa});
+    if let Some(e) = estimator {
+        start["estimator"] = e.into();
+    }
     tx.send(Message::Text(start.to_string().into()))
         .await
         .map_err(|e| e.to_string())?;
@@ -535,6 +539,9 @@ pub struct ReplayArgs {
     /// Sampling rate (Hz), for a CSV without a time_s column.
     #[arg(long)]
     pub sample_rate_hz: Option<f64>,
+    /// The anytime estimator the stream's start asks for (the server's default when absent).
+    #[arg(long, value_enum)]
+    pub estimator: Option<super::identify_cmd::EstimatorArg>,
 }
 
 #[cfg(feature = "server")]
@@ -547,7 +554,12 @@ pub fn replay_command(args: ReplayArgs) -> Result<(), String> {
         binary,
         pressure_pa,
         sample_rate_hz,
+        estimator,
     } = args;
+    let estimator = estimator.map(|e| match e {
+        super::identify_cmd::EstimatorArg::Bins => "bins",
+        super::identify_cmd::EstimatorArg::Waveform => "waveform",
+    });
 
     let input = read_trace_file(&trace, sample_rate_hz, pressure_pa)?;
     if block_samples == 0 {
@@ -557,7 +569,7 @@ pub fn replay_command(args: ReplayArgs) -> Result<(), String> {
         .enable_all()
         .build()
         .map_err(|e| e.to_string())?;
-    rt.block_on(replay(input, url, block_samples, realtime, binary))
+    rt.block_on(replay(input, url, block_samples, realtime, binary, estimator))
 }
 
 #[cfg(feature = "server")]
