@@ -569,7 +569,14 @@ pub fn replay_command(args: ReplayArgs) -> Result<(), String> {
         .enable_all()
         .build()
         .map_err(|e| e.to_string())?;
-    rt.block_on(replay(input, url, block_samples, realtime, binary, estimator))
+    rt.block_on(replay(
+        input,
+        url,
+        block_samples,
+        realtime,
+        binary,
+        estimator,
+    ))
 }
 
 #[cfg(feature = "server")]
