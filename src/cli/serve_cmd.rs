@@ -9,6 +9,21 @@ pub enum LogFormat {
     Json,
 }
 
+/// The stream's start message for `input` (its channels, rate and pressure), asking for
+/// `estimator` when given.
+#[cfg(feature = "server")]
+fn start_message(input: &TraceInput, estimator: Option<&str>) -> serde_json::Value {
+    let mut channels = vec!["contact_force_n"];
+    if input.piston_acceleration_m_s2.is_some() {
+        channels.push("piston_acceleration_m_s2");
+    }
+    let mut start = serde_json::json!({"sample_rate_hz": input.sample_rate_hz, "channels": channels, "initial_gauge_pressure_pa": input.initial_gauge_pressure_pa});
+    if let Some(e) = estimator {
+        start["estimator"] = e.into();
+    }
+    start
+}
+
 /// Streams a trace as a DAQ would; its blocks go out without Nagle's delay (a small block
 /// must not wait for the last one's delayed ACK).
 #[cfg(feature = "server")]
@@ -28,14 +43,7 @@ pub async fn replay(
     let (mut tx, mut rx) = ws.split();
     let fs = input.sample_rate_hz;
     let accel = input.piston_acceleration_m_s2.clone();
-    let mut channels = vec!["contact_force_n"];
-    if accel.is_some() {
-        channels.push("piston_acceleration_m_s2");
-    }
-    let mut start = serde_json::json!({"sample_rate_hz": fs, "channels": channels, "initial_gauge_pressure_pa": input.initial_gauge_pressure_pa});
-    if let Some(e) = estimator {
-        start["estimator"] = e.into();
-    }
+    let start = start_message(&input, estimator);
     tx.send(Message::Text(start.to_string().into()))
         .await
         .map_err(|e| e.to_string())?;
