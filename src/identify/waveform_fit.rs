@@ -164,7 +164,7 @@ pub struct WaveformFit {
 }
 
 /// The force of the model struck by (m, v), sampled at `fs` for `dur` s from contact.
-fn model_force(rig: &Rig, m: f64, v: f64, fs: f64, dur: f64) -> Result<Vec<f64>, String> {
+pub(crate) fn model_force(rig: &Rig, m: f64, v: f64, fs: f64, dur: f64) -> Result<Vec<f64>, String> {
     let rec = Recording {
         duration_s: dur,
         sample_rate_hz: fs,
@@ -183,7 +183,7 @@ fn model_force(rig: &Rig, m: f64, v: f64, fs: f64, dur: f64) -> Result<Vec<f64>,
 
 /// The sampled model read at time t after contact, and its slope: the cubic through the four
 /// nearest samples (Catmull-Rom), 0 before contact.
-fn read(s: &[f64], fs: f64, t: f64) -> (f64, f64) {
+pub(crate) fn read(s: &[f64], fs: f64, t: f64) -> (f64, f64) {
     if t <= 0.0 || s.len() < 4 {
         return (0.0, 0.0);
     }

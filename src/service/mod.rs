@@ -469,11 +469,26 @@ impl Service {
         };
         let identified = identified.map(|mut id| {
             if let Some(c) = conditioned {
-                identify::chain::shift_times(&mut id, c.noise.read_from, c.input.sample_rate_hz);
                 let mut report = c.report.clone();
                 report.noise.whitened = opts.anytime.is_none()
                     && id.method == identify::Method::ResponseMap
                     && id.feature_set == Some(identify::features::FeatureSet::Waveform);
+                // The features' answer refined by the whitened fit of the samples themselves
+                // (`identify::chain::waveform`); where it cannot be made, the features' stands.
+                if report.noise.whitened {
+                    match identify::chain::waveform::apply(
+                        &mut id,
+                        input,
+                        (&map.rig, &opts.chain.dynamics()),
+                        &c.noise,
+                        &map.map,
+                        map.features.window_s,
+                    ) {
+                        Ok(w) => report.noise.waveform = Some(w),
+                        Err(e) => report.noise.waveform_skipped = Some(e),
+                    }
+                }
+                identify::chain::shift_times(&mut id, c.noise.read_from, c.input.sample_rate_hz);
                 id.chain = Some(report);
             }
             id.warnings.extend(hum_warning.clone());

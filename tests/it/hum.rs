@@ -173,8 +173,26 @@ fn run(seed: u64, n: usize) -> (Figures, Figures) {
         if let Ok(out) = service.identify(&t, &IdentifyOptions::default()) {
             before.add(imp, &out);
         }
+        std::env::set_var("HUM_TRUTH", format!("{},{}", imp.mass_kg, imp.velocity_m_s));
         match service.identify(&t, &declared) {
             Ok(out) => {
+                if std::env::var("HUM_DEBUG").is_ok() {
+                    let id = &out.identification;
+                    let c = id.chain.as_ref().unwrap();
+                    println!(
+                        "drop {k}: truth {:.3} {:.4} -> {:.3} {:.4} ({:.2}% {:.3}%) sigma {:.3} {:.4} {:?} {:?}",
+                        imp.mass_kg,
+                        imp.velocity_m_s,
+                        id.mass_kg,
+                        id.velocity_m_s,
+                        100.0 * (id.mass_kg / imp.mass_kg - 1.0),
+                        100.0 * (id.velocity_m_s / imp.velocity_m_s - 1.0),
+                        id.uncertainty.mass_kg,
+                        id.uncertainty.velocity_m_s,
+                        c.noise.waveform,
+                        c.noise.waveform_skipped
+                    );
+                }
                 let c = out
                     .identification
                     .chain

@@ -38,6 +38,7 @@ use crate::signal::hum::{self, Harmonic, HumFit};
 
 pub mod budget;
 mod declared;
+pub mod waveform;
 pub use budget::{Budget, BudgetTerm};
 pub use declared::{Chain, Channel, ChannelChain, Daq};
 
@@ -71,6 +72,14 @@ pub struct NoiseReport {
     /// Whether the features were whitened by the model (generalised least squares on the
     /// response map's waveform features, batch decision); false: the hum was removed only.
     pub whitened: bool,
+    /// The whitened waveform fit that refined the features' answer (the samples themselves
+    /// fitted with the rig's model, residual and Jacobian through the AR model's
+    /// prediction-error filter: [`waveform`]); absent when it was not made.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub waveform: Option<waveform::WaveformReport>,
+    /// Why the whitened waveform fit was not made or not used, when it was tried.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub waveform_skipped: Option<String>,
 }
 
 /// What the identification needs of the conditioning: the noise model and the hum fit.
@@ -196,6 +205,8 @@ pub fn condition(
             rms: model.variance.max(0.0).sqrt(),
             innovation_rms: model.innovation_variance.max(0.0).sqrt(),
             whitened: false,
+            waveform: None,
+            waveform_skipped: None,
         },
         notes,
     };
