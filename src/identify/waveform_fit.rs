@@ -164,7 +164,13 @@ pub struct WaveformFit {
 }
 
 /// The force of the model struck by (m, v), sampled at `fs` for `dur` s from contact.
-pub(crate) fn model_force(rig: &Rig, m: f64, v: f64, fs: f64, dur: f64) -> Result<Vec<f64>, String> {
+pub(crate) fn model_force(
+    rig: &Rig,
+    m: f64,
+    v: f64,
+    fs: f64,
+    dur: f64,
+) -> Result<Vec<f64>, String> {
     let rec = Recording {
         duration_s: dur,
         sample_rate_hz: fs,

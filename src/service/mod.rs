@@ -480,7 +480,7 @@ impl Service {
                         &mut id,
                         input,
                         (&map.rig, &opts.chain.dynamics()),
-                        &c.noise,
+                        (&c.noise, identify::chain::waveform::baseline_of(c)),
                         &map.map,
                         map.features.window_s,
                     ) {

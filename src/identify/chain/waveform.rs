@@ -39,7 +39,11 @@ use crate::signal::ar::ArModel;
 use crate::signal::lti::Cascade;
 
 /// Gauss-Newton steps at most.
-pub const MAX_ITERATIONS: usize = 6;
+pub const MAX_ITERATIONS: usize = 12;
+/// Relative hops of the mass along the valley tried after the descent (see [`refine`]).
+const HOPS: [f64; 4] = [-0.04, -0.015, 0.015, 0.04];
+/// Rounds of hops at most.
+const HOP_ROUNDS: usize = 1;
 /// The model's sampling rate over the trace's.
 pub const OVERSAMPLING: f64 = 2.0;
 /// Samples before the onset fitted (s).
@@ -51,6 +55,10 @@ const ALIGN_HEAD_S: f64 = 3e-3;
 /// How far the contact instant is scanned each way at the start (s), then after each step.
 const ALIGN_SPAN_S: f64 = 4e-4;
 const REALIGN_SPAN_S: f64 = 3e-5;
+/// Lags of the innovations' leftover autocovariance in the sandwich.
+const SANDWICH_LAGS: usize = 400;
+/// The parameters stepped (the contact instant is scanned): M1, V0, c, b.
+const KEEP: [usize; 4] = [0, 1, 3, 4];
 /// Fitted parameters: M1, V0, t0, c, b.
 const P: usize = 5;
 
@@ -122,6 +130,8 @@ struct Problem<'a> {
     tm: f64,
     analog: Cascade,
     simulations: usize,
+    /// The map's box: mass then velocity.
+    bounds: [(f64, f64); 2],
 }
 
 impl Problem<'_> {
@@ -146,7 +156,13 @@ impl Problem<'_> {
         let a = &self.ar.coefficients;
         let off = self.i0 - self.h0;
         (off..x.len())
-            .map(|t| x[t] - a.iter().enumerate().map(|(k, c)| c * x[t - 1 - k]).sum::<f64>())
+            .map(|t| {
+                x[t] - a
+                    .iter()
+                    .enumerate()
+                    .map(|(k, c)| c * x[t - 1 - k])
+                    .sum::<f64>()
+            })
             .collect()
     }
 
@@ -199,10 +215,15 @@ impl Problem<'_> {
     /// the first milliseconds then fine on the whole window. No simulation.
     fn align(&self, model: &[f64], th: &mut Vect, span: f64) {
         let mut best = (f64::INFINITY, th[2]);
-        let head = (ALIGN_HEAD_S * self.fs) as usize + (self.i0 as f64 - th[2] * self.fs).abs() as usize;
+        let head =
+            (ALIGN_HEAD_S * self.fs) as usize + (self.i0 as f64 - th[2] * self.fs).abs() as usize;
         for (step, len, centre) in [(1e-5, head, th[2]), (1e-6, usize::MAX, f64::NAN)] {
             let c0 = if centre.is_nan() { best.1 } else { centre };
-            let k = if centre.is_nan() { 10 } else { (span / step).round() as i64 };
+            let k = if centre.is_nan() {
+                10
+            } else {
+                (span / step).round() as i64
+            };
             best = (f64::INFINITY, c0);
             for j in -k..=k {
                 let mut t = *th;
@@ -218,7 +239,7 @@ impl Problem<'_> {
     }
 
     /// The whitened normal equations at theta (model `base` there).
-    fn normal(&mut self, base: &[f64], th: &Vect) -> Result<(Mat, Vect), String> {
+    fn normal(&mut self, base: &[f64], th: &Vect) -> Result<(Mat, Vect, Vec<Vec<f64>>), String> {
         let (m, v, t0) = (th[0], th[1], th[2]);
         let (hm, hv) = (1e-3 * m, 1e-3 * v);
         let (f, _) = self.sample(base, t0);
@@ -250,8 +271,159 @@ impl Problem<'_> {
             a += g * g.transpose();
             b += g * rw[t];
         }
-        Ok((a, b))
+        Ok((a, b, cols))
     }
+}
+
+impl Problem<'_> {
+    /// Keeps theta's mass and velocity in the map's box.
+    fn clamp(&self, th: &mut Vect) {
+        for (j, (lo, hi)) in self.bounds.iter().enumerate() {
+            th[j] = th[j].clamp(*lo, *hi);
+        }
+    }
+
+    /// Neighbouring minima: hops of the mass along the valley from `th` (the velocity moved
+    /// along its regression on the mass in `normal`^-1), the contact instant, offset and
+    /// slope re-fitted at each: the lowest, when it is lower than `th`, and its model.
+    fn hop(
+        &mut self,
+        th: &Vect,
+        base: &[f64],
+        normal: &Mat,
+    ) -> Result<Option<(Vect, Vec<f64>)>, String> {
+        let sub = SMatrix::<f64, 4, 4>::from_fn(|i, j| normal[(KEEP[i], KEEP[j])]);
+        let slope = sub.try_inverse().map_or(0.0, |c| c[(1, 0)] / c[(0, 0)]);
+        let at = self.cost(base, th);
+        let mut best: Option<(f64, Vect, Vec<f64>)> = None;
+        for h in HOPS {
+            let mut cand = *th;
+            cand[0] += h * th[0];
+            cand[1] += slope * h * th[0];
+            self.clamp(&mut cand);
+            let model = self.model(cand[0], cand[1])?;
+            self.align(&model, &mut cand, ALIGN_SPAN_S);
+            let c = self.cost(&model, &cand);
+            if c < at && best.as_ref().is_none_or(|b| c < b.0) {
+                best = Some((c, cand, model));
+            }
+        }
+        Ok(best.map(|(_, t, m)| (t, m)))
+    }
+
+    /// Levenberg-Marquardt on (M1, V0, c, b) from `th` (its model `base`), the contact
+    /// instant held and re-scanned after each trial (the force's steep rise makes the cost in
+    /// it a staircase): the steps made, the last normal matrix and whitened Jacobian columns.
+    fn descend(&mut self, th: &mut Vect, base: &mut Vec<f64>) -> Result<Descent, String> {
+        let mut cost = self.cost(base, th);
+        let mut lambda = 1e-3;
+        let mut k = 0;
+        loop {
+            k += 1;
+            let (a, b, columns) = self.normal(base, th)?;
+            let sub = SMatrix::<f64, 4, 4>::from_fn(|i, j| a[(KEEP[i], KEEP[j])]);
+            let sb = SVector::<f64, 4>::from_fn(|i, _| b[KEEP[i]]);
+            let mut moved = false;
+            for _ in 0..8 {
+                let mut damped = sub;
+                for q in 0..4 {
+                    damped[(q, q)] *= 1.0 + lambda;
+                }
+                let Some(d) = damped.cholesky().map(|c| c.solve(&sb)) else {
+                    lambda *= 10.0;
+                    continue;
+                };
+                let mut cand = *th;
+                for (i, &q) in KEEP.iter().enumerate() {
+                    cand[q] += d[i];
+                }
+                self.clamp(&mut cand);
+                let model = self.model(cand[0], cand[1])?;
+                self.align(&model, &mut cand, REALIGN_SPAN_S);
+                let c = self.cost(&model, &cand);
+                if c <= cost {
+                    let small = ((cand[0] - th[0]) / th[0]).abs() < 1e-5
+                        && ((cand[1] - th[1]) / th[1]).abs() < 1e-6;
+                    (*th, *base, cost) = (cand, model, c);
+                    moved = !small;
+                    lambda = (lambda / 3.0).max(1e-7);
+                    break;
+                }
+                lambda *= 4.0;
+            }
+            if !moved || k >= MAX_ITERATIONS {
+                return Ok((k, a, columns));
+            }
+        }
+    }
+}
+
+/// A descent's steps, last normal matrix and whitened Jacobian columns.
+type Descent = (usize, Mat, Vec<Vec<f64>>);
+
+/// The covariance of (M1, V0): the contact instant is fixed by the force's steep rise to a
+/// small part of a sample, so the information is that of (M1, V0, c, b) with it held; the
+/// white innovations' `s2` times its inverse, or (when wider) the sandwich of that inverse
+/// around what the innovations' leftover correlation `gamma` (measured on the baseline)
+/// makes of the whitened Jacobian `columns`.
+fn covariance(
+    normal: &Mat,
+    columns: &[Vec<f64>],
+    gamma: &[f64],
+    s2: f64,
+) -> Result<Matrix2<f64>, String> {
+    let sub = SMatrix::<f64, 4, 4>::from_fn(|i, j| normal[(KEEP[i], KEEP[j])]);
+    let inv = sub
+        .try_inverse()
+        .ok_or("the whitened fit's normal matrix is singular")?;
+    let mut meat = SMatrix::<f64, 4, 4>::zeros();
+    let len = columns.first().map_or(0, |c| c.len());
+    for (l, g) in gamma.iter().enumerate() {
+        for i in 0..4 {
+            for j in 0..4 {
+                let (ci, cj) = (&columns[KEEP[i]], &columns[KEEP[j]]);
+                let mut acc = 0.0;
+                for t in 0..len.saturating_sub(l) {
+                    acc += ci[t] * cj[t + l];
+                    if l > 0 {
+                        acc += cj[t] * ci[t + l];
+                    }
+                }
+                meat[(i, j)] += g * acc;
+            }
+        }
+    }
+    let pick = |m: SMatrix<f64, 4, 4>| m.fixed_view::<2, 2>(0, 0).into_owned();
+    let (cs, cw) = (pick(inv * meat * inv), pick(inv * s2));
+    let wider = cs[(0, 0)] > cw[(0, 0)] || cs[(1, 1)] > cw[(1, 1)];
+    Ok(if wider { cs } else { cw })
+}
+
+/// The innovations' autocovariance beyond lag 0 that the AR model leaves (pink noise's
+/// slowest part, which an AR model of order <= 16 does not hold): of `baseline` whitened by
+/// `ar`, lags 0..=`lags`, Bartlett-tapered (so the sandwich stays positive).
+fn leftover_autocovariance(ar: &ArModel, baseline: &[f64], lags: usize) -> Vec<f64> {
+    let p = ar.order();
+    if baseline.len() < p + 4 * lags.max(1) {
+        return vec![ar.innovation_variance];
+    }
+    let mean = baseline.iter().sum::<f64>() / baseline.len() as f64;
+    let x: Vec<f64> = baseline.iter().map(|v| v - mean).collect();
+    let e = &ar.whiten(&x)[p..];
+    let m = e.iter().sum::<f64>() / e.len() as f64;
+    let e: Vec<f64> = e.iter().map(|v| v - m).collect();
+    let n = e.len() as f64;
+    (0..=lags)
+        .map(|l| {
+            let g = e[..e.len() - l]
+                .iter()
+                .zip(&e[l..])
+                .map(|(a, b)| a * b)
+                .sum::<f64>()
+                / n;
+            g * (1.0 - l as f64 / (lags + 1) as f64)
+        })
+        .collect()
 }
 
 /// Refines `start` by the whitened waveform fit of `input`'s force (the hum removed) with the
@@ -261,6 +433,7 @@ pub fn refine(
     input: &TraceInput,
     rig: &Rig,
     ar: &ArModel,
+    baseline: &[f64],
     chain: &Chain,
     start: &Start,
 ) -> Result<Refined, String> {
@@ -290,6 +463,7 @@ pub fn refine(
             .analog(Channel::Force, fine)
             .map_err(|e| e.to_string())?,
         simulations: 0,
+        bounds: start.bounds,
     };
     let mut th = Vect::from_column_slice(&[
         start.mass_kg,
@@ -298,63 +472,26 @@ pub fn refine(
         start.offset_n,
         0.0,
     ]);
-    let clamp = |th: &mut Vect| {
-        for (j, (lo, hi)) in start.bounds.iter().enumerate() {
-            th[j] = th[j].clamp(*lo, *hi);
-        }
-    };
     let mut base = pb.model(th[0], th[1])?;
     pb.align(&base, &mut th, ALIGN_SPAN_S);
-    let mut cost = pb.cost(&base, &th);
     let mut iterations = 0;
-    let mut normal = Mat::zeros();
-    while iterations < MAX_ITERATIONS {
-        iterations += 1;
-        let (a, b) = pb.normal(&base, &th)?;
-        normal = a;
-        // The step of (M1, V0, c, b), the contact instant held (it is re-scanned after).
-        let keep = [0, 1, 3, 4];
-        let sub = SMatrix::<f64, 4, 4>::from_fn(|i, j| a[(keep[i], keep[j])]);
-        let sb = SVector::<f64, 4>::from_fn(|i, _| b[keep[i]]);
-        let Some(d) = sub.cholesky().map(|c| c.solve(&sb)) else {
-            return Err("the whitened fit's normal matrix is singular".into());
-        };
-        let mut step = Vect::zeros();
-        for (i, &k) in keep.iter().enumerate() {
-            step[k] = d[i];
-        }
-        let mut scale = 1.0;
-        let mut moved = false;
-        for _ in 0..6 {
-            let mut cand = th + step * scale;
-            clamp(&mut cand);
-            let model = pb.model(cand[0], cand[1])?;
-            pb.align(&model, &mut cand, REALIGN_SPAN_S);
-            let c = pb.cost(&model, &cand);
-            if c <= cost {
-                let small = ((cand[0] - th[0]) / th[0]).abs() < 1e-5
-                    && ((cand[1] - th[1]) / th[1]).abs() < 1e-6;
-                (th, base, cost) = (cand, model, c);
-                moved = !small;
+    let (mut normal, mut columns) = (Mat::zeros(), Vec::new());
+    for round in 0..=HOP_ROUNDS {
+        if round > 0 {
+            let Some((cand, model)) = pb.hop(&th, &base, &normal)? else {
                 break;
-            }
-            scale *= 0.5;
+            };
+            (th, base) = (cand, model);
         }
-        if !moved {
-            break;
-        }
+        let (k, a, c) = pb.descend(&mut th, &mut base)?;
+        (iterations, normal, columns) = (iterations + k, a, c);
     }
+    let cost = pb.cost(&base, &th);
     let n = pb.i1 - pb.i0;
     let s2 = ar.innovation_variance.max(1e-300);
     let rchi2 = cost / s2 / (n - P) as f64;
-    // The contact instant is fixed by the force's steep rise to a small part of a sample;
-    // the information is that of (M1, V0, c, b) with it held.
-    let keep = [0, 1, 3, 4];
-    let sub = SMatrix::<f64, 4, 4>::from_fn(|i, j| normal[(keep[i], keep[j])]);
-    let inv = sub
-        .try_inverse()
-        .ok_or("the whitened fit's normal matrix is singular")?;
-    let cov = inv.fixed_view::<2, 2>(0, 0).into_owned() * s2 * rchi2.max(1.0);
+    let gamma = leftover_autocovariance(ar, baseline, SANDWICH_LAGS);
+    let cov = covariance(&normal, &columns, &gamma, s2)? * rchi2.max(1.0);
     Ok(Refined {
         mass_kg: th[0],
         velocity_m_s: th[1],
@@ -381,7 +518,7 @@ pub fn apply(
     id: &mut crate::identify::Identification,
     input: &TraceInput,
     (rig, chain): (&Rig, &Chain),
-    noise: &super::FeatureNoise,
+    (noise, baseline): (&super::FeatureNoise, &[f64]),
     map: &crate::identify::response_map::ResponseMap,
     window_s: f64,
 ) -> Result<WaveformReport, String> {
@@ -398,9 +535,27 @@ pub fn apply(
             (map.velocity.min(), map.velocity.max()),
         ],
     };
-    let r = refine(input, &rig, &noise.ar, chain, &start)?;
-    let (energy, unc) =
-        crate::identify::energy_and_uncertainty(r.mass_kg, r.velocity_m_s, &r.covariance);
+    let r = refine(input, &rig, &noise.ar, baseline, chain, &start)?;
+    // The stated covariance is never below the features' (see the module docs: the whitened
+    // fit's own information understates the spread under pink noise).
+    let u = &id.uncertainty;
+    let cross = u.mass_velocity_correlation * u.mass_kg * u.velocity_m_s;
+    let features = Matrix2::new(u.mass_kg.powi(2), cross, cross, u.velocity_m_s.powi(2));
+    let own = r.covariance;
+    let cov = Matrix2::new(
+        own[(0, 0)].max(features[(0, 0)]),
+        0.0,
+        0.0,
+        own[(1, 1)].max(features[(1, 1)]),
+    );
+    let rho = own[(0, 1)] / (own[(0, 0)] * own[(1, 1)]).sqrt().max(1e-300);
+    let cov = Matrix2::new(
+        cov[(0, 0)],
+        rho * (cov[(0, 0)] * cov[(1, 1)]).sqrt(),
+        rho * (cov[(0, 0)] * cov[(1, 1)]).sqrt(),
+        cov[(1, 1)],
+    );
+    let (energy, unc) = crate::identify::energy_and_uncertainty(r.mass_kg, r.velocity_m_s, &cov);
     id.mass_kg = r.mass_kg;
     id.velocity_m_s = r.velocity_m_s;
     id.drop_height_m = crate::rig::drop_height_from_velocity(r.velocity_m_s);
@@ -413,6 +568,20 @@ pub fn apply(
         .retain(|w| !w.starts_with("the answer sits on the map's boundary"));
     id.warnings.extend(warnings);
     Ok(r.report)
+}
+
+/// The baseline the noise model was fitted on (its last [`crate::signal::ar::MAX_SAMPLES`]),
+/// hum removed, from the conditioned trace.
+pub fn baseline_of(c: &super::Conditioned) -> &[f64] {
+    let fs = c.input.sample_rate_hz;
+    let f = &c.whole.force_n;
+    let end = (c.noise.read_from + (super::READ_BASELINE_S * fs).round() as usize).min(f.len());
+    let n = c
+        .report
+        .baseline_samples
+        .min(crate::signal::ar::MAX_SAMPLES)
+        .min(end);
+    &f[end - n..end]
 }
 
 #[cfg(test)]
@@ -435,7 +604,12 @@ mod tests {
         };
         let t = measure(&rig, &imp, &meas, 0).unwrap();
         let fs = t.sample_rate_hz;
-        let onset = t.force_n.iter().position(|&v| v > t.force_n[0] + 1.0).unwrap() as f64 / fs;
+        let onset = t
+            .force_n
+            .iter()
+            .position(|&v| v > t.force_n[0] + 1.0)
+            .unwrap() as f64
+            / fs;
         let start = Start {
             mass_kg: 31.0,
             velocity_m_s: 2.21,
@@ -445,7 +619,7 @@ mod tests {
             bounds: [(5.0, 60.0), (1.0, 4.0)],
         };
         let ar = ArModel::white(1.0);
-        let r = refine(&t, &rig, &ar, &Chain::default(), &start).unwrap();
+        let r = refine(&t, &rig, &ar, &[], &Chain::default(), &start).unwrap();
         eprintln!("{r:?}");
         assert!((r.mass_kg / 30.0 - 1.0).abs() < 1e-3, "{r:?}");
     }
