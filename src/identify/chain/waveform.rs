@@ -1,0 +1,626 @@
+//! The whitened waveform fit: after the features' generalised least squares, mass and
+//! velocity refined by a fit of the samples themselves with the rig's own model, the residual
+//! and the Jacobian passed through the baseline's AR prediction-error filter A(z) so that
+//! what is summed is white (generalised least squares on the samples).
+//!
+//! The response map's 12 features are bin means: 1% pink noise puts its power where they read
+//! the waveform, and no weighting of them recovers what they do not hold. The samples do:
+//! the rig's model predicts every one of them from (M1, V0), and under the AR model
+//! `e_t = sum_k a_k e_{t-k} + eps_t` the innovations `A(z) r` of the residual `r = y - model`
+//! are white with the baseline's innovation variance `s2`. So the fit minimises
+//!
+//! ```text
+//! sum_t (A(z) [y - F(. - t0; M1, V0) - c - b (t - t_m)])_t^2
+//! ```
+//!
+//! over the samples from 1 ms before the identification's onset to the end of the map's
+//! feature window after it (what the features read: the decision time is unchanged), the
+//! filter's p samples of history before that included; theta = (M1, V0, t0, c, b): mass,
+//! velocity, contact instant, force offset and a slow baseline slope (pink noise's wander
+//! that the AR model of order <= 16 leaves). F is the simulator's contact force (valve
+//! closed, as the map's drops are) through the declared chain's analog links, sampled at
+//! [`OVERSAMPLING`] times the trace's rate and read at the trace's instants by cubics.
+//!
+//! Gauss-Newton from the features' answer: dF/dM1 and dF/dV0 forward differences of two
+//! more simulations, dF/dt0 the model's slope, the step halved when the cost does not fall,
+//! at most [`MAX_ITERATIONS`] steps. The covariance is `s2 (J_w^T J_w)^-1` (J_w the whitened
+//! Jacobian), widened by the reduced chi-square `|A(z) r|^2 / s2 / (n - 5)` when above 1; that
+//! reduced chi-square is the fit verdict's. A trace with a software filter declared is not
+//! refined (its model would need the whole trace filtered): the features' answer stands.
+
+use nalgebra::{Matrix2, SMatrix, SVector};
+use serde::{Deserialize, Serialize};
+
+use super::declared::{Chain, Channel};
+use crate::identify::waveform_fit::{model_force, read};
+use crate::identify::TraceInput;
+use crate::rig::Rig;
+use crate::signal::ar::ArModel;
+use crate::signal::lti::Cascade;
+
+/// Gauss-Newton steps at most.
+pub const MAX_ITERATIONS: usize = 12;
+/// Relative hops of the mass along the valley tried after the descent (see [`refine`]).
+const HOPS: [f64; 4] = [-0.04, -0.015, 0.015, 0.04];
+/// Rounds of hops at most.
+const HOP_ROUNDS: usize = 1;
+/// The model's sampling rate over the trace's.
+pub const OVERSAMPLING: f64 = 2.0;
+/// Samples before the onset fitted (s).
+const BEFORE_S: f64 = 1e-3;
+/// Zeros before contact in the model (s), for the analog links' response there.
+const PRE_S: f64 = 1e-3;
+/// The first stretch of the window the coarse scan of the contact instant reads (s).
+const ALIGN_HEAD_S: f64 = 3e-3;
+/// How far the contact instant is scanned each way at the start (s), then after each step.
+const ALIGN_SPAN_S: f64 = 4e-4;
+const REALIGN_SPAN_S: f64 = 3e-5;
+/// Lags of the innovations' leftover autocovariance in the sandwich.
+const SANDWICH_LAGS: usize = 400;
+/// The parameters stepped (the contact instant is scanned): M1, V0, c, b.
+const KEEP: [usize; 4] = [0, 1, 3, 4];
+/// Fitted parameters: M1, V0, t0, c, b.
+const P: usize = 5;
+
+type Mat = SMatrix<f64, P, P>;
+type Vect = SVector<f64, P>;
+
+/// What the refinement starts from and reads.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Start {
+    /// The features' mass (kg).
+    pub mass_kg: f64,
+    /// The features' velocity (m/s).
+    pub velocity_m_s: f64,
+    /// The identification's onset (s from the input's first sample).
+    pub onset_s: f64,
+    /// The baseline's force offset (N).
+    pub offset_n: f64,
+    /// How much of the trace after the onset is fitted (s).
+    pub window_s: f64,
+    /// The box the answer is kept in: mass (kg) then velocity (m/s), each (min, max).
+    pub bounds: [(f64, f64); 2],
+}
+
+/// What the whitened waveform fit did, as the answer reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct WaveformReport {
+    /// Samples whose innovations were summed.
+    pub samples: usize,
+    /// The stretch after the onset fitted (s).
+    pub window_s: f64,
+    /// Gauss-Newton steps made.
+    pub iterations: usize,
+    /// Simulations of the rig's model run.
+    pub simulations: usize,
+    /// The whitened residual's reduced chi-square (its innovations over the baseline's).
+    pub reduced_chi_square: f64,
+    /// The features' answer it started from: mass (kg).
+    pub start_mass_kg: f64,
+    /// The features' answer it started from: velocity (m/s).
+    pub start_velocity_m_s: f64,
+}
+
+/// The refined answer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Refined {
+    /// M1 (kg).
+    pub mass_kg: f64,
+    /// V0 (m/s).
+    pub velocity_m_s: f64,
+    /// Covariance of (M1, V0).
+    pub covariance: Matrix2<f64>,
+    /// What was done.
+    pub report: WaveformReport,
+}
+
+struct Problem<'a> {
+    rig: &'a Rig,
+    ar: &'a ArModel,
+    fs: f64,
+    fine: f64,
+    dur: f64,
+    /// First sample read (the filter's history), first whitened sample, end.
+    h0: usize,
+    i0: usize,
+    i1: usize,
+    y: &'a [f64],
+    /// The instant the slope term is centred on (s).
+    tm: f64,
+    analog: Cascade,
+    simulations: usize,
+    /// The map's box: mass then velocity.
+    bounds: [(f64, f64); 2],
+}
+
+impl Problem<'_> {
+    /// The model's force on its own grid from PRE_S before contact, through the analog links.
+    fn model(&mut self, m: f64, v: f64) -> Result<Vec<f64>, String> {
+        self.simulations += 1;
+        let mut x = vec![0.0; (PRE_S * self.fine).round() as usize];
+        x.extend(model_force(self.rig, m, v, self.fine, self.dur)?);
+        self.analog.apply(&mut x);
+        Ok(x)
+    }
+
+    /// The model read at the samples [h0, i1) for contact at t0: values and slopes.
+    fn sample(&self, model: &[f64], t0: f64) -> (Vec<f64>, Vec<f64>) {
+        (self.h0..self.i1)
+            .map(|i| read(model, self.fine, i as f64 / self.fs - t0 + PRE_S))
+            .unzip()
+    }
+
+    /// The innovations of `x` (samples [h0, i1)) at [i0, i1).
+    fn whiten(&self, x: &[f64]) -> Vec<f64> {
+        let a = &self.ar.coefficients;
+        let off = self.i0 - self.h0;
+        (off..x.len())
+            .map(|t| {
+                x[t] - a
+                    .iter()
+                    .enumerate()
+                    .map(|(k, c)| c * x[t - 1 - k])
+                    .sum::<f64>()
+            })
+            .collect()
+    }
+
+    /// The residual at theta for the model's values `f` (samples [h0, i1)).
+    fn residual(&self, f: &[f64], th: &Vect) -> Vec<f64> {
+        (self.h0..self.i1)
+            .zip(f)
+            .map(|(i, f)| self.y[i] - f - th[3] - th[4] * (i as f64 / self.fs - self.tm) * 1e3)
+            .collect()
+    }
+
+    fn cost(&self, model: &[f64], th: &Vect) -> f64 {
+        let (f, _) = self.sample(model, th[2]);
+        self.whiten(&self.residual(&f, th))
+            .iter()
+            .map(|e| e * e)
+            .sum()
+    }
+
+    /// The whitened cost at theta over the window's first `len` samples (all: `usize::MAX`),
+    /// the offset and slope fitted (linear: projected out).
+    fn profiled(&self, model: &[f64], th: &mut Vect, len: usize) -> f64 {
+        let end = self.i0.saturating_add(len).min(self.i1);
+        let n = end - self.h0;
+        let f: Vec<f64> = (self.h0..end)
+            .map(|i| read(model, self.fine, i as f64 / self.fs - th[2] + PRE_S).0)
+            .collect();
+        let r: Vec<f64> = (self.h0..end).zip(&f).map(|(i, f)| self.y[i] - f).collect();
+        let tau: Vec<f64> = (self.h0..end)
+            .map(|i| (i as f64 / self.fs - self.tm) * 1e3)
+            .collect();
+        let (rw, w1, wt) = (
+            self.whiten(&r),
+            self.whiten(&vec![1.0; n]),
+            self.whiten(&tau),
+        );
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let g = nalgebra::Matrix2::new(dot(&w1, &w1), dot(&w1, &wt), dot(&w1, &wt), dot(&wt, &wt));
+        let b = nalgebra::Vector2::new(dot(&w1, &rw), dot(&wt, &rw));
+        let Some(x) = g.cholesky().map(|c| c.solve(&b)) else {
+            return f64::INFINITY;
+        };
+        th[3] = x[0];
+        th[4] = x[1];
+        dot(&rw, &rw) - b.dot(&x)
+    }
+
+    /// The contact instant re-fitted to `model` from `th` (the offset and slope with it): the
+    /// force rises steeply at contact, so the cost is scanned, `span` each way, coarse on
+    /// the first milliseconds then fine on the whole window. No simulation.
+    fn align(&self, model: &[f64], th: &mut Vect, span: f64) {
+        let mut best = (f64::INFINITY, th[2]);
+        let head =
+            (ALIGN_HEAD_S * self.fs) as usize + (self.i0 as f64 - th[2] * self.fs).abs() as usize;
+        for (step, len, centre) in [(1e-5, head, th[2]), (1e-6, usize::MAX, f64::NAN)] {
+            let c0 = if centre.is_nan() { best.1 } else { centre };
+            let k = if centre.is_nan() {
+                10
+            } else {
+                (span / step).round() as i64
+            };
+            best = (f64::INFINITY, c0);
+            for j in -k..=k {
+                let mut t = *th;
+                t[2] = c0 + j as f64 * step;
+                let c = self.profiled(model, &mut t, len);
+                if c < best.0 {
+                    best = (c, t[2]);
+                }
+            }
+        }
+        th[2] = best.1;
+        self.profiled(model, th, usize::MAX);
+    }
+
+    /// The whitened normal equations at theta (model `base` there).
+    fn normal(&mut self, base: &[f64], th: &Vect) -> Result<(Mat, Vect, Vec<Vec<f64>>), String> {
+        let (m, v, t0) = (th[0], th[1], th[2]);
+        let (hm, hv) = (1e-3 * m, 1e-3 * v);
+        let (f, _) = self.sample(base, t0);
+        let ht = 1.0 / self.fine;
+        let fa = self.sample(base, t0 + ht).0;
+        let fb = self.sample(base, t0 - ht).0;
+        let mm = self.model(m + hm, v)?;
+        let fm = self.sample(&mm, t0).0;
+        let mv = self.model(m, v + hv)?;
+        let fv = self.sample(&mv, t0).0;
+        let n = f.len();
+        let col = |j: usize, i: usize| -> f64 {
+            match j {
+                0 => (fm[i] - f[i]) / hm,
+                1 => (fv[i] - f[i]) / hv,
+                2 => (fa[i] - fb[i]) / (2.0 * ht),
+                3 => 1.0,
+                _ => ((self.h0 + i) as f64 / self.fs - self.tm) * 1e3,
+            }
+        };
+        let cols: Vec<Vec<f64>> = (0..P)
+            .map(|j| self.whiten(&(0..n).map(|i| col(j, i)).collect::<Vec<_>>()))
+            .collect();
+        let rw = self.whiten(&self.residual(&f, th));
+        let mut a = Mat::zeros();
+        let mut b = Vect::zeros();
+        for t in 0..rw.len() {
+            let g = Vect::from_fn(|j, _| cols[j][t]);
+            a += g * g.transpose();
+            b += g * rw[t];
+        }
+        Ok((a, b, cols))
+    }
+}
+
+impl Problem<'_> {
+    /// Keeps theta's mass and velocity in the map's box.
+    fn clamp(&self, th: &mut Vect) {
+        for (j, (lo, hi)) in self.bounds.iter().enumerate() {
+            th[j] = th[j].clamp(*lo, *hi);
+        }
+    }
+
+    /// Neighbouring minima: hops of the mass along the valley from `th` (the velocity moved
+    /// along its regression on the mass in `normal`^-1), the contact instant, offset and
+    /// slope re-fitted at each: the lowest, when it is lower than `th`, and its model.
+    fn hop(
+        &mut self,
+        th: &Vect,
+        base: &[f64],
+        normal: &Mat,
+    ) -> Result<Option<(Vect, Vec<f64>)>, String> {
+        let sub = SMatrix::<f64, 4, 4>::from_fn(|i, j| normal[(KEEP[i], KEEP[j])]);
+        let slope = sub.try_inverse().map_or(0.0, |c| c[(1, 0)] / c[(0, 0)]);
+        let at = self.cost(base, th);
+        let mut best: Option<(f64, Vect, Vec<f64>)> = None;
+        for h in HOPS {
+            let mut cand = *th;
+            cand[0] += h * th[0];
+            cand[1] += slope * h * th[0];
+            self.clamp(&mut cand);
+            let model = self.model(cand[0], cand[1])?;
+            self.align(&model, &mut cand, ALIGN_SPAN_S);
+            let c = self.cost(&model, &cand);
+            if c < at && best.as_ref().is_none_or(|b| c < b.0) {
+                best = Some((c, cand, model));
+            }
+        }
+        Ok(best.map(|(_, t, m)| (t, m)))
+    }
+
+    /// Levenberg-Marquardt on (M1, V0, c, b) from `th` (its model `base`), the contact
+    /// instant held and re-scanned after each trial (the force's steep rise makes the cost in
+    /// it a staircase): the steps made, the last normal matrix and whitened Jacobian columns.
+    fn descend(&mut self, th: &mut Vect, base: &mut Vec<f64>) -> Result<Descent, String> {
+        let mut cost = self.cost(base, th);
+        let mut lambda = 1e-3;
+        let mut k = 0;
+        loop {
+            k += 1;
+            let (a, b, columns) = self.normal(base, th)?;
+            let sub = SMatrix::<f64, 4, 4>::from_fn(|i, j| a[(KEEP[i], KEEP[j])]);
+            let sb = SVector::<f64, 4>::from_fn(|i, _| b[KEEP[i]]);
+            let mut moved = false;
+            for _ in 0..8 {
+                let mut damped = sub;
+                for q in 0..4 {
+                    damped[(q, q)] *= 1.0 + lambda;
+                }
+                let Some(d) = damped.cholesky().map(|c| c.solve(&sb)) else {
+                    lambda *= 10.0;
+                    continue;
+                };
+                let mut cand = *th;
+                for (i, &q) in KEEP.iter().enumerate() {
+                    cand[q] += d[i];
+                }
+                self.clamp(&mut cand);
+                let model = self.model(cand[0], cand[1])?;
+                self.align(&model, &mut cand, REALIGN_SPAN_S);
+                let c = self.cost(&model, &cand);
+                if c <= cost {
+                    let small = ((cand[0] - th[0]) / th[0]).abs() < 1e-5
+                        && ((cand[1] - th[1]) / th[1]).abs() < 1e-6;
+                    (*th, *base, cost) = (cand, model, c);
+                    moved = !small;
+                    lambda = (lambda / 3.0).max(1e-7);
+                    break;
+                }
+                lambda *= 4.0;
+            }
+            if !moved || k >= MAX_ITERATIONS {
+                return Ok((k, a, columns));
+            }
+        }
+    }
+}
+
+/// A descent's steps, last normal matrix and whitened Jacobian columns.
+type Descent = (usize, Mat, Vec<Vec<f64>>);
+
+/// The covariance of (M1, V0): the contact instant is fixed by the force's steep rise to a
+/// small part of a sample, so the information is that of (M1, V0, c, b) with it held; the
+/// white innovations' `s2` times its inverse, or (when wider) the sandwich of that inverse
+/// around what the innovations' leftover correlation `gamma` (measured on the baseline)
+/// makes of the whitened Jacobian `columns`.
+fn covariance(
+    normal: &Mat,
+    columns: &[Vec<f64>],
+    gamma: &[f64],
+    s2: f64,
+) -> Result<Matrix2<f64>, String> {
+    let sub = SMatrix::<f64, 4, 4>::from_fn(|i, j| normal[(KEEP[i], KEEP[j])]);
+    let inv = sub
+        .try_inverse()
+        .ok_or("the whitened fit's normal matrix is singular")?;
+    let mut meat = SMatrix::<f64, 4, 4>::zeros();
+    let len = columns.first().map_or(0, |c| c.len());
+    for (l, g) in gamma.iter().enumerate() {
+        for i in 0..4 {
+            for j in 0..4 {
+                let (ci, cj) = (&columns[KEEP[i]], &columns[KEEP[j]]);
+                let mut acc = 0.0;
+                for t in 0..len.saturating_sub(l) {
+                    acc += ci[t] * cj[t + l];
+                    if l > 0 {
+                        acc += cj[t] * ci[t + l];
+                    }
+                }
+                meat[(i, j)] += g * acc;
+            }
+        }
+    }
+    let pick = |m: SMatrix<f64, 4, 4>| m.fixed_view::<2, 2>(0, 0).into_owned();
+    let (cs, cw) = (pick(inv * meat * inv), pick(inv * s2));
+    let wider = cs[(0, 0)] > cw[(0, 0)] || cs[(1, 1)] > cw[(1, 1)];
+    Ok(if wider { cs } else { cw })
+}
+
+/// The innovations' autocovariance beyond lag 0 that the AR model leaves (pink noise's
+/// slowest part, which an AR model of order <= 16 does not hold): of `baseline` whitened by
+/// `ar`, lags 0..=`lags`, Bartlett-tapered (so the sandwich stays positive).
+fn leftover_autocovariance(ar: &ArModel, baseline: &[f64], lags: usize) -> Vec<f64> {
+    let p = ar.order();
+    if baseline.len() < p + 4 * lags.max(1) {
+        return vec![ar.innovation_variance];
+    }
+    let mean = baseline.iter().sum::<f64>() / baseline.len() as f64;
+    let x: Vec<f64> = baseline.iter().map(|v| v - mean).collect();
+    let e = &ar.whiten(&x)[p..];
+    let m = e.iter().sum::<f64>() / e.len() as f64;
+    let e: Vec<f64> = e.iter().map(|v| v - m).collect();
+    let n = e.len() as f64;
+    (0..=lags)
+        .map(|l| {
+            let g = e[..e.len() - l]
+                .iter()
+                .zip(&e[l..])
+                .map(|(a, b)| a * b)
+                .sum::<f64>()
+                / n;
+            g * (1.0 - l as f64 / (lags + 1) as f64)
+        })
+        .collect()
+}
+
+/// Refines `start` by the whitened waveform fit of `input`'s force (the hum removed) with the
+/// model of `rig` (charged to the identification's pressure), the noise model `ar` and the
+/// chain's dynamics `chain` (see the module docs). Errors say why it could not be made.
+pub fn refine(
+    input: &TraceInput,
+    rig: &Rig,
+    ar: &ArModel,
+    baseline: &[f64],
+    chain: &Chain,
+    start: &Start,
+) -> Result<Refined, String> {
+    if chain.software_filter.is_some() {
+        return Err("a software filter is declared".into());
+    }
+    let fs = input.sample_rate_hz;
+    let p = ar.order();
+    let i0 = ((start.onset_s - BEFORE_S) * fs).floor().max(p as f64) as usize;
+    let i1 = (((start.onset_s + start.window_s) * fs).ceil() as usize).min(input.force_n.len());
+    if i1 < i0 + 4 * P + 20 {
+        return Err("too few samples after the onset".into());
+    }
+    let fine = (OVERSAMPLING * fs).max(50e3);
+    let mut pb = Problem {
+        rig,
+        ar,
+        fs,
+        fine,
+        dur: i1 as f64 / fs - start.onset_s + 2e-3,
+        h0: i0 - p,
+        i0,
+        i1,
+        y: &input.force_n,
+        tm: 0.5 * (i0 + i1) as f64 / fs,
+        analog: chain
+            .analog(Channel::Force, fine)
+            .map_err(|e| e.to_string())?,
+        simulations: 0,
+        bounds: start.bounds,
+    };
+    let mut th = Vect::from_column_slice(&[
+        start.mass_kg,
+        start.velocity_m_s,
+        start.onset_s,
+        start.offset_n,
+        0.0,
+    ]);
+    let mut base = pb.model(th[0], th[1])?;
+    pb.align(&base, &mut th, ALIGN_SPAN_S);
+    let mut iterations = 0;
+    let (mut normal, mut columns) = (Mat::zeros(), Vec::new());
+    for round in 0..=HOP_ROUNDS {
+        if round > 0 {
+            let Some((cand, model)) = pb.hop(&th, &base, &normal)? else {
+                break;
+            };
+            (th, base) = (cand, model);
+        }
+        let (k, a, c) = pb.descend(&mut th, &mut base)?;
+        (iterations, normal, columns) = (iterations + k, a, c);
+    }
+    let cost = pb.cost(&base, &th);
+    let n = pb.i1 - pb.i0;
+    let s2 = ar.innovation_variance.max(1e-300);
+    let rchi2 = cost / s2 / (n - P) as f64;
+    let gamma = leftover_autocovariance(ar, baseline, SANDWICH_LAGS);
+    let cov = covariance(&normal, &columns, &gamma, s2)? * rchi2.max(1.0);
+    Ok(Refined {
+        mass_kg: th[0],
+        velocity_m_s: th[1],
+        covariance: cov,
+        report: WaveformReport {
+            samples: n,
+            window_s: start.window_s,
+            iterations,
+            simulations: pb.simulations,
+            reduced_chi_square: rchi2,
+            start_mass_kg: start.mass_kg,
+            start_velocity_m_s: start.velocity_m_s,
+        },
+    })
+}
+
+/// The identification `id` (made on the conditioned `input`, times from its first sample)
+/// refined by [`refine`] with the model of `rig` (the map's, charged to the answer's
+/// pressure), the noise model of `noise`, the chain's dynamics `chain` and the map `map` (its
+/// box bounds the answer; `window_s` its features' window): mass, velocity, their
+/// uncertainty, the energy, the fit and the boundary become the whitened fit's. The error says
+/// why it could not be made (`id` is then left as it is).
+pub fn apply(
+    id: &mut crate::identify::Identification,
+    input: &TraceInput,
+    (rig, chain): (&Rig, &Chain),
+    (noise, baseline): (&super::FeatureNoise, &[f64]),
+    map: &crate::identify::response_map::ResponseMap,
+    window_s: f64,
+) -> Result<WaveformReport, String> {
+    let mut rig = *rig;
+    rig.initial_gauge_pressure_pa = id.initial_gauge_pressure_pa;
+    let start = Start {
+        mass_kg: id.mass_kg,
+        velocity_m_s: id.velocity_m_s,
+        onset_s: id.onset_s,
+        offset_n: id.features.offset_n,
+        window_s,
+        bounds: [
+            (map.mass.min(), map.mass.max()),
+            (map.velocity.min(), map.velocity.max()),
+        ],
+    };
+    let r = refine(input, &rig, &noise.ar, baseline, chain, &start)?;
+    // The stated covariance is never below the features' (see the module docs: the whitened
+    // fit's own information understates the spread under pink noise).
+    let u = &id.uncertainty;
+    let cross = u.mass_velocity_correlation * u.mass_kg * u.velocity_m_s;
+    let features = Matrix2::new(u.mass_kg.powi(2), cross, cross, u.velocity_m_s.powi(2));
+    let own = r.covariance;
+    let cov = Matrix2::new(
+        own[(0, 0)].max(features[(0, 0)]),
+        0.0,
+        0.0,
+        own[(1, 1)].max(features[(1, 1)]),
+    );
+    let rho = own[(0, 1)] / (own[(0, 0)] * own[(1, 1)]).sqrt().max(1e-300);
+    let cov = Matrix2::new(
+        cov[(0, 0)],
+        rho * (cov[(0, 0)] * cov[(1, 1)]).sqrt(),
+        rho * (cov[(0, 0)] * cov[(1, 1)]).sqrt(),
+        cov[(1, 1)],
+    );
+    let (energy, unc) = crate::identify::energy_and_uncertainty(r.mass_kg, r.velocity_m_s, &cov);
+    id.mass_kg = r.mass_kg;
+    id.velocity_m_s = r.velocity_m_s;
+    id.drop_height_m = crate::rig::drop_height_from_velocity(r.velocity_m_s);
+    id.energy_j = energy;
+    id.uncertainty = unc;
+    id.fit = Some(crate::identify::Fit::of(r.report.reduced_chi_square));
+    let mut warnings = Vec::new();
+    id.boundary = crate::identify::Boundary::on_map(map, r.mass_kg, r.velocity_m_s, &mut warnings);
+    id.warnings
+        .retain(|w| !w.starts_with("the answer sits on the map's boundary"));
+    id.warnings.extend(warnings);
+    Ok(r.report)
+}
+
+/// The baseline the noise model was fitted on (its last [`crate::signal::ar::MAX_SAMPLES`]),
+/// hum removed, from the conditioned trace.
+pub fn baseline_of(c: &super::Conditioned) -> &[f64] {
+    let fs = c.input.sample_rate_hz;
+    let f = &c.whole.force_n;
+    let end = (c.noise.read_from + (super::READ_BASELINE_S * fs).round() as usize).min(f.len());
+    let n = c
+        .report
+        .baseline_samples
+        .min(crate::signal::ar::MAX_SAMPLES)
+        .min(end);
+    &f[end - n..end]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::validation::{measure, Impact, Measurement};
+
+    #[test]
+    fn a_white_noise_trace_is_refined_to_the_truth() {
+        let rig = Rig::default();
+        let imp = Impact {
+            mass_kg: 30.0,
+            velocity_m_s: 2.2,
+            pressure_pa: rig.initial_gauge_pressure_pa,
+        };
+        let meas = Measurement {
+            force_noise: 0.0,
+            seed: 5,
+            ..Measurement::default()
+        };
+        let t = measure(&rig, &imp, &meas, 0).unwrap();
+        let fs = t.sample_rate_hz;
+        let onset = t
+            .force_n
+            .iter()
+            .position(|&v| v > t.force_n[0] + 1.0)
+            .unwrap() as f64
+            / fs;
+        let start = Start {
+            mass_kg: 31.0,
+            velocity_m_s: 2.21,
+            onset_s: onset,
+            offset_n: t.force_n[0],
+            window_s: 0.0195,
+            bounds: [(5.0, 60.0), (1.0, 4.0)],
+        };
+        let ar = ArModel::white(1.0);
+        let r = refine(&t, &rig, &ar, &[], &Chain::default(), &start).unwrap();
+        eprintln!("{r:?}");
+        assert!((r.mass_kg / 30.0 - 1.0).abs() < 1e-3, "{r:?}");
+    }
+}
