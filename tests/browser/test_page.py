@@ -643,7 +643,12 @@ class Suite:
         wait_new_identification(p, prev)
         p.wait_for_function("(n) => document.querySelectorAll('#impacts-table tbody tr').length >= Math.min(10, n)",
                             arg=len(before) + 1, timeout=60000)
+        # The record is written behind the answer (the writer's queue): wait for it to land.
+        deadline = time.monotonic() + 30
         after = get(self.base, "/v1/impacts?limit=1000")["impacts"]
+        while len(after) <= len(before) and time.monotonic() < deadline:
+            time.sleep(0.1)
+            after = get(self.base, "/v1/impacts?limit=1000")["impacts"]
         check(len(after) == len(before) + 1, "one record more: %d then %d" % (len(before), len(after)))
         newest = after[0]
         p.wait_for_selector("#impacts-table tbody tr[data-impact-id='%d']" % newest["id"], timeout=60000)
