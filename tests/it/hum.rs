@@ -335,13 +335,19 @@ fn a_bad_mains_frequency_is_refused_naming_the_field() {
     );
 }
 
-/// Development seed.
+/// Figures on demand: the development seed 7, or the seeds of HUM_SEEDS (comma-separated).
 #[test]
-#[ignore]
+#[ignore = "figures on demand: HUM_SEEDS=1,2 cargo test --test it figures_on_the_development_seed -- --ignored --nocapture"]
 fn figures_on_the_development_seed() {
-    let (before, after) = run(7, 60);
-    println!("{}", before.line("undeclared"));
-    println!("{}", after.line("chain.mains_hz 50"));
+    let seeds: Vec<u64> = std::env::var("HUM_SEEDS")
+        .ok()
+        .map(|v| v.split(',').filter_map(|s| s.trim().parse().ok()).collect())
+        .unwrap_or(vec![7]);
+    for seed in seeds {
+        let (before, after) = run(seed, 60);
+        println!("seed {seed}: {}", before.line("undeclared"));
+        println!("seed {seed}: {}", after.line("chain.mains_hz 50"));
+    }
 }
 
 /// One hum trace of the chain model (fixed seed): 30 kg from 0.2 m at 150 kPa.
