@@ -22,6 +22,26 @@ fn strategy_map() -> impactometer::strategy::map::StrategyMap {
         .expect("valid strategy map")
 }
 
+/// The reduced map of the door benches: one pressure (150 kPa), 6 x 6 nodes over 20-40 kg and
+/// 0.1-0.3 m, the reference rig.
+fn reduced_spec() -> SimulationSpec {
+    use impactometer::rig::velocity_from_drop_height;
+    SimulationSpec {
+        pressure_nodes_pa: vec![150_000.0],
+        mass_kg: Range {
+            min: 20.0,
+            max: 40.0,
+            count: 6,
+        },
+        velocity_m_s: Range {
+            min: velocity_from_drop_height(0.1),
+            max: velocity_from_drop_height(0.3),
+            count: 6,
+        },
+        ..SimulationSpec::reference(&Rig::default())
+    }
+}
+
 fn bench(c: &mut Criterion) {
     let bytes =
         std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/maps/reference.json")).expect("map");
@@ -219,19 +239,8 @@ fn bench(c: &mut Criterion) {
         };
         let reduced = |id: &str, chain: Option<&Chain>| {
             let spec = SimulationSpec {
-                pressure_nodes_pa: vec![150_000.0],
-                mass_kg: Range {
-                    min: 20.0,
-                    max: 40.0,
-                    count: 6,
-                },
-                velocity_m_s: Range {
-                    min: velocity_from_drop_height(0.1),
-                    max: velocity_from_drop_height(0.3),
-                    count: 6,
-                },
                 chain: chain.map(|c| Box::new(c.dynamics())),
-                ..SimulationSpec::reference(&Rig::default())
+                ..reduced_spec()
             };
             maps::build_from_simulation(
                 id,
@@ -371,23 +380,9 @@ fn bench(c: &mut Criterion) {
 /// and the residual's projection), and the two maps' build.
 fn budget(c: &mut Criterion) {
     use impactometer::identify::chain::{CalibratedField, CalibrationCovariance};
-    use impactometer::rig::velocity_from_drop_height;
     use impactometer::service::{IdentifyOptions, Limits, Service};
     let rig = Rig::default();
-    let spec = SimulationSpec {
-        pressure_nodes_pa: vec![150_000.0],
-        mass_kg: Range {
-            min: 20.0,
-            max: 40.0,
-            count: 6,
-        },
-        velocity_m_s: Range {
-            min: velocity_from_drop_height(0.1),
-            max: velocity_from_drop_height(0.3),
-            count: 6,
-        },
-        ..SimulationSpec::reference(&rig)
-    };
+    let spec = reduced_spec();
     let cal = CalibrationCovariance {
         parameters: vec![
             CalibratedField {

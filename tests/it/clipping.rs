@@ -243,7 +243,11 @@ fn a_force_at_the_declared_converter_range_is_named() {
     use impactometer::identify::chain::{Chain, Daq};
     let map = reference();
     let service = Service::new(vec![map.clone()], None, Limits::local());
-    let seed = 20_261_218;
+    // CLIP_SEED for another set by hand; the asserted set is 20,261,218.
+    let seed = std::env::var("CLIP_SEED")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20_261_218);
     let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
     let declared = |range: f64| IdentifyOptions {
         chain: Chain {

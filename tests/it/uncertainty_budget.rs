@@ -195,7 +195,12 @@ fn a_calibrated_maps_answers_cover_drops_of_rigs_drawn_from_its_covariance() {
     plain_map.parameter_derivatives.clear();
     let plain = Service::new(vec![plain_map], None, Limits::local());
     let service = Service::new(vec![map], None, Limits::local());
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(20_261_218);
+    // BUDGET_SEED for another set by hand; the asserted set is 20,261,218.
+    let seed = std::env::var("BUDGET_SEED")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20_261_218);
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
     let n = 120;
     let (mut with, mut without, mut today) = ([0usize; 2], [0usize; 2], [0usize; 2]);
     let mut rig_share = Vec::new();
