@@ -20,12 +20,12 @@ use rand_distr::{Distribution, StandardNormal};
 /// The chain model's own rate (Hz).
 pub(crate) const FINE: f64 = 400_000.0;
 /// The reduced map's pressure (Pa), mass (kg) and drop-height (m) ranges.
-const PRESSURE: f64 = 150_000.0;
-const MASS: (f64, f64) = (20.0, 40.0);
-const DROP: (f64, f64) = (0.1, 0.3);
+pub(crate) const PRESSURE: f64 = 150_000.0;
+pub(crate) const MASS: (f64, f64) = (20.0, 40.0);
+pub(crate) const DROP: (f64, f64) = (0.1, 0.3);
 
 /// The reduced map's grid, built for `chain`'s dynamics.
-fn spec(chain: Option<Chain>) -> SimulationSpec {
+pub(crate) fn spec(chain: Option<Chain>) -> SimulationSpec {
     SimulationSpec {
         pressure_nodes_pa: vec![PRESSURE],
         mass_kg: Range {

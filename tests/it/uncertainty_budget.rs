@@ -4,9 +4,10 @@
 //! drawn here from that covariance (the test's own Cholesky factor and normal draws), with
 //! noise and an offset, and identified with the calibrated map.
 
+use crate::chain::{DROP, MASS, PRESSURE};
 use impactometer::identify::chain::{Budget, CalibratedField, CalibrationCovariance};
 use impactometer::identify::TraceInput;
-use impactometer::maps::{self, MapFile, Range, SimulationSpec};
+use impactometer::maps::{self, MapFile, SimulationSpec};
 use impactometer::rig::{velocity_from_drop_height, Rig};
 use impactometer::service::{IdentifyOptions, Limits, Service};
 use impactometer::simulate::{self, Recording, StopRule, ValveSpec};
@@ -14,30 +15,15 @@ use impactometer::solver::Tolerances;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 
-const PRESSURE: f64 = 150_000.0;
-const MASS: (f64, f64) = (20.0, 40.0);
-const DROP: (f64, f64) = (0.1, 0.3);
 const FS: f64 = 50_000.0;
 
+/// The chain tests' reduced map (150 kPa, 20-40 kg, 0.1-0.3 m, 6 x 6), ideal chain.
 fn spec() -> SimulationSpec {
-    SimulationSpec {
-        pressure_nodes_pa: vec![PRESSURE],
-        mass_kg: Range {
-            min: MASS.0,
-            max: MASS.1,
-            count: 6,
-        },
-        velocity_m_s: Range {
-            min: velocity_from_drop_height(DROP.0),
-            max: velocity_from_drop_height(DROP.1),
-            count: 6,
-        },
-        ..SimulationSpec::reference(&Rig::default())
-    }
+    crate::chain::spec(None)
 }
 
-/// The calibration the lab's rig came out of: the bumper's stiffness to 8%, the piston's
-/// mass to 5%, correlated 0.5.
+/// The calibration the lab's rig came out of: the bumper's stiffness to 3%, the piston's
+/// mass to 3%, correlated 0.5.
 fn calibration(rig: &Rig) -> CalibrationCovariance {
     CalibrationCovariance {
         parameters: vec![
