@@ -554,6 +554,10 @@ impl Run {
                 accel,
                 trigger,
             )
+            .with_rule((
+                self.rule.options.mass_tolerance,
+                self.rule.options.velocity_tolerance,
+            ))
         });
         let last = self.instants.as_ref().and_then(|v| v.last()) == Some(&n);
         let opts = &self.rule.options;

@@ -8,49 +8,55 @@
 //! are theta = (M1, V0, t0, force offset, acceleration offset): the contact instant and the
 //! offsets are nuisance parameters, fitted with the rest.
 //!
-//! Gauss-Newton, warm-started: the model and its sensitivities to M1 and V0 (forward
-//! differences, +0.1%) are simulated once at a linearisation point, up to a horizon twice the
-//! contact time seen so far, oversampled 4x and read by linear interpolation (the contact
-//! instant's sensitivity is minus the interpolant's slope). The normal equations J^T J and
-//! J^T r are accumulated sample by sample as the samples come (a few multiply-adds each);
-//! every estimate solves them (5 x 5). What a step costs depends on what it moves:
+//! Gauss-Newton, warm-started, on a linearisation: the model at a point (M1, V0) and its
+//! sensitivities to M1 and V0 (forward differences, +0.1%, of two more simulations), on a
+//! grid [`OVERSAMPLE`] times finer than the trace's, read by linear interpolation (the
+//! contact instant's sensitivity is minus the interpolant's slope). The simulations are
+//! resumable ([`Trajectory`]): when the samples pass the grid's horizon, each is integrated
+//! on from where it stopped, so a linearisation costs the simulated time once however often
+//! it is extended. The normal equations J^T J and J^T r are accumulated sample by sample as
+//! the samples come (a few multiply-adds each); every estimate solves them (5 x 5). The
+//! linear model's answer is the estimate while it stays within [`TRUST_SIGMAS`] of its
+//! sigmas (or [`TRUST_RELATIVE`]) of the model's point: there the model's curvature moves
+//! the answer by a small fraction of a sigma. Further, the model alone is simulated again at
+//! the estimate while it is within [`SENSITIVITY_REUSE`] of where the sensitivities were
+//! taken (one simulation); else a new linearisation (three).
 //!
-//! - M1 and V0 within a fraction of a sigma: nothing more (the linear model's answer);
-//! - only the contact instant or the offsets: the samples summed again at the new alignment
-//!   (the model's shape at M1, V0 holds; no simulation);
-//! - M1 and V0 further, but within `SENSITIVITY_REUSE` of where the sensitivities were
-//!   simulated: the model alone simulated again (one simulation, the sensitivities kept);
-//! - else, or when the samples pass the horizon: a new linearisation (three simulations).
+//! The model steps at contact (the bumper's damping): the cost jumps where a sample crosses
+//! the contact instant, which the sensitivities do not see. So the first sample in contact
+//! is held within a solve, and the normal equations are kept at three alignments, the
+//! contact one trace sample earlier and later too; the estimate is the cheapest alignment's.
 //!
 //! Estimates are due sparsely while the sigmas are far from the rule and every
 //! [`super::anytime::WAVEFORM_STEP_S`] near it ([`Track::due_after`]: the sigmas taken to
 //! fall faster than they do, so the schedule errs early). The covariance is the fit's own:
-//! sigma^2 (J^T J)^-1 at the estimate, times [`SIGMA_FACTOR`] (the Cramér-Rao bound of
-//! `study::decision_limit` evaluated at the estimate instead of the truth). The track reads only the samples it is given, and its state
-//! depends only on them and the instants it was asked at: batch and stream make the same
-//! estimates.
-
-use std::sync::Arc;
+//! sigma^2 (J^T J)^-1 at the estimate, times [`SIGMA_FACTOR`] and widened by the square root
+//! of the reduced chi-square when above 1 (the Cramér-Rao bound of `study::decision_limit`
+//! evaluated at the estimate instead of the truth). The track reads only the samples it is
+//! given, and its state depends only on them and the instants it was asked at: batch and
+//! stream make the same estimates.
 
 use nalgebra::{SMatrix, SVector};
 
+use crate::model::{self, ClosedValve, Model};
 use crate::rig::Rig;
-use crate::simulate::{self, StopRule, ValveSpec};
-use crate::solver::Tolerances;
+use crate::solver::{self, Control, Span, Start, Tolerances};
 
 type M5 = SMatrix<f64, 5, 5>;
 type V5 = SVector<f64, 5>;
 
-/// Simulated samples per trace sample.
-const OVERSAMPLE: f64 = 4.0;
+/// Simulated samples per trace sample (an integer: the alignments one trace sample apart
+/// read the same interpolation weights).
+const OVERSAMPLE: f64 = 2.0;
 /// Relative step of the forward differences.
 const REL_STEP: f64 = 1e-3;
-/// A step smaller than this fraction of its sigma (mass and velocity) needs no new
-/// linearisation.
-const STEP_TOLERANCE: f64 = 0.1;
-/// Gauss-Newton iterations at most per estimate.
+/// Re-linearisations at most per estimate.
 const MAX_ITERATIONS: usize = 6;
-/// Contact-sample shifts tried at most per estimate ([`Track::update`]).
+/// ... and for an estimate whose 2-sigma is more than [`FAR`] times the rule's tolerance:
+/// it decides nothing, and the next one starts from it.
+const FAR_ITERATIONS: usize = 2;
+const FAR: f64 = 3.0;
+/// Contact-sample shifts at most per estimate ([`Track::align`]).
 const MAX_CONTACT_SHIFTS: usize = 4;
 /// The factor on the fit's own sigmas: the decision comes at the first estimate whose sigmas
 /// meet the rule, when the noise has made them smallest, and the partial waveform's fit is
@@ -65,9 +71,14 @@ const SIGMA_FALL_POWER: f64 = 3.0;
 const DUE_FRACTION: f64 = 0.5;
 /// The longest wait between two estimates (s).
 const MAX_DUE_S: f64 = 0.004;
-/// How far (relative M1, V0) a new linearisation may be from where the sensitivities were
-/// simulated for them to be reused ([`Track::relinearise`]).
-const SENSITIVITY_REUSE: [f64; 2] = [0.03, 0.01];
+/// How far (in its sigmas) the linear model's answer may be from the model's point and
+/// stand without a simulation at it.
+const TRUST_SIGMAS: f64 = 0.5;
+/// ... or how far relative to (M1, V0), whichever is larger.
+const TRUST_RELATIVE: [f64; 2] = [0.003, 0.001];
+/// How far (relative M1, V0) the model's point may be from where the sensitivities were
+/// simulated for them to be reused (one simulation instead of three).
+const SENSITIVITY_REUSE: [f64; 2] = [0.1, 0.03];
 /// Shortest horizon a linearisation is simulated to (s after contact).
 const MIN_HORIZON_S: f64 = 0.001;
 
@@ -92,32 +103,168 @@ pub struct TrackEstimate {
     pub reduced_chi_square: f64,
 }
 
-/// A channel's model at one linearisation point, on the simulation's grid from contact.
+/// One run of the model (valve closed) on a grid of `dt` from contact, resumable: the
+/// contact force and piston acceleration so far and where the integration stopped.
+#[derive(Debug, Clone)]
+struct Trajectory {
+    mass: f64,
+    velocity: f64,
+    force: Vec<f64>,
+    accel: Vec<f64>,
+    end: Start<{ model::N }, { model::EVENTS }>,
+}
+
+impl Trajectory {
+    fn new(rig: &Rig, mass: f64, velocity: f64) -> Option<Trajectory> {
+        let m = Model::new(rig, mass, velocity, &ClosedValve);
+        let y = m.initial_state().ok()?;
+        let active = m.initial_active(&y);
+        Some(Trajectory {
+            mass,
+            velocity,
+            force: Vec::new(),
+            accel: Vec::new(),
+            end: Start { t: 0.0, y, active },
+        })
+    }
+
+    /// Integrates on until the grid holds its point at `horizon` (s after contact).
+    fn extend(&mut self, rig: &Rig, horizon: f64, dt: f64) -> Option<()> {
+        let n_end = (horizon / dt + 1e-9).floor() as usize + 1;
+        if self.force.len() >= n_end {
+            return Some(());
+        }
+        let m = Model::new(rig, self.mass, self.velocity, &ClosedValve);
+        let span = Span {
+            t_end: (n_end - 1) as f64 * dt,
+            tstops: &[],
+        };
+        let (force, accel) = (&mut self.force, &mut self.accel);
+        let mut k = force.len();
+        let tol = Tolerances::default();
+        let (t, y, active, _) =
+            solver::integrate_from(&m, self.end, span, &tol, |d, _, tb, act| {
+                let tb_eps = tb + 1e-9 * dt;
+                while k < n_end {
+                    let t = k as f64 * dt;
+                    if t > tb_eps {
+                        break;
+                    }
+                    let (f, a) = m.channels(&d.eval(t.min(tb)), act);
+                    force.push(f.max(0.0));
+                    accel.push(a);
+                    k += 1;
+                }
+                Control::Continue
+            })
+            .ok()?;
+        self.end = Start { t, y, active };
+        (self.force.len() >= n_end).then_some(())
+    }
+}
+
+/// A channel's model at the model's point and its sensitivities, on the grid from contact.
 #[derive(Debug, Clone, Default)]
 struct Channel {
-    s: Arc<[f64]>,
-    dm: Arc<[f64]>,
-    dv: Arc<[f64]>,
+    s: Vec<f64>,
+    dm: Vec<f64>,
+    dv: Vec<f64>,
+}
+
+/// The normal equations at one alignment of the model (its contact instant `t0`), the
+/// offsets at the baseline's.
+#[derive(Debug, Clone)]
+struct Acc {
+    t0: f64,
+    a: M5,
+    b: V5,
+    rr: f64,
+}
+
+/// One alignment's least-squares answer.
+#[derive(Debug, Clone, Copy)]
+struct Solved {
+    delta: V5,
+    cov: M5,
+    cost: f64,
 }
 
 #[derive(Debug, Clone)]
 struct Linearisation {
-    theta: [f64; 5],
     dt: f64,
+    /// The sensitivities' point and their steps.
+    base: Trajectory,
+    pm: Trajectory,
+    pv: Trajectory,
+    /// The model's point when it is not the sensitivities' own.
+    nom: Option<Trajectory>,
     force: Channel,
     accel: Option<Channel>,
-    /// Trace samples (from the first) the linearisation's model covers.
-    covers: usize,
-    /// Whether the model's contact ended within them (the samples after are not fitted).
+    /// The grid's last point fitted, and whether the mass came back there (the samples after
+    /// are never fitted).
+    last: usize,
     complete: bool,
-    /// The simulations' duration (s), and the (M1, V0) their sensitivities were taken at.
-    dur: f64,
-    sens_at: (f64, f64),
-    a: M5,
-    b: V5,
-    rr: f64,
-    /// Samples accumulated into `a`, `b`.
+    /// The alignments: contact one trace sample earlier, as fitted, one later.
+    acc: [Acc; 3],
+    /// Trace samples (from the first) accumulated into every alignment.
     used: usize,
+}
+
+impl Linearisation {
+    /// The (M1, V0) the model values are at.
+    fn at(&self) -> (f64, f64) {
+        let t = self.nom.as_ref().unwrap_or(&self.base);
+        (t.mass, t.velocity)
+    }
+
+    fn trajectories(&mut self) -> impl Iterator<Item = &mut Trajectory> {
+        [&mut self.base, &mut self.pm, &mut self.pv]
+            .into_iter()
+            .chain(self.nom.as_mut())
+    }
+
+    /// The channels rebuilt from grid point `from` on (the model from `nom` or `base`, the
+    /// sensitivities from the differences), and the last point fitted.
+    fn rebuild(&mut self, from: usize, with_accel: bool) {
+        let len = self
+            .trajectories()
+            .map(|t| t.force.len())
+            .min()
+            .unwrap_or(0);
+        let (hm, hv) = (
+            self.pm.mass - self.base.mass,
+            self.pv.velocity - self.base.velocity,
+        );
+        let nom = self.nom.as_ref().unwrap_or(&self.base);
+        let fill = |ch: &mut Channel, pick: fn(&Trajectory) -> &Vec<f64>| {
+            let (b, m, v, s) = (pick(&self.base), pick(&self.pm), pick(&self.pv), pick(nom));
+            for c in [&mut ch.s, &mut ch.dm, &mut ch.dv] {
+                c.truncate(from);
+            }
+            for k in from.min(len)..len {
+                ch.s.push(s[k]);
+                ch.dm.push((m[k] - b[k]) / hm);
+                ch.dv.push((v[k] - b[k]) / hv);
+            }
+        };
+        fill(&mut self.force, |t| &t.force);
+        if with_accel {
+            let mut ch = self.accel.take().unwrap_or_default();
+            fill(&mut ch, |t| &t.accel);
+            self.accel = Some(ch);
+        }
+        (self.last, self.complete) = last_fitted(&self.force.s);
+    }
+
+    /// Trace samples every alignment's model covers (contact as early as the shifts allow).
+    fn limit(&self, fs: f64) -> usize {
+        let t0 = self.acc[0].t0 - MAX_CONTACT_SHIFTS as f64 / fs;
+        (((self.last as f64 * self.dt + t0) * fs).floor().max(1.0)) as usize
+    }
+
+    fn horizon(&self) -> f64 {
+        (self.force.s.len().saturating_sub(1)) as f64 * self.dt
+    }
 }
 
 /// The track's state for one impact.
@@ -129,9 +276,13 @@ pub struct Track {
     velocity_range: (f64, f64),
     noise_f: f64,
     noise_a: Option<f64>,
+    /// The baseline's offsets: the alignments' reference.
+    offsets: [f64; 2],
     theta: [f64; 5],
     lin: Option<Linearisation>,
-    /// Simulations run so far.
+    /// The rule's relative 2-sigma tolerances (mass, velocity), when one is deciding.
+    rule: Option<(f64, f64)>,
+    /// Simulations started so far (a trajectory integrated on counts once).
     pub simulations: usize,
     /// The sample count before which no estimate is needed ([`Track::due_after`]).
     pub due: usize,
@@ -171,6 +322,10 @@ impl Track {
         let base = &force[..base_end];
         let noise_a = accel.map(|a| noise_of(&a[..base_end.min(a.len())]));
         let (mr, vr) = ranges;
+        let offsets = [
+            mean(base),
+            accel.map_or(0.0, |a| mean(&a[..base_end.min(a.len())])),
+        ];
         Track {
             rig: r,
             fs,
@@ -178,34 +333,26 @@ impl Track {
             velocity_range: vr,
             noise_f: noise_of(base),
             noise_a,
+            offsets,
             theta: [
                 (mr.0 * mr.1).sqrt(),
                 0.5 * (vr.0 + vr.1),
                 (trigger as f64 - 0.5) / fs,
-                mean(base),
-                accel.map_or(0.0, |a| mean(&a[..base_end.min(a.len())])),
+                offsets[0],
+                offsets[1],
             ],
             lin: None,
+            rule: None,
             simulations: 0,
             due: 0,
         }
     }
 
-    fn simulate(&mut self, m: f64, v: f64, dur: f64, fs: f64) -> Option<(Vec<f64>, Vec<f64>)> {
-        self.simulations += 1;
-        simulate::run_with(
-            &self.rig,
-            (m, v),
-            &ValveSpec::Closed,
-            &simulate::Recording {
-                duration_s: dur,
-                sample_rate_hz: fs,
-                stop: StopRule::Duration,
-            },
-            &Tolerances::default(),
-        )
-        .ok()
-        .map(|s| (s.trace.contact_force_n, s.trace.piston_acceleration_m_s2))
+    /// The same track for a rule of relative 2-sigma tolerances `tol` (mass, velocity): an
+    /// estimate far from them is not iterated to convergence ([`FAR_ITERATIONS`]).
+    pub fn with_rule(mut self, tol: (f64, f64)) -> Track {
+        self.rule = Some(tol);
+        self
     }
 
     /// The sample count the next estimate is due at after `te` on `n` samples, for a rule of
@@ -224,8 +371,15 @@ impl Track {
         n + (DUE_FRACTION * ahead.min(MAX_DUE_S) * self.fs).floor() as usize
     }
 
-    /// Simulates the model and its sensitivities at `theta` for samples up to `n` (and a
-    /// horizon beyond), and accumulates the normal equations over `force[..n]`.
+    /// The horizon (s after contact) a model is simulated to for the first `n` samples with
+    /// contact at `t0`: a quarter beyond what they have seen (integrating on is cheap; what a
+    /// linearisation left behind simulated beyond the samples is lost).
+    fn horizon_for(&self, n: usize, t0: f64) -> f64 {
+        let seen = (n as f64 / self.fs - t0).max(0.0);
+        (1.25 * seen).max(MIN_HORIZON_S) + (2.0 + MAX_CONTACT_SHIFTS as f64) / self.fs
+    }
+
+    /// A new linearisation at `theta` (three simulations) for the first `n` samples.
     fn linearise(
         &mut self,
         theta: [f64; 5],
@@ -233,49 +387,51 @@ impl Track {
         accel: Option<&[f64]>,
         n: usize,
     ) -> Option<()> {
-        let fs = self.fs;
-        let seen = (n as f64 / fs - theta[2]).max(0.0);
-        let dur = (2.0 * seen).max(MIN_HORIZON_S) + 2.0 / fs;
-        let sim_fs = fs * OVERSAMPLE;
         let (m, v) = (theta[0], theta[1]);
-        let (hm, hv) = (REL_STEP * m, REL_STEP * v);
-        let nom = self.simulate(m, v, dur, sim_fs)?;
-        let pm = self.simulate(m + hm, v, dur, sim_fs)?;
-        let pv = self.simulate(m, v + hv, dur, sim_fs)?;
-        let len = nom.0.len().min(pm.0.len()).min(pv.0.len());
-        let channel = |x: &[f64], xm: &[f64], xv: &[f64]| Channel {
-            s: Arc::from(&x[..len]),
-            dm: (0..len).map(|k| (xm[k] - x[k]) / hm).collect(),
-            dv: (0..len).map(|k| (xv[k] - x[k]) / hv).collect(),
+        let dt = 1.0 / (self.fs * OVERSAMPLE);
+        let horizon = self.horizon_for(n, theta[2]);
+        let mut run = |m, v| {
+            self.simulations += 1;
+            let mut t = Trajectory::new(&self.rig, m, v)?;
+            t.extend(&self.rig, horizon, dt)?;
+            Some(t)
         };
-        let dt = 1.0 / sim_fs;
-        let (covers, complete) = covers_of(&nom.0[..len], dt, theta[2], fs);
+        let base = run(m, v)?;
+        let pm = run(m * (1.0 + REL_STEP), v)?;
+        let pv = run(m, v * (1.0 + REL_STEP))?;
         let mut lin = Linearisation {
-            theta,
             dt,
-            force: channel(&nom.0, &pm.0, &pv.0),
-            accel: self
-                .noise_a
-                .and(accel)
-                .map(|_| channel(&nom.1, &pm.1, &pv.1)),
-            covers,
-            complete,
-            dur,
-            sens_at: (m, v),
-            a: M5::zeros(),
-            b: V5::zeros(),
-            rr: 0.0,
+            base,
+            pm,
+            pv,
+            nom: None,
+            force: Channel::default(),
+            accel: None,
+            last: 0,
+            complete: false,
+            acc: self.alignments(theta[2]),
             used: 0,
         };
+        lin.rebuild(0, self.noise_a.is_some() && accel.is_some());
         self.accumulate(&mut lin, force, accel, n);
         self.lin = Some(lin);
         Some(())
     }
 
-    /// A new linearisation at `theta` for the same samples: when its (M1, V0) are within
-    /// `SENSITIVITY_REUSE` of where the sensitivities were taken, only the model itself is
-    /// simulated again (one simulation instead of three; Gauss-Newton with sensitivities
-    /// from a point that near converges to the same minimum, a little slower).
+    /// The three alignments' empty normal equations around contact at `t0`.
+    fn alignments(&self, t0: f64) -> [Acc; 3] {
+        [-1.0, 0.0, 1.0].map(|d| Acc {
+            t0: t0 + d / self.fs,
+            a: M5::zeros(),
+            b: V5::zeros(),
+            rr: 0.0,
+        })
+    }
+
+    /// The model's point moved to `theta`: within [`SENSITIVITY_REUSE`] of the
+    /// sensitivities' point only the model is simulated again (one simulation; Gauss-Newton
+    /// with sensitivities from a point that near converges to the same minimum), else a new
+    /// linearisation.
     fn relinearise(
         &mut self,
         theta: [f64; 5],
@@ -283,64 +439,48 @@ impl Track {
         accel: Option<&[f64]>,
         n: usize,
     ) -> Option<()> {
-        let near = self.lin.as_ref().is_some_and(|l| {
-            (theta[0] / l.sens_at.0 - 1.0).abs() <= SENSITIVITY_REUSE[0]
-                && (theta[1] / l.sens_at.1 - 1.0).abs() <= SENSITIVITY_REUSE[1]
-        });
+        let Some(mut lin) = self.lin.take() else {
+            return self.linearise(theta, force, accel, n);
+        };
+        let (m0, v0) = (lin.base.mass, lin.base.velocity);
+        let near = (theta[0] / m0 - 1.0).abs() <= SENSITIVITY_REUSE[0]
+            && (theta[1] / v0 - 1.0).abs() <= SENSITIVITY_REUSE[1];
         if !near {
             return self.linearise(theta, force, accel, n);
         }
-        let mut lin = self.lin.take()?;
-        let nom = self.simulate(theta[0], theta[1], lin.dur, self.fs * OVERSAMPLE)?;
-        let len = lin.force.s.len();
-        if nom.0.len() < len || nom.1.len() < len {
-            return self.linearise(theta, force, accel, n);
-        }
-        lin.force.s = Arc::from(&nom.0[..len]);
-        (lin.covers, lin.complete) = covers_of(&lin.force.s, lin.dt, theta[2], self.fs);
-        if let Some(ch) = lin.accel.as_mut() {
-            ch.s = Arc::from(&nom.1[..len]);
-        }
-        lin.theta = theta;
-        self.resum(lin, force, accel, n);
-        Some(())
-    }
-
-    /// The normal equations summed again over the first `n` samples at the contact instant
-    /// and offsets of `theta`, the linearisation's (M1, V0) kept.
-    fn realign(&mut self, theta: [f64; 5], force: &[f64], accel: Option<&[f64]>, n: usize) {
-        let Some(mut lin) = self.lin.take() else {
-            return;
-        };
-        lin.theta[2..].copy_from_slice(&theta[2..]);
-        self.resum(lin, force, accel, n);
-    }
-
-    /// The normal equations of `lin` summed afresh over the first `n` samples at its `theta`;
-    /// it becomes the track's linearisation.
-    fn resum(&mut self, mut lin: Linearisation, force: &[f64], accel: Option<&[f64]>, n: usize) {
-        lin.a = M5::zeros();
-        lin.b = V5::zeros();
-        lin.rr = 0.0;
+        self.simulations += 1;
+        let mut nom = Trajectory::new(&self.rig, theta[0], theta[1])?;
+        nom.extend(&self.rig, lin.horizon(), lin.dt)?;
+        lin.nom = Some(nom);
+        lin.rebuild(0, lin.accel.is_some());
+        lin.acc = self.alignments(theta[2]);
         lin.used = 0;
         self.accumulate(&mut lin, force, accel, n);
         self.lin = Some(lin);
+        Some(())
     }
 
     /// The normalised residuals (force, acceleration) of the first `n` samples at the
-    /// current linearisation: what a diagnosis of the fit reads.
+    /// current estimate (the linear model about the model's point): what a diagnosis of the
+    /// fit reads.
     pub fn residuals(&self, force: &[f64], accel: Option<&[f64]>, n: usize) -> Vec<(f64, f64)> {
         let Some(lin) = self.lin.as_ref() else {
             return Vec::new();
         };
-        let th = lin.theta;
-        let n = n.min(lin.covers).min(force.len());
+        let th = self.theta;
+        let (m, v) = lin.at();
+        let (dm, dv) = (th[0] - m, th[1] - v);
+        let value = |ch: &Channel, tau: f64| {
+            let (s, g) = row(ch, lin.dt, tau);
+            s + g[0] * dm + g[1] * dv
+        };
+        let n = n.min(lin.limit(self.fs)).min(force.len());
         (0..n)
             .map(|i| {
                 let tau = i as f64 / self.fs - th[2];
-                let rf = (force[i] - th[3] - row(&lin.force, lin.dt, tau).0) / self.noise_f;
+                let rf = (force[i] - th[3] - value(&lin.force, tau)) / self.noise_f;
                 let ra = match (lin.accel.as_ref(), accel, self.noise_a) {
-                    (Some(ch), Some(a), Some(s)) => (a[i] - th[4] - row(ch, lin.dt, tau).0) / s,
+                    (Some(ch), Some(a), Some(s)) => (a[i] - th[4] - value(ch, tau)) / s,
                     _ => 0.0,
                 };
                 (rf, ra)
@@ -348,48 +488,67 @@ impl Track {
             .collect()
     }
 
-    /// Adds samples `lin.used..n` to the normal equations.
+    /// Adds samples `lin.used..n` (at most what the model covers) to every alignment.
     fn accumulate(&self, lin: &mut Linearisation, force: &[f64], accel: Option<&[f64]>, n: usize) {
-        let n = n.min(lin.covers).min(force.len());
+        let n = n.min(lin.limit(self.fs)).min(force.len());
+        if n <= lin.used {
+            return;
+        }
+        for k in 0..3 {
+            let mut acc = lin.acc[k].clone();
+            self.add_samples(lin, &mut acc, force, accel, (lin.used, n));
+            lin.acc[k] = acc;
+        }
+        lin.used = n;
+    }
+
+    /// Adds samples `from..to` to the normal equations `acc`.
+    fn add_samples(
+        &self,
+        lin: &Linearisation,
+        acc: &mut Acc,
+        force: &[f64],
+        accel: Option<&[f64]>,
+        (from, to): (usize, usize),
+    ) {
         let wf = 1.0 / (self.noise_f * self.noise_f);
         let wa = self.noise_a.map_or(0.0, |s| 1.0 / (s * s));
-        let th = lin.theta;
+        let [cf, ca] = self.offsets;
         // Upper triangles of the two channels' 4 x 4 blocks (M1, V0, t0, own offset), summed
         // in plain arrays and added to the 5 x 5 equations once.
         let (mut af, mut bf, mut aa, mut ba) = ([0.0; 10], [0.0; 4], [0.0; 10], [0.0; 4]);
         let (mut rr_f, mut rr_a) = (0.0, 0.0);
-        let acc = lin.accel.as_ref().zip(accel);
-        let start = lin.used.min(n);
-        for i in start..n {
-            let tau = i as f64 / self.fs - th[2];
+        let both = lin.accel.as_ref().zip(accel);
+        for i in from..to {
+            let tau = i as f64 / self.fs - acc.t0;
             let (val, g) = row(&lin.force, lin.dt, tau);
-            rr_f += add_row(&mut af, &mut bf, g, force[i] - th[3] - val);
-            if let Some((ch, a)) = acc {
+            rr_f += add_row(&mut af, &mut bf, g, force[i] - cf - val);
+            if let Some((ch, a)) = both {
                 let (val, g) = row(ch, lin.dt, tau);
-                rr_a += add_row(&mut aa, &mut ba, g, a[i] - th[4] - val);
+                rr_a += add_row(&mut aa, &mut ba, g, a[i] - ca - val);
             }
         }
         for (w, blk, rhs, off) in [(wf, &af, &bf, 3), (wa, &aa, &ba, 4)] {
             let idx = [0, 1, 2, off];
             let mut k = 0;
             for p in 0..4 {
-                lin.b[idx[p]] += w * rhs[p];
+                acc.b[idx[p]] += w * rhs[p];
                 for q in p..4 {
-                    lin.a[(idx[p], idx[q])] += w * blk[k];
+                    acc.a[(idx[p], idx[q])] += w * blk[k];
                     if p != q {
-                        lin.a[(idx[q], idx[p])] += w * blk[k];
+                        acc.a[(idx[q], idx[p])] += w * blk[k];
                     }
                     k += 1;
                 }
             }
         }
-        lin.rr += wf * rr_f + wa * rr_a;
-        lin.used = lin.used.max(n);
+        acc.rr += wf * rr_f + wa * rr_a;
     }
 
     /// The estimate on `force[..n]` (and `accel[..n]`): the normal equations brought up to
-    /// `n`, solved, re-linearised while the step is large. `None` when the simulator fails
-    /// or the information is still singular.
+    /// `n` (the model integrated on when the samples pass its horizon), solved at the best
+    /// alignment, the model moved to the answer while it is beyond the linear model's trust.
+    /// `None` when the simulator fails or the information is still singular.
     pub fn update(
         &mut self,
         force: &[f64],
@@ -397,129 +556,159 @@ impl Track {
         n: usize,
     ) -> Option<TrackEstimate> {
         let n = n.min(force.len());
-        let needs_new = self
-            .lin
-            .as_ref()
-            .is_none_or(|l| n > l.covers && !l.complete);
-        if needs_new {
-            self.linearise(self.theta, force, accel, n)?;
-        } else if let Some(mut lin) = self.lin.take() {
-            self.accumulate(&mut lin, force, accel, n);
-            self.lin = Some(lin);
-        }
-        let mut out = self.gauss_newton(force, accel, n, MAX_ITERATIONS)?;
-        // The model steps at contact (the bumper's damping): the cost jumps where a sample
-        // crosses the contact instant, which the sensitivities do not see. Gauss-Newton keeps
-        // the first sample in contact; the neighbouring choices are tried by their cost.
-        for _ in 0..MAX_CONTACT_SHIFTS {
-            let here = self.cost_at(self.theta, force, accel, n);
-            let best = [-1.0, 1.0]
-                .into_iter()
-                .map(|d| {
-                    let mut th = self.theta;
-                    th[2] += d / self.fs;
-                    (th, self.cost_at(th, force, accel, n))
-                })
-                .filter(|(th, _)| th[2] >= 0.0)
-                .min_by(|a, b| a.1.total_cmp(&b.1));
-            match best {
-                Some((th, c)) if c < here => {
-                    self.theta = th;
-                    self.realign(th, force, accel, n);
-                    out = self.gauss_newton(force, accel, n, MAX_ITERATIONS)?;
+        match self.lin.take() {
+            None => self.linearise(self.theta, force, accel, n)?,
+            Some(mut lin) => {
+                if n > lin.limit(self.fs) && !lin.complete {
+                    let horizon = self.horizon_for(n, lin.acc[1].t0);
+                    let (rig, dt, from) = (self.rig, lin.dt, lin.force.s.len());
+                    lin.trajectories()
+                        .try_for_each(|t| t.extend(&rig, horizon, dt))?;
+                    lin.rebuild(from, lin.accel.is_some());
                 }
-                _ => {
-                    let th = self.theta;
-                    self.realign(th, force, accel, n);
-                    break;
-                }
+                self.accumulate(&mut lin, force, accel, n);
+                self.lin = Some(lin);
             }
         }
-        Some(out)
-    }
-
-    /// The sum of squared normalised residuals over the first `n` samples at the contact
-    /// instant and offsets of `theta` (the linearisation's M1, V0); the linearisation is left
-    /// realigned there.
-    fn cost_at(&mut self, theta: [f64; 5], force: &[f64], accel: Option<&[f64]>, n: usize) -> f64 {
-        self.realign(theta, force, accel, n);
-        self.lin.as_ref().map_or(f64::INFINITY, |l| l.rr)
-    }
-
-    /// Up to `iterations` Gauss-Newton steps from the current linearisation, the first sample
-    /// in contact kept; the last estimate.
-    fn gauss_newton(
-        &mut self,
-        force: &[f64],
-        accel: Option<&[f64]>,
-        n: usize,
-        iterations: usize,
-    ) -> Option<TrackEstimate> {
         let mut out = None;
-        for it in 0..iterations {
-            let lin = self.lin.as_ref()?;
-            let mut a = lin.a;
-            if lin.accel.is_none() {
-                a[(4, 4)] = 1.0;
-            }
-            let cov = scaled_inverse(&a)?;
-            let delta = cov * lin.b;
-            let th = lin.theta;
-            let mut next = [
-                (th[0] + delta[0]).clamp(self.mass_range.0, self.mass_range.1),
-                (th[1] + delta[1]).clamp(self.velocity_range.0, self.velocity_range.1),
-                th[2] + delta[2].clamp(-2.0 / self.fs, 2.0 / self.fs),
-                th[3] + delta[3],
-                th[4] + delta[4],
-            ];
-            if !next.iter().all(|x| x.is_finite()) {
-                return None;
-            }
-            // The same first sample in contact: (k - 1, k] samples for the first sample k.
-            let k = (th[2] * self.fs).ceil();
-            next[2] = next[2]
-                .clamp((k - 1.0 + 1e-6) / self.fs, k / self.fs)
-                .max(0.0);
-            let rows = lin.used * if lin.accel.is_some() { 2 } else { 1 };
-            let chi2 =
-                (lin.rr - lin.b.dot(&delta)).max(0.0) / (rows.saturating_sub(5).max(1)) as f64;
-            // Sigmas that follow the residual: widened when the fit is worse than the noise.
-            let k = SIGMA_FACTOR * chi2.max(1.0).sqrt();
-            let (sm, sv) = (cov[(0, 0)].sqrt(), cov[(1, 1)].sqrt());
-            let moved_little = (next[0] - th[0]).abs() <= STEP_TOLERANCE * sm
-                && (next[1] - th[1]).abs() <= STEP_TOLERANCE * sv;
-            let small = moved_little && (next[2] - th[2]).abs() <= STEP_TOLERANCE / self.fs;
-            out = Some(TrackEstimate {
-                mass_kg: next[0],
-                velocity_m_s: next[1],
-                mass_sigma_kg: k * sm,
-                velocity_sigma_m_s: k * sv,
-                correlation: cov[(0, 1)] / (sm * sv),
-                contact_s: next[2],
-                offset_n: next[3],
-                reduced_chi_square: chi2,
+        for it in 0..MAX_ITERATIONS {
+            // The alignment is chosen on the linearisation the update starts from (at the
+            // previous estimate); the model moved to its answer keeps it.
+            let (te, trusted) = self.align(force, accel, it == 0)?;
+            out = Some(te);
+            let far = self.rule.is_some_and(|tol| {
+                2.0 * te.mass_sigma_kg > FAR * tol.0 * te.mass_kg
+                    || 2.0 * te.velocity_sigma_m_s > FAR * tol.1 * te.velocity_m_s
             });
-            self.theta = next;
-            if small || it + 1 == iterations {
+            if trusted || it + 1 == MAX_ITERATIONS || (far && it + 1 >= FAR_ITERATIONS) {
                 break;
             }
-            if moved_little {
-                // The contact instant or the offsets moved: the model's shape at (M1, V0)
-                // holds, the samples are summed again at the new alignment (no simulation).
-                self.realign(next, force, accel, n);
-            } else {
-                self.relinearise(next, force, accel, n)?;
-            }
+            self.relinearise(self.theta, force, accel, n)?;
         }
         out
     }
+
+    /// The estimate at the cheapest alignment (with `shift`, the three shifted while a
+    /// neighbour is the cheapest, at most [`MAX_CONTACT_SHIFTS`] times; else the middle
+    /// one), and whether it is within the linear model's trust of the model's point.
+    fn align(
+        &mut self,
+        force: &[f64],
+        accel: Option<&[f64]>,
+        shift: bool,
+    ) -> Option<(TrackEstimate, bool)> {
+        let mut lin = self.lin.take()?;
+        let mut shifts = 0;
+        let (k, sol) = loop {
+            let sols = [0, 1, 2].map(|k| self.solve(&lin, k));
+            let best = (0..3)
+                .filter(|&k| lin.acc[k].t0 >= 0.0 && (shift || k == 1))
+                .filter_map(|k| sols[k].map(|s| (k, s)))
+                .min_by(|a, b| {
+                    a.1.cost
+                        .total_cmp(&b.1.cost)
+                        .then((a.0 != 1).cmp(&(b.0 != 1)))
+                });
+            let Some((k, s)) = best else {
+                self.lin = Some(lin);
+                return None;
+            };
+            if k == 1 || shifts == MAX_CONTACT_SHIFTS {
+                break (k, s);
+            }
+            shifts += 1;
+            let d = if k == 0 { -1.0 } else { 1.0 };
+            let mut new = Acc {
+                t0: lin.acc[k].t0 + d / self.fs,
+                a: M5::zeros(),
+                b: V5::zeros(),
+                rr: 0.0,
+            };
+            self.add_samples(&lin, &mut new, force, accel, (0, lin.used));
+            if k == 0 {
+                lin.acc.rotate_right(1);
+                lin.acc[0] = new;
+            } else {
+                lin.acc.rotate_left(1);
+                lin.acc[2] = new;
+            }
+        };
+        let (m, v) = lin.at();
+        let d = sol.delta;
+        let next = [
+            (m + d[0]).clamp(self.mass_range.0, self.mass_range.1),
+            (v + d[1]).clamp(self.velocity_range.0, self.velocity_range.1),
+            lin.acc[k].t0 + d[2],
+            self.offsets[0] + d[3],
+            self.offsets[1] + d[4],
+        ];
+        if !next.iter().all(|x| x.is_finite()) {
+            self.lin = Some(lin);
+            return None;
+        }
+        let rows = lin.used * if lin.accel.is_some() { 2 } else { 1 };
+        let chi2 = sol.cost.max(0.0) / (rows.saturating_sub(5).max(1)) as f64;
+        // Sigmas that follow the residual: widened when the fit is worse than the noise.
+        let f = SIGMA_FACTOR * chi2.max(1.0).sqrt();
+        let (sm, sv) = (sol.cov[(0, 0)].sqrt(), sol.cov[(1, 1)].sqrt());
+        let trusted = (next[0] - m).abs() <= (TRUST_SIGMAS * sm).max(TRUST_RELATIVE[0] * m)
+            && (next[1] - v).abs() <= (TRUST_SIGMAS * sv).max(TRUST_RELATIVE[1] * v);
+        self.theta = next;
+        self.lin = Some(lin);
+        Some((
+            TrackEstimate {
+                mass_kg: next[0],
+                velocity_m_s: next[1],
+                mass_sigma_kg: f * sm,
+                velocity_sigma_m_s: f * sv,
+                correlation: sol.cov[(0, 1)] / (sm * sv),
+                contact_s: next[2],
+                offset_n: next[3],
+                reduced_chi_square: chi2,
+            },
+            trusted,
+        ))
+    }
+
+    /// The least-squares answer of alignment `k`, the first sample in contact held: a
+    /// contact instant beyond its sample's interval ((j - 1, j] samples for the first sample
+    /// j) is held at the interval's edge and the rest solved for it.
+    fn solve(&self, lin: &Linearisation, k: usize) -> Option<Solved> {
+        let acc = &lin.acc[k];
+        let mut a = acc.a;
+        if lin.accel.is_none() {
+            a[(4, 4)] = 1.0;
+        }
+        let mut cov = scaled_inverse(&a)?;
+        let mut delta = cov * acc.b;
+        // (The edges themselves within a rounding: an instant held at j is in j's interval.)
+        let j = (acc.t0 * self.fs - 1e-9).ceil();
+        let (lo, hi) = ((j - 1.0 + 1e-6) / self.fs - acc.t0, j / self.fs - acc.t0);
+        let held = delta[2].clamp(lo, hi.max(lo));
+        if held != delta[2] {
+            let (mut ah, mut bh) = (a, acc.b);
+            for i in 0..5 {
+                bh[i] -= a[(i, 2)] * held;
+                ah[(i, 2)] = 0.0;
+                ah[(2, i)] = 0.0;
+            }
+            ah[(2, 2)] = 1.0;
+            bh[2] = held;
+            // Held there, the contact instant is not a free parameter of the answer: the
+            // covariance is the rest's with it fixed.
+            let inv = scaled_inverse(&ah)?;
+            delta = inv * bh;
+            cov = inv;
+        }
+        let cost = acc.rr - 2.0 * acc.b.dot(&delta) + (delta.transpose() * acc.a * delta)[(0, 0)];
+        Some(Solved { delta, cov, cost })
+    }
 }
 
-/// The trace samples a model `s` (on a grid of `dt` from contact at `t0`) covers, and whether
-/// it saw the mass come back: the fit stops before a second contact, whose instant hangs on
-/// the whole state at the first separation (a jump in the cost the sensitivities do not
-/// follow).
-fn covers_of(s: &[f64], dt: f64, t0: f64, fs: f64) -> (usize, bool) {
+/// The last grid point of a model `s` fitted, and whether it saw the mass come back: the fit
+/// stops before a second contact, whose instant hangs on the whole state at the first
+/// separation (a jump in the cost the sensitivities do not follow).
+fn last_fitted(s: &[f64]) -> (usize, bool) {
     let (mut pushed, mut parted) = (false, false);
     let again = s.iter().position(|&f| {
         parted |= pushed && f <= 0.0;
@@ -527,8 +716,7 @@ fn covers_of(s: &[f64], dt: f64, t0: f64, fs: f64) -> (usize, bool) {
         parted && f > 0.0
     });
     let last = again.map_or(s.len().saturating_sub(2), |k| k.saturating_sub(1));
-    let covers = ((last as f64 * dt + t0) * fs).floor() as usize;
-    (covers.max(1), again.is_some())
+    (last, again.is_some())
 }
 
 /// Adds one sample's row (sensitivities `g` to M1, V0, t0 and 1 to the channel's offset)

@@ -109,6 +109,15 @@ pub struct Evaluation {
     pub valve_opening_rate_s: f64,
 }
 
+/// The mechanical forces at one state (N): contact, the two stops, friction, pneumatic.
+struct Forces {
+    fc: f64,
+    f_top: f64,
+    f_bot: f64,
+    f_fric: f64,
+    fp: f64,
+}
+
 /// The rig and one impact, ready to be integrated.
 pub struct Model<'a> {
     rig: Rig,
@@ -286,17 +295,10 @@ impl<'a> Model<'a> {
         g[EV_BOTTOM] = y[U2] - self.rig.stroke_m;
     }
 
-    /// Every force and rate of Eqs. 1-10 at (t, y) in the mode given by `active`.
-    pub fn evaluate(&self, t: f64, y: &[f64; N], active: &[bool; EVENTS]) -> Evaluation {
+    /// The forces of Eqs. 3-6 at y in the mode given by `active` (F_P = 0 without the gas).
+    fn forces(&self, y: &[f64; N], active: &[bool; EVENTS]) -> Forces {
         let r = &self.rig;
-        let (x, xd, u2, v2, p1, m1, p2, m2) =
-            (y[X], y[XD], y[U2], y[V2], y[P1], y[M1], y[P2], y[M2]);
-        let (pa, ta, rg, gamma) = (
-            r.ambient_pressure_pa,
-            r.ambient_temperature_k,
-            r.gas_constant_j_kg_k,
-            r.heat_capacity_ratio,
-        );
+        let (x, xd, u2, v2, p1, p2) = (y[X], y[XD], y[U2], y[V2], y[P1], y[P2]);
         // Eqs. 3a/3b/16, unilateral.
         let fc = if active[EV_GAP] && active[EV_PULL] {
             self.contact_raw(x, xd)
@@ -322,6 +324,48 @@ impl<'a> Model<'a> {
             }
             FrictionModel::None => 0.0,
         };
+        // Eq. 4.
+        let fp = if self.gas {
+            p2 * self.a2 - p1 * self.a1 - r.ambient_pressure_pa * (self.a2 - self.a1)
+        } else {
+            0.0
+        };
+        Forces {
+            fc,
+            f_top,
+            f_bot,
+            f_fric,
+            fp,
+        }
+    }
+
+    /// The measured channels alone at y: the contact force F_C (N) and the piston's
+    /// acceleration (m/s^2, Eq. 2), as [`Model::evaluate`] gives them without the chambers'
+    /// rates (what a fit reads at every output sample).
+    pub fn channels(&self, y: &[f64; N], active: &[bool; EVENTS]) -> (f64, f64) {
+        let f = self.forces(y, active);
+        let acc2 =
+            GRAVITY_M_S2 + (f.fc - f.fp - f.f_fric + f.f_top - f.f_bot) / self.rig.piston_mass_kg;
+        (f.fc, acc2)
+    }
+
+    /// Every force and rate of Eqs. 1-10 at (t, y) in the mode given by `active`.
+    pub fn evaluate(&self, t: f64, y: &[f64; N], active: &[bool; EVENTS]) -> Evaluation {
+        let r = &self.rig;
+        let (u2, v2, p1, m1, p2, m2) = (y[U2], y[V2], y[P1], y[M1], y[P2], y[M2]);
+        let (pa, ta, rg, gamma) = (
+            r.ambient_pressure_pa,
+            r.ambient_temperature_k,
+            r.gas_constant_j_kg_k,
+            r.heat_capacity_ratio,
+        );
+        let Forces {
+            fc,
+            f_top,
+            f_bot,
+            f_fric,
+            fp,
+        } = self.forces(y, active);
         // Eq. 7: volumes and temperatures.
         let vol1 = self.a1 * (r.upper_dead_length_m + u2);
         let vol2 = self.a2 * (r.lower_chamber_length_m - u2);
@@ -369,12 +413,10 @@ impl<'a> Model<'a> {
         };
         let dp1 = gas::chamber_pressure_rate(air, &upper, mdot1, ta);
         let dp2 = gas::chamber_pressure_rate(air, &lower, mdot2, ta);
-        // Eq. 4.
-        let fp = p2 * self.a2 - p1 * self.a1 - pa * (self.a2 - self.a1);
-        let (fp, dp1, dp2, mdot1, mdot2) = if self.gas {
-            (fp, dp1, dp2, mdot1, mdot2)
+        let (dp1, dp2, mdot1, mdot2) = if self.gas {
+            (dp1, dp2, mdot1, mdot2)
         } else {
-            (0.0, 0.0, 0.0, 0.0, 0.0)
+            (0.0, 0.0, 0.0, 0.0)
         };
         // Eqs. 1-2.
         let acc1 = GRAVITY_M_S2 - fc / self.mass_kg;
