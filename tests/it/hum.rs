@@ -192,8 +192,8 @@ fn run(seed: u64, n: usize) -> (Figures, Figures) {
 }
 
 /// The figures of `seed` against the targets: what is met is asserted, what is not
-/// is held at the present figures.
-fn check(seed: u64) {
+/// is held at the present figures (`mass_mean`: the bound on the mass error mean).
+fn check(seed: u64, mass_mean: f64) {
     let n = 60;
     let (before, after) = run(seed, n);
     println!("seed {seed}: {}", before.line("undeclared"));
@@ -210,11 +210,12 @@ fn check(seed: u64) {
         assert!(c as f64 >= 0.90 * nf, "{line}");
     }
     assert!(Figures::mean(&after.velocity) <= 0.002, "{line}");
-    // Not met: the mass mean of 1.5% (measured 1.74% on 20,261,219 and 1.93% on 20,261,231,
-    // against 3.2-3.3% from the features alone), and the coverage's ceiling of 98% for the
-    // mass (100%: the stated sigma is the features', the whitened fit's own being too narrow
-    // under pink noise, see docs/identification.md). These bounds hold the present figures.
-    assert!(Figures::mean(&after.mass) <= 0.022, "{line}");
+    // The mass mean of 1.5%: met on the development seed (1.50%), not on fresh ones (1.66-1.82%,
+    // against 3.2-3.3% from the features alone), so `mass_mean` holds the present figure there;
+    // the coverage's ceiling of 98% for the mass is not met (100%: the stated sigma is the
+    // features', the whitened fit's own being too narrow under pink noise, see
+    // docs/identification.md).
+    assert!(Figures::mean(&after.mass) <= mass_mean, "{line}");
     assert!(
         Figures::mean(&after.mass) < Figures::mean(&before.mass),
         "{line}"
@@ -224,9 +225,10 @@ fn check(seed: u64) {
 
 #[test]
 fn hum_and_pink_noise_with_the_mains_declared_meet_the_targets() {
-    // The seed the whitened waveform fit was developed on, then one it never saw.
-    check(20_261_219);
-    check(20_261_231);
+    // The seed the whitened waveform fit was developed on (mass mean 1.50%), then one it was not
+    // tuned on (1.82%). About 6 s in the test profile.
+    check(20_261_219, 0.015);
+    check(20_261_231, 0.019);
 }
 
 #[test]

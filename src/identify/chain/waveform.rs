@@ -10,21 +10,28 @@
 //! are white with the baseline's innovation variance `s2`. So the fit minimises
 //!
 //! ```text
-//! sum_t (A(z) [y - F(. - t0; M1, V0) - c - b (t - t_m)])_t^2
+//! sum_t (A(z) [y - F(. - t0; M1, V0) - sum_j c_j x_t^j])_t^2,   x_t = (t - t_m) / h
 //! ```
 //!
 //! over the samples from 1 ms before the identification's onset to the end of the map's
 //! feature window after it (what the features read: the decision time is unchanged), the
-//! filter's p samples of history before that included; theta = (M1, V0, t0, c, b): mass,
-//! velocity, contact instant, force offset and a slow baseline slope (pink noise's wander
-//! that the AR model of order <= 16 leaves). F is the simulator's contact force (valve
-//! closed, as the map's drops are) through the declared chain's analog links, sampled at
+//! filter's p samples of history before that included; theta = (M1, V0, t0, c_0..c_3): mass,
+//! velocity, contact instant, and a cubic in the time over the window (t_m its middle, h its
+//! half-width) for the force offset and pink noise's slow wander that the AR model of order
+//! <= 16 leaves. With a slope only, the wander was read as the gas spring's slow shape and the
+//! heavy masses' answers sat at minima 10-30 cost units below the truth's (mass error mean
+//! 1.66% on the development seed; with the cubic 1.50%; a quintic overfits: 2.69%). F is the
+//! simulator's contact force (valve closed, as the map's drops are) through the declared chain's analog links, sampled at
 //! [`OVERSAMPLING`] times the trace's rate and read at the trace's instants by cubics.
 //!
-//! Gauss-Newton from the features' answer: dF/dM1 and dF/dV0 forward differences of two
-//! more simulations, dF/dt0 the model's slope, the step halved when the cost does not fall,
-//! at most [`MAX_ITERATIONS`] steps. The covariance is `s2 (J_w^T J_w)^-1` (J_w the whitened
-//! Jacobian), widened by the reduced chi-square `|A(z) r|^2 / s2 / (n - 5)` when above 1; that
+//! The start is the lowest of the features' answer and its neighbours in `SCAN` (+-4% and
+//! +-8% of the mass, +-0.4% of the velocity): from the features' answer alone a few fits
+//! (fast, violent strokes) stayed at a cost hundreds of units above the truth's, the velocity
+//! off by 0.9%. Then Levenberg-Marquardt: dF/dM1 and dF/dV0 forward differences of two
+//! more simulations, dF/dt0 the model's slope, at most [`MAX_ITERATIONS`] steps; then hops
+//! of the mass along the valley (`HOPS`), a descent again from a lower one, at most
+//! `HOP_ROUNDS` rounds. The covariance is `s2 (J_w^T J_w)^-1` (J_w the whitened
+//! Jacobian), widened by the reduced chi-square `|A(z) r|^2 / s2 / (n - 7)` when above 1; that
 //! reduced chi-square is the fit verdict's. A trace with a software filter declared is not
 //! refined (its model would need the whole trace filtered): the features' answer stands.
 
@@ -43,7 +50,17 @@ pub const MAX_ITERATIONS: usize = 12;
 /// Relative hops of the mass along the valley tried after the descent (see [`refine`]).
 const HOPS: [f64; 4] = [-0.04, -0.015, 0.015, 0.04];
 /// Rounds of hops at most.
-const HOP_ROUNDS: usize = 1;
+const HOP_ROUNDS: usize = 3;
+/// The starts tried (relative steps of the mass and the velocity from the features').
+const SCAN: [(f64, f64); 7] = [
+    (0.0, 0.0),
+    (-0.08, 0.0),
+    (-0.04, 0.0),
+    (0.04, 0.0),
+    (0.08, 0.0),
+    (0.0, -0.004),
+    (0.0, 0.004),
+];
 /// The model's sampling rate over the trace's.
 pub const OVERSAMPLING: f64 = 2.0;
 /// Samples before the onset fitted (s).
@@ -57,10 +74,13 @@ const ALIGN_SPAN_S: f64 = 4e-4;
 const REALIGN_SPAN_S: f64 = 3e-5;
 /// Lags of the innovations' leftover autocovariance in the sandwich.
 const SANDWICH_LAGS: usize = 400;
-/// The parameters stepped (the contact instant is scanned): M1, V0, c, b.
-const KEEP: [usize; 4] = [0, 1, 3, 4];
-/// Fitted parameters: M1, V0, t0, c, b.
-const P: usize = 5;
+/// Terms of the slow baseline fitted: a polynomial of this many coefficients in the time.
+const NUISANCE: usize = 4;
+/// Fitted parameters: M1, V0, t0, then the baseline's polynomial.
+const P: usize = 3 + NUISANCE;
+/// The parameters stepped (the contact instant is scanned).
+const K: usize = P - 1;
+const KEEP: [usize; K] = [0, 1, 3, 4, 5, 6];
 
 type Mat = SMatrix<f64, P, P>;
 type Vect = SVector<f64, P>;
@@ -126,8 +146,9 @@ struct Problem<'a> {
     i0: usize,
     i1: usize,
     y: &'a [f64],
-    /// The instant the slope term is centred on (s).
+    /// The instant the baseline's polynomial is centred on (s), and its half-width (s).
     tm: f64,
+    half: f64,
     analog: Cascade,
     simulations: usize,
     /// The map's box: mass then velocity.
@@ -166,11 +187,22 @@ impl Problem<'_> {
             .collect()
     }
 
+    /// Term `j` of the baseline's polynomial at sample `i`.
+    fn basis(&self, i: usize, j: usize) -> f64 {
+        ((i as f64 / self.fs - self.tm) / self.half).powi(j as i32)
+    }
+
     /// The residual at theta for the model's values `f` (samples [h0, i1)).
     fn residual(&self, f: &[f64], th: &Vect) -> Vec<f64> {
         (self.h0..self.i1)
             .zip(f)
-            .map(|(i, f)| self.y[i] - f - th[3] - th[4] * (i as f64 / self.fs - self.tm) * 1e3)
+            .map(|(i, f)| {
+                self.y[i]
+                    - f
+                    - (0..NUISANCE)
+                        .map(|j| th[3 + j] * self.basis(i, j))
+                        .sum::<f64>()
+            })
             .collect()
     }
 
@@ -186,27 +218,23 @@ impl Problem<'_> {
     /// the offset and slope fitted (linear: projected out).
     fn profiled(&self, model: &[f64], th: &mut Vect, len: usize) -> f64 {
         let end = self.i0.saturating_add(len).min(self.i1);
-        let n = end - self.h0;
         let f: Vec<f64> = (self.h0..end)
             .map(|i| read(model, self.fine, i as f64 / self.fs - th[2] + PRE_S).0)
             .collect();
         let r: Vec<f64> = (self.h0..end).zip(&f).map(|(i, f)| self.y[i] - f).collect();
-        let tau: Vec<f64> = (self.h0..end)
-            .map(|i| (i as f64 / self.fs - self.tm) * 1e3)
+        let rw = self.whiten(&r);
+        let w: Vec<Vec<f64>> = (0..NUISANCE)
+            .map(|j| self.whiten(&(self.h0..end).map(|i| self.basis(i, j)).collect::<Vec<_>>()))
             .collect();
-        let (rw, w1, wt) = (
-            self.whiten(&r),
-            self.whiten(&vec![1.0; n]),
-            self.whiten(&tau),
-        );
         let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
-        let g = nalgebra::Matrix2::new(dot(&w1, &w1), dot(&w1, &wt), dot(&w1, &wt), dot(&wt, &wt));
-        let b = nalgebra::Vector2::new(dot(&w1, &rw), dot(&wt, &rw));
+        let g = SMatrix::<f64, NUISANCE, NUISANCE>::from_fn(|i, j| dot(&w[i], &w[j]));
+        let b = SVector::<f64, NUISANCE>::from_fn(|i, _| dot(&w[i], &rw));
         let Some(x) = g.cholesky().map(|c| c.solve(&b)) else {
             return f64::INFINITY;
         };
-        th[3] = x[0];
-        th[4] = x[1];
+        for j in 0..NUISANCE {
+            th[3 + j] = x[j];
+        }
         dot(&rw, &rw) - b.dot(&x)
     }
 
@@ -256,8 +284,7 @@ impl Problem<'_> {
                 0 => (fm[i] - f[i]) / hm,
                 1 => (fv[i] - f[i]) / hv,
                 2 => (fa[i] - fb[i]) / (2.0 * ht),
-                3 => 1.0,
-                _ => ((self.h0 + i) as f64 / self.fs - self.tm) * 1e3,
+                _ => self.basis(self.h0 + i, j - 3),
             }
         };
         let cols: Vec<Vec<f64>> = (0..P)
@@ -292,7 +319,7 @@ impl Problem<'_> {
         base: &[f64],
         normal: &Mat,
     ) -> Result<Option<(Vect, Vec<f64>)>, String> {
-        let sub = SMatrix::<f64, 4, 4>::from_fn(|i, j| normal[(KEEP[i], KEEP[j])]);
+        let sub = SMatrix::<f64, K, K>::from_fn(|i, j| normal[(KEEP[i], KEEP[j])]);
         let slope = sub.try_inverse().map_or(0.0, |c| c[(1, 0)] / c[(0, 0)]);
         let at = self.cost(base, th);
         let mut best: Option<(f64, Vect, Vec<f64>)> = None;
@@ -311,6 +338,27 @@ impl Problem<'_> {
         Ok(best.map(|(_, t, m)| (t, m)))
     }
 
+    /// The start: the features' answer or a neighbour along the mass or the velocity,
+    /// whichever has the lowest cost (the contact instant, offset and slope re-fitted).
+    fn scan(&mut self, th: &mut Vect) -> Result<Vec<f64>, String> {
+        let mut best: Option<(f64, Vect, Vec<f64>)> = None;
+        for (dm, dv) in SCAN {
+            let mut cand = *th;
+            cand[0] *= 1.0 + dm;
+            cand[1] *= 1.0 + dv;
+            self.clamp(&mut cand);
+            let model = self.model(cand[0], cand[1])?;
+            self.align(&model, &mut cand, ALIGN_SPAN_S);
+            let c = self.cost(&model, &cand);
+            if best.as_ref().is_none_or(|b| c < b.0) {
+                best = Some((c, cand, model));
+            }
+        }
+        let (_, t, m) = best.ok_or("no start")?;
+        *th = t;
+        Ok(m)
+    }
+
     /// Levenberg-Marquardt on (M1, V0, c, b) from `th` (its model `base`), the contact
     /// instant held and re-scanned after each trial (the force's steep rise makes the cost in
     /// it a staircase): the steps made, the last normal matrix and whitened Jacobian columns.
@@ -321,12 +369,12 @@ impl Problem<'_> {
         loop {
             k += 1;
             let (a, b, columns) = self.normal(base, th)?;
-            let sub = SMatrix::<f64, 4, 4>::from_fn(|i, j| a[(KEEP[i], KEEP[j])]);
-            let sb = SVector::<f64, 4>::from_fn(|i, _| b[KEEP[i]]);
+            let sub = SMatrix::<f64, K, K>::from_fn(|i, j| a[(KEEP[i], KEEP[j])]);
+            let sb = SVector::<f64, K>::from_fn(|i, _| b[KEEP[i]]);
             let mut moved = false;
             for _ in 0..8 {
                 let mut damped = sub;
-                for q in 0..4 {
+                for q in 0..K {
                     damped[(q, q)] *= 1.0 + lambda;
                 }
                 let Some(d) = damped.cholesky().map(|c| c.solve(&sb)) else {
@@ -372,15 +420,15 @@ fn covariance(
     gamma: &[f64],
     s2: f64,
 ) -> Result<Matrix2<f64>, String> {
-    let sub = SMatrix::<f64, 4, 4>::from_fn(|i, j| normal[(KEEP[i], KEEP[j])]);
+    let sub = SMatrix::<f64, K, K>::from_fn(|i, j| normal[(KEEP[i], KEEP[j])]);
     let inv = sub
         .try_inverse()
         .ok_or("the whitened fit's normal matrix is singular")?;
-    let mut meat = SMatrix::<f64, 4, 4>::zeros();
+    let mut meat = SMatrix::<f64, K, K>::zeros();
     let len = columns.first().map_or(0, |c| c.len());
     for (l, g) in gamma.iter().enumerate() {
-        for i in 0..4 {
-            for j in 0..4 {
+        for i in 0..K {
+            for j in 0..K {
                 let (ci, cj) = (&columns[KEEP[i]], &columns[KEEP[j]]);
                 let mut acc = 0.0;
                 for t in 0..len.saturating_sub(l) {
@@ -393,7 +441,7 @@ fn covariance(
             }
         }
     }
-    let pick = |m: SMatrix<f64, 4, 4>| m.fixed_view::<2, 2>(0, 0).into_owned();
+    let pick = |m: SMatrix<f64, K, K>| m.fixed_view::<2, 2>(0, 0).into_owned();
     let (cs, cw) = (pick(inv * meat * inv), pick(inv * s2));
     let wider = cs[(0, 0)] > cw[(0, 0)] || cs[(1, 1)] > cw[(1, 1)];
     Ok(if wider { cs } else { cw })
@@ -426,17 +474,14 @@ fn leftover_autocovariance(ar: &ArModel, baseline: &[f64], lags: usize) -> Vec<f
         .collect()
 }
 
-/// Refines `start` by the whitened waveform fit of `input`'s force (the hum removed) with the
-/// model of `rig` (charged to the identification's pressure), the noise model `ar` and the
-/// chain's dynamics `chain` (see the module docs). Errors say why it could not be made.
-pub fn refine(
-    input: &TraceInput,
-    rig: &Rig,
-    ar: &ArModel,
-    baseline: &[f64],
+/// The fit's problem: the samples read, the model's grid, the chain's analog links.
+fn problem<'a>(
+    input: &'a TraceInput,
+    rig: &'a Rig,
+    ar: &'a ArModel,
     chain: &Chain,
     start: &Start,
-) -> Result<Refined, String> {
+) -> Result<Problem<'a>, String> {
     if chain.software_filter.is_some() {
         return Err("a software filter is declared".into());
     }
@@ -448,7 +493,7 @@ pub fn refine(
         return Err("too few samples after the onset".into());
     }
     let fine = (OVERSAMPLING * fs).max(50e3);
-    let mut pb = Problem {
+    Ok(Problem {
         rig,
         ar,
         fs,
@@ -458,22 +503,54 @@ pub fn refine(
         i0,
         i1,
         y: &input.force_n,
-        tm: 0.5 * (i0 + i1) as f64 / fs,
+        tm: 0.5 * (i0 - p + i1) as f64 / fs,
+        half: 0.5 * (i1 - i0 + p) as f64 / fs,
         analog: chain
             .analog(Channel::Force, fine)
             .map_err(|e| e.to_string())?,
         simulations: 0,
         bounds: start.bounds,
-    };
-    let mut th = Vect::from_column_slice(&[
+    })
+}
+
+/// The whitened cost at (`mass_kg`, `velocity_m_s`), the contact instant, offset and slope
+/// re-fitted from `start` (see [`refine`]): for a look at the cost's landscape.
+pub fn profile_cost(
+    input: &TraceInput,
+    rig: &Rig,
+    ar: &ArModel,
+    chain: &Chain,
+    start: &Start,
+    (mass_kg, velocity_m_s): (f64, f64),
+) -> Result<f64, String> {
+    let mut pb = problem(input, rig, ar, chain, start)?;
+    let mut th = Vect::zeros();
+    (th[0], th[1], th[2], th[3]) = (mass_kg, velocity_m_s, start.onset_s, start.offset_n);
+    let model = pb.model(mass_kg, velocity_m_s)?;
+    pb.align(&model, &mut th, ALIGN_SPAN_S);
+    Ok(pb.cost(&model, &th))
+}
+
+/// Refines `start` by the whitened waveform fit of `input`'s force (the hum removed) with the
+/// model of `rig` (charged to the identification's pressure), the noise model `ar` and the
+/// chain's dynamics `chain` (see the module docs). Errors say why it could not be made.
+pub fn refine(
+    input: &TraceInput,
+    rig: &Rig,
+    ar: &ArModel,
+    baseline: &[f64],
+    chain: &Chain,
+    start: &Start,
+) -> Result<Refined, String> {
+    let mut pb = problem(input, rig, ar, chain, start)?;
+    let mut th = Vect::zeros();
+    (th[0], th[1], th[2], th[3]) = (
         start.mass_kg,
         start.velocity_m_s,
         start.onset_s,
         start.offset_n,
-        0.0,
-    ]);
-    let mut base = pb.model(th[0], th[1])?;
-    pb.align(&base, &mut th, ALIGN_SPAN_S);
+    );
+    let mut base = pb.scan(&mut th)?;
     let mut iterations = 0;
     let (mut normal, mut columns) = (Mat::zeros(), Vec::new());
     for round in 0..=HOP_ROUNDS {
