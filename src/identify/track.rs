@@ -73,7 +73,7 @@ const DUE_FRACTION: f64 = 0.5;
 const MAX_DUE_S: f64 = 0.004;
 /// How far (in its sigmas) the linear model's answer may be from the model's point and
 /// stand without a simulation at it.
-const TRUST_SIGMAS: f64 = 0.5;
+const TRUST_SIGMAS: f64 = 1.5;
 /// ... or how far relative to (M1, V0), whichever is larger.
 const TRUST_RELATIVE: [f64; 2] = [0.003, 0.001];
 /// How far (relative M1, V0) the model's point may be from where the sensitivities were
