@@ -362,9 +362,11 @@ fn solve_prefix(
         .chain(F_BINS..F_BINS + k)
         .collect();
     let measured: Vec<f64> = idx.iter().map(|&i| feat.values[i]).collect();
-    let factor = map.uncertainty.map(|c| c.anytime_factor(k));
+    let scale = map
+        .uncertainty
+        .map(|c| super::SigmaScale::factor(c.anytime_factor(k)));
     let (sol, y, cov) =
-        response_map_solution(map.map, pressure, &idx, &measured, feat, false, factor)?;
+        response_map_solution(map.map, pressure, &idx, &measured, feat, false, scale)?;
     Ok((sol, y, cov, (idx, measured)))
 }
 

@@ -7,8 +7,7 @@ use super::features::{self, FeatureSet, Features};
 use super::{
     assess_fit, assumed_pressure, energy_and_uncertainty, peak_to_peak, pressure_for,
     reduced_chi_square, response_map_solution, Boundary, Fit, HasReference, Identification,
-    IdentifyError, Method, Options, PressureSource, Reference, TraceInput, UncertaintyCalibration,
-    NO_BASELINE,
+    IdentifyError, Method, Options, PressureSource, Reference, TraceInput, NO_BASELINE,
 };
 use super::{chain, FIT_MODEL_FLOOR};
 use crate::rig::drop_height_from_velocity;
@@ -151,9 +150,7 @@ impl<'a> Case<'a> {
                 cfg.names()[idx[j]]
             )));
         }
-        let factor = map
-            .uncertainty
-            .map(|c| c.response_map[UncertaintyCalibration::set_index(opts.feature_set)]);
+        let factor = map.uncertainty.map(|c| c.set_scale(opts.feature_set));
         let (mut sol, mut y, mut cov) = response_map_solution(
             rm,
             pressure,
@@ -228,7 +225,7 @@ impl<'a> Case<'a> {
         idx: &[usize],
         measured: &[f64],
         start: (f64, f64),
-        factor: Option<[f64; 2]>,
+        factor: Option<super::SigmaScale>,
     ) -> Option<chain::Gls> {
         let noise = self.noise?;
         if self.opts.feature_set != FeatureSet::Waveform {

@@ -508,6 +508,12 @@ pub struct UncertaintyCalibration {
     /// Correlation of peak-to-peak's mass and velocity errors (for the energy's sigma).
     #[serde(default)]
     pub peak_to_peak_correlation: f64,
+    /// Floors (mass, velocity) per feature set, as a fraction of the estimate, added in
+    /// quadrature to the factor-scaled sigma: the map's interpolation error, which does not
+    /// shrink with the noise (zero, and absent from the file, where the held-out impacts
+    /// did not need one; maps made before it existed have none).
+    #[serde(default, skip_serializing_if = "no_floor")]
+    pub response_map_floor: [[f64; 2]; 3],
     /// Held-out impacts it was measured on.
     pub impacts: usize,
     /// Factors (mass, velocity) on the noise-derived one-sigma of an anytime estimate over
@@ -516,10 +522,42 @@ pub struct UncertaintyCalibration {
     pub anytime: Vec<[f64; 2]>,
 }
 
+fn no_floor(f: &[[f64; 2]; 3]) -> bool {
+    f.iter().flatten().all(|v| *v == 0.0)
+}
+
+/// What a map's uncertainty calibration does to one answer's noise-derived sigma: the
+/// (mass, velocity) `factor` scales it, then `floor` (a fraction of the estimate) is added in
+/// quadrature: sigma^2 = (f sigma_F)^2 + (s x)^2.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SigmaScale {
+    pub factor: [f64; 2],
+    pub floor: [f64; 2],
+}
+
+impl SigmaScale {
+    /// A factor without a floor.
+    pub fn factor(factor: [f64; 2]) -> SigmaScale {
+        SigmaScale {
+            factor,
+            floor: [0.0; 2],
+        }
+    }
+}
+
 impl UncertaintyCalibration {
     /// The factors (mass, velocity) on the noise-derived sigma of a batch answer by `set`.
     pub fn set_factor(&self, set: FeatureSet) -> [f64; 2] {
         self.response_map[Self::set_index(set)]
+    }
+
+    /// The factors and floors of a batch answer by `set`.
+    pub fn set_scale(&self, set: FeatureSet) -> SigmaScale {
+        let i = Self::set_index(set);
+        SigmaScale {
+            factor: self.response_map[i],
+            floor: self.response_map_floor[i],
+        }
     }
 
     fn set_index(set: FeatureSet) -> usize {
@@ -591,7 +629,7 @@ pub(crate) fn response_map_solution(
     measured: &[f64],
     feat: &Features,
     common_scale: bool,
-    factor: Option<[f64; 2]>,
+    scale: Option<SigmaScale>,
 ) -> Result<(Solution, Vec<f64>, Matrix2<f64>), IdentifyError> {
     let target = Target::new(idx, measured, common_scale);
     let (sol, sens) = rm
@@ -614,26 +652,32 @@ pub(crate) fn response_map_solution(
     Ok((
         sol,
         y.clone(),
-        stated_covariance(&fisher, chi2 / dof, factor),
+        stated_covariance(&fisher, chi2 / dof, scale, (sol.mass_kg, sol.velocity_m_s)),
     ))
 }
 
 /// The covariance of (mass, velocity) an answer states: the inverse of the Fisher matrix,
 /// scaled by the reduced chi-square when the residual exceeds what the noise explains, then
-/// by the map's calibration factors (mass, velocity) when given.
+/// by the map's calibration factors (mass, velocity) when given, plus its floors (fractions
+/// of the estimate `at`, uncorrelated) on the diagonal.
 pub(crate) fn stated_covariance(
     fisher: &Matrix2<f64>,
     reduced_chi_square: f64,
-    factor: Option<[f64; 2]>,
+    scale: Option<SigmaScale>,
+    at: (f64, f64),
 ) -> Matrix2<f64> {
     let cov = fisher
         .try_inverse()
         .unwrap_or(Matrix2::from_diagonal_element(f64::INFINITY))
         * reduced_chi_square.max(1.0);
-    match factor {
-        Some([fm, fv]) => {
+    match scale {
+        Some(SigmaScale {
+            factor: [fm, fv],
+            floor: [sm, sv],
+        }) => {
             let d = Matrix2::new(fm, 0.0, 0.0, fv);
-            d * cov * d
+            let floor = Matrix2::new((sm * at.0).powi(2), 0.0, 0.0, (sv * at.1).powi(2));
+            d * cov * d + floor
         }
         None => cov,
     }

@@ -166,6 +166,7 @@ impl MapFile {
             },
             uncertainty: self.uncertainty.as_ref().map(|u| UncertaintyCalibration {
                 response_map: u.response_map.map(|r| r.map(round_sig)),
+                response_map_floor: u.response_map_floor.map(|r| r.map(round_sig)),
                 peak_to_peak: u.peak_to_peak.map(|r| r.map(round_sig)),
                 peak_to_peak_correlation: round_sig(u.peak_to_peak_correlation),
                 impacts: u.impacts,

@@ -33,6 +33,11 @@ pub const IMPACTS_PER_NOISE: usize = 120;
 /// Noise levels (fraction of each channel's RMS).
 pub const NOISE_LEVELS: [f64; 2] = [0.01, 0.03];
 
+/// The noise of the quiet copies of the first level's impacts, which measure the map's own
+/// error: small beside the noise levels, yet enough that the fit weighs the features as a
+/// noisy trace's fit does (a noiseless trace's features would be weighed by their floors).
+const QUIET_NOISE: f64 = 0.003;
+
 /// The quantile of |error| / sigma that peak-to-peak's scale puts at 2.
 const P2P_QUANTILE: f64 = 0.90;
 
@@ -42,10 +47,31 @@ const SETS: [FeatureSet; 3] = [
     FeatureSet::MaxIntegral,
 ];
 
-/// What one held-out impact gave: per feature set the (mass, velocity) z-scores; for
-/// peak-to-peak the relative errors and the relative noise.
+/// One response-map answer of a held-out impact, for mass or velocity: |error|, the
+/// noise-derived sigma and the estimate.
+#[derive(Clone, Copy)]
+struct Answer {
+    error: f64,
+    sigma: f64,
+    estimate: f64,
+}
+
+impl Answer {
+    /// |error| / sigma under factor `f` and floor `s` (a fraction of the estimate).
+    fn z(&self, f: f64, s: f64) -> f64 {
+        self.error / ((f * self.sigma).powi(2) + (s * self.estimate).powi(2)).sqrt()
+    }
+}
+
+/// What one held-out impact gave: its noise level's index in [`NOISE_LEVELS`]; per feature
+/// set the (mass, velocity) answers; for peak-to-peak the relative errors and the relative
+/// noise.
 struct Sample {
-    z: [Option<[f64; 2]>; 3],
+    level: usize,
+    z: [Option<[Answer; 2]>; 3],
+    /// Per feature set the answers for the same impact at [`QUIET_NOISE`] (the impacts of
+    /// the first level only), where the map's own error dominates.
+    quiet: [Option<[Answer; 2]>; 3],
     p2p: Option<([f64; 2], f64)>,
     /// Anytime estimates: (bins, [mass z, velocity z]).
     any: Vec<(usize, [f64; 2])>,
@@ -66,13 +92,14 @@ pub fn calibrate(map: &MapFile) -> Option<UncertaintyCalibration> {
     if samples.len() < 40 {
         return None;
     }
-    let response_map = response_map_factors(&samples);
+    let (response_map, response_map_floor) = response_map_factors(&samples);
     let p2p: Vec<([f64; 2], f64)> = samples.iter().filter_map(|s| s.p2p).collect();
     let peak_to_peak = peak_to_peak_model(&p2p);
     let corr = peak_to_peak_correlation(&p2p, &peak_to_peak);
     let anytime = anytime_factors(&samples, map.features.bins, response_map[0]);
     Some(UncertaintyCalibration {
         response_map,
+        response_map_floor,
         peak_to_peak,
         peak_to_peak_correlation: corr,
         impacts: samples.len(),
@@ -98,12 +125,13 @@ fn held_out_samples(map: &MapFile) -> Vec<Sample> {
             random_impacts(IMPACTS_PER_NOISE, 7_001 + j as u64, mass, drop, pressure)
                 .into_iter()
                 .enumerate()
-                .map(move |(k, imp)| (noise, k + j * IMPACTS_PER_NOISE, imp))
+                .map(move |(k, imp)| (j, noise, k + j * IMPACTS_PER_NOISE, imp))
         })
         .collect::<Vec<_>>()
         .into_par_iter()
-        .filter_map(|(noise, k, imp)| {
+        .filter_map(|(j, noise, k, imp)| {
             crate::cancel::scope(token.as_ref(), || Sample::measure(map, noise, k, &imp))
+                .map(|s| Sample { level: j, ..s })
         })
         .collect()
 }
@@ -119,22 +147,46 @@ impl Sample {
             ..Measurement::default()
         };
         let t = measure_through(&map.rig, imp, &meas, k, &map.chain()).ok()?;
-        let mut z = [None; 3];
-        for (i, set) in SETS.iter().enumerate() {
-            let opts = Options {
-                method: Method::ResponseMap,
-                feature_set: *set,
-            };
-            if let Ok(r) = identify::identify(&t, map, &opts) {
-                let (sm, sv) = (r.uncertainty.mass_kg, r.uncertainty.velocity_m_s);
-                if sm > 0.0 && sv > 0.0 && sm.is_finite() && sv.is_finite() {
-                    z[i] = Some([
-                        (r.mass_kg - imp.mass_kg).abs() / sm,
-                        (r.velocity_m_s - imp.velocity_m_s).abs() / sv,
-                    ]);
+        let answers = |t: &crate::identify::TraceInput| {
+            let mut z = [None; 3];
+            for (i, set) in SETS.iter().enumerate() {
+                let opts = Options {
+                    method: Method::ResponseMap,
+                    feature_set: *set,
+                };
+                if let Ok(r) = identify::identify(t, map, &opts) {
+                    let (sm, sv) = (r.uncertainty.mass_kg, r.uncertainty.velocity_m_s);
+                    if sm > 0.0 && sv > 0.0 && sm.is_finite() && sv.is_finite() {
+                        z[i] = Some([
+                            Answer {
+                                error: (r.mass_kg - imp.mass_kg).abs(),
+                                sigma: sm,
+                                estimate: r.mass_kg.abs(),
+                            },
+                            Answer {
+                                error: (r.velocity_m_s - imp.velocity_m_s).abs(),
+                                sigma: sv,
+                                estimate: r.velocity_m_s.abs(),
+                            },
+                        ]);
+                    }
                 }
             }
-        }
+            z
+        };
+        let z = answers(&t);
+        let quiet = if k < IMPACTS_PER_NOISE {
+            let quiet = Measurement {
+                force_noise: QUIET_NOISE,
+                acceleration_noise: QUIET_NOISE,
+                ..meas
+            };
+            measure_through(&map.rig, imp, &quiet, k, &map.chain())
+                .map(|t| answers(&t))
+                .unwrap_or_default()
+        } else {
+            [None; 3]
+        };
         let p2p = identify::identify(
             &t,
             map,
@@ -172,7 +224,13 @@ impl Sample {
                         .collect()
                 })
                 .unwrap_or_default();
-        Some(Sample { z, p2p, any })
+        Some(Sample {
+            level: 0,
+            z,
+            quiet,
+            p2p,
+            any,
+        })
     }
 }
 
@@ -185,22 +243,95 @@ fn factor_95(zs: Vec<f64>) -> Option<f64> {
     quantile(zs, 0.95).map(|p95| (p95 / 2.0).clamp(0.25, 50.0))
 }
 
-/// Response map: per feature set and for (mass, velocity), the factor that puts the 95th
-/// percentile of |z| at 2 (1 where fewer than 40 impacts were identified).
-fn response_map_factors(samples: &[Sample]) -> [[f64; 2]; 3] {
-    let mut response_map = [[1.0; 2]; 3];
-    for (i, factors) in response_map.iter_mut().enumerate() {
-        for (q, f) in factors.iter_mut().enumerate() {
-            let zs: Vec<f64> = samples
+/// Response map: per feature set and for (mass, velocity), the factor f and the floor s
+/// ([`factor_and_floor`]); (1, 0) where fewer than 40 impacts were identified.
+fn response_map_factors(samples: &[Sample]) -> ([[f64; 2]; 3], [[f64; 2]; 3]) {
+    let mut factors = [[1.0; 2]; 3];
+    let mut floors = [[0.0; 2]; 3];
+    for i in 0..3 {
+        for q in 0..2 {
+            let noisy: Vec<&Answer> = samples
                 .iter()
-                .filter_map(|s| s.z[i].map(|z| z[q]))
+                .filter(|s| s.level + 1 == NOISE_LEVELS.len())
+                .filter_map(|s| s.z[i].as_ref().map(|z| &z[q]))
                 .collect();
-            if let Some(k) = factor_95(zs) {
-                *f = k;
+            let quiet: Vec<&Answer> = samples
+                .iter()
+                .filter_map(|s| s.quiet[i].as_ref().map(|z| &z[q]))
+                .collect();
+            let all: Vec<&Answer> = samples
+                .iter()
+                .flat_map(|s| [s.z[i].as_ref(), s.quiet[i].as_ref()])
+                .flatten()
+                .map(|z| &z[q])
+                .collect();
+            if let Some((f, s)) = factor_and_floor(&all, &quiet, &noisy) {
+                factors[i][q] = f;
+                floors[i][q] = s;
             }
         }
     }
-    response_map
+    (factors, floors)
+}
+
+/// The factor f and the floor s (a fraction of the estimate) of the stated sigma
+/// sqrt((f sigma_F)^2 + (s x)^2). The map's own error (interpolation between its nodes)
+/// does not shrink with the noise, so one factor pooled over the noise levels covers a quiet
+/// trace too little and a noisy one too much. The floor is the smallest s at which the 95th
+/// percentile of |z| of the `quiet` answers ([`QUIET_NOISE`]) is no more than the noisiest
+/// level's (`noisy`), 0 where it is already; f puts the 95th percentile of `all` the
+/// answers' |z| at 2 with that floor. `None` with fewer than 40 answers.
+fn factor_and_floor(all: &[&Answer], quiet: &[&Answer], noisy: &[&Answer]) -> Option<(f64, f64)> {
+    if all.len() < 40 {
+        return None;
+    }
+    let p95 = |set: &[&Answer], f: f64, s: f64| {
+        quantile(set.iter().map(|a| a.z(f, s)).collect(), 0.95).unwrap_or(0.0)
+    };
+    // > 0 while the quiet answers are covered less than the noisy ones.
+    let gap = |s: f64| {
+        let f = factor_with_floor(all, s);
+        (f, p95(quiet, f, s) - p95(noisy, f, s))
+    };
+    let (f0, g0) = gap(0.0);
+    if quiet.len() < 40 || noisy.len() < 40 || g0 <= 0.0 {
+        return Some((f0, 0.0));
+    }
+    // At the quiet answers' 95th percentile of relative |error| over 2 the floor alone
+    // covers them: the search's upper end.
+    let mut hi = quantile(quiet.iter().map(|a| a.error / a.estimate).collect(), 0.95)? / 2.0;
+    if !(hi > 0.0 && hi.is_finite()) || gap(hi).1 > 0.0 {
+        return Some((f0, 0.0));
+    }
+    let mut lo = 0.0;
+    for _ in 0..40 {
+        let mid = 0.5 * (lo + hi);
+        if gap(mid).1 > 0.0 {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    Some((factor_with_floor(all, hi), hi))
+}
+
+/// The smallest factor in [0.25, 50] that puts the 95th percentile of |z| at 2 with the
+/// floor `s` (0.25 when even that covers more).
+fn factor_with_floor(rows: &[&Answer], s: f64) -> f64 {
+    let p95 = |f: f64| quantile(rows.iter().map(|a| a.z(f, s)).collect(), 0.95).unwrap_or(0.0);
+    let (mut lo, mut hi) = (0.25, 50.0);
+    if p95(lo) <= 2.0 {
+        return lo;
+    }
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if p95(mid) > 2.0 {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    hi
 }
 
 /// Peak-to-peak: |r| = a + b n for (mass, velocity), a line through the median |r| of the

@@ -510,8 +510,8 @@ impl Service {
             .uncertainty
             .as_ref()
             .and_then(|u| match (&id.decision, id.feature_set) {
-                (Some(d), _) => Some(u.anytime_factor(d.bins)),
-                (None, Some(set)) => Some(u.set_factor(set)),
+                (Some(d), _) => Some(identify::SigmaScale::factor(u.anytime_factor(d.bins))),
+                (None, Some(set)) => Some(u.set_scale(set)),
                 _ => None,
             });
         let calibration = map

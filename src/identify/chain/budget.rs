@@ -41,7 +41,7 @@ use serde::{Deserialize, Serialize};
 use super::Chain;
 use crate::identify::features::FeatureConfig;
 use crate::identify::response_map::{Point, ResponseMap, Sensitivity, Target};
-use crate::identify::{Identification, Method};
+use crate::identify::{Identification, Method, SigmaScale};
 
 /// One component of the budget: its 1-sigma contribution to mass and velocity.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -166,8 +166,9 @@ pub struct BudgetInput<'a> {
     /// The map's features and their options.
     pub map: &'a ResponseMap,
     pub features: &'a FeatureConfig,
-    /// The map's calibration factor (mass, velocity) applied to this answer's noise sigma.
-    pub factor: Option<[f64; 2]>,
+    /// The map's calibration factor and floor (mass, velocity) applied to this answer's
+    /// noise sigma.
+    pub factor: Option<SigmaScale>,
     /// The calibration the map's rig comes from, and per parameter its dY/dtheta map (none
     /// for a gain).
     pub calibration: Option<(&'a CalibrationCovariance, Vec<Option<&'a ResponseMap>>)>,
@@ -254,20 +255,27 @@ fn term(source: &str, c: &Matrix2<f64>) -> BudgetTerm {
 }
 
 /// The noise and the map's terms of the stated sigma (see the module docs).
-fn noise_and_map(id: &Identification, factor: Option<[f64; 2]>) -> Vec<BudgetTerm> {
+fn noise_and_map(id: &Identification, factor: Option<SigmaScale>) -> Vec<BudgetTerm> {
     let u = &id.uncertainty;
-    let split = |s: f64, f: f64| {
-        if f > 1.0 && f.is_finite() {
-            (s / f, s * (1.0 - 1.0 / (f * f)).sqrt())
+    // The stated s = sqrt((f sigma_F)^2 + fl^2): the noise is sigma_F (all of f sigma_F
+    // where f <= 1), the map the rest.
+    let split = |s: f64, f: f64, fl: f64| {
+        let scaled = (s * s - fl * fl).max(0.0).sqrt();
+        let noise = if f > 1.0 && f.is_finite() {
+            scaled / f
         } else {
-            (s, 0.0)
-        }
+            scaled
+        };
+        (noise, (s * s - noise * noise).max(0.0).sqrt())
     };
     let mut terms = Vec::new();
     match factor.filter(|_| id.method == Method::ResponseMap) {
-        Some([fm, fv]) => {
-            let (nm, mm) = split(u.mass_kg, fm);
-            let (nv, mv) = split(u.velocity_m_s, fv);
+        Some(SigmaScale {
+            factor: [fm, fv],
+            floor: [sm, sv],
+        }) => {
+            let (nm, mm) = split(u.mass_kg, fm, sm * id.mass_kg);
+            let (nv, mv) = split(u.velocity_m_s, fv, sv * id.velocity_m_s);
             terms.push(("noise", nm, nv));
             terms.push(("map", mm, mv));
         }

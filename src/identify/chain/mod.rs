@@ -493,7 +493,7 @@ pub struct GlsInput<'a> {
 pub fn gls(
     q: &GlsInput,
     start: (f64, f64),
-    factor: Option<[f64; 2]>,
+    factor: Option<super::SigmaScale>,
     fit_floor: f64,
 ) -> Option<Gls> {
     let (rm, pressure, idx, c) = (q.map, q.pressure, q.idx, q.covariance);
@@ -550,7 +550,7 @@ pub fn gls(
     }
     let dof = (n as f64 - 2.0).max(1.0);
     let chi2 = quadratic(&ch, &r) / dof;
-    let cov = super::stated_covariance(&fisher, chi2, factor);
+    let cov = super::stated_covariance(&fisher, chi2, factor, (m, v));
     let fit_scale: Vec<f64> = (0..n)
         .map(|j| if j < k { fit_floor * measured[j] } else { 0.0 })
         .collect();
