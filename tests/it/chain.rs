@@ -115,6 +115,9 @@ struct Truth {
     anti_alias: Option<(usize, f64)>,
     /// Gains of the force and the acceleration (reported / true).
     gains: (f64, f64),
+    /// The gains' relative 1-sigma spread: a lab's true gain is known only within its
+    /// tolerance, so each drop's is drawn from N(gains, spread) (none when 0).
+    spread: (f64, f64),
     /// Converter bits and the force range (N).
     converter: Option<(u32, f64)>,
 }
@@ -265,7 +268,18 @@ fn category(service: &Service, truth: &Truth, declared: &Chain, seed: u64, n: us
             rng.random_range(m.0..m.1),
             velocity_from_drop_height(rng.random_range(d.0..d.1)),
         );
-        let t = drop_through(imp, truth, &mut rng);
+        let mut drawn = *truth;
+        if truth.spread != (0.0, 0.0) {
+            let (e, f): (f64, f64) = (
+                StandardNormal.sample(&mut rng),
+                StandardNormal.sample(&mut rng),
+            );
+            drawn.gains = (
+                truth.gains.0 * (1.0 + truth.spread.0 * e),
+                truth.gains.1 * (1.0 + truth.spread.1 * f),
+            );
+        }
+        let t = drop_through(imp, &drawn, &mut rng);
         match service.identify(&t, &opts) {
             Ok(out) => fig.add(imp, &out),
             Err(_) => fig.refused += 1,
@@ -369,6 +383,7 @@ fn categories() -> Vec<(&'static str, Truth, Chain)> {
             "force sensitivity +2%, acceleration -3%",
             Truth {
                 gains: (1.02, 0.97),
+                spread: (0.003, 0.003),
                 ..base
             },
             Chain {
@@ -409,9 +424,11 @@ fn service() -> Service {
 /// The targets; `mass_target` is 1.5%, or at a slow DAQ rate what the ideal chain
 /// gets at that rate (the rate's own limit, not the chain's: at 10 kHz an ideal chain gives
 /// about 1.5% on this map), with a quarter of slack.
-fn check_targets(what: &str, f: &Figures, mass_target: f64) {
-    let (cm, cv) = f.coverage();
-    assert_eq!(f.refused, 0, "{what}");
+/// `cover` holds the coverage's figures where they differ from `f`'s (a gain drawn from its
+/// declared tolerance).
+fn check_targets(what: &str, f: &Figures, cover: &Figures, mass_target: f64) {
+    let (cm, cv) = cover.coverage();
+    assert_eq!(f.refused + cover.refused, 0, "{what}");
     assert!(Figures::mean(&f.mass) <= mass_target, "{what}");
     assert!(Figures::mean(&f.velocity) <= 0.002, "{what}");
     assert!(
@@ -441,9 +458,24 @@ fn declared_chains_meet_the_targets_on_two_seeds() {
         .unwrap_or(vec![11, 23]);
     for seed in seeds {
         for (what, truth, chain) in categories() {
-            let f = category(&service, &truth, &chain, seed, n);
+            // The accuracy on the gains as declared; the coverage with each drop's true gain
+            // drawn from the declared tolerance (the lab's is known only within it: with the
+            // exact gain the tolerance's term covers an error the set does not have).
+            let exact = Truth {
+                spread: (0.0, 0.0),
+                ..truth
+            };
+            let f = category(&service, &exact, &chain, seed, n);
             let what = format!("seed {seed}, {what}, declared");
             eprintln!("{}", f.line(&what));
+            let drawn = (truth.spread != exact.spread).then(|| {
+                let d = category(&service, &truth, &chain, seed, n);
+                eprintln!(
+                    "{}",
+                    d.line(&format!("{what}, true gains drawn from the tolerance"))
+                );
+                d
+            });
             let mut target: f64 = 0.015;
             if truth.daq_hz < 20_000.0 {
                 let ideal = Truth {
@@ -460,7 +492,7 @@ fn declared_chains_meet_the_targets_on_two_seeds() {
                 );
                 target = target.max(1.25 * Figures::mean(&at_rate.mass));
             }
-            check_targets(&what, &f, target);
+            check_targets(&what, &f, drawn.as_ref().unwrap_or(&f), target);
         }
     }
     eprintln!("whole test {:.1} s", t0.elapsed().as_secs_f64());
