@@ -11,9 +11,12 @@
 //! at 3% noise (seeded, uniform inside the map's range, never on nodes, random pre-trigger and
 //! offset: [`crate::validation`]) with the map as stored, and records:
 //!
-//! - for the response map, per feature set and for mass and velocity, the factor that makes
-//!   the 95th percentile of |error| / sigma equal 2 (so that the 2-sigma interval holds about
-//!   95%); drop height and energy follow from the scaled covariance;
+//! - for the response map, per feature set and for mass and velocity, a factor f and a floor
+//!   s (a fraction of the estimate) of the stated sigma sqrt((f sigma_F)^2 + (s x)^2), which
+//!   make the 95th percentile of |error| / sigma equal 2 (so that the 2-sigma interval holds
+//!   about 95%) at every noise level alike: the 1% impacts are identified again at
+//!   [`QUIET_NOISE`], where the map's own error, which does not shrink with the noise,
+//!   dominates ([`factor_and_floor`]); drop height and energy follow from the covariance;
 //! - for peak-to-peak, a relative sigma a + b n in the relative force noise n (a line through
 //!   the median relative errors of the quieter and the noisier half), scaled the same way.
 //!

@@ -10,10 +10,11 @@
 //!   `chain.daq.bits` and the range add no term of their own (no double counting).
 //! - `map`: what the map's calibration factor (measured on held-out impacts at map build,
 //!   [`crate::maps::uncertainty`]) adds to the noise: the interpolation error and the
-//!   ill-conditioning noise alone does not show. The stated sigma is f sigma_F (f the
-//!   factor, sigma_F the noise's): the noise term is sigma_F, the map's sigma_F sqrt(f^2 - 1),
-//!   so the two sum to the same total as before. Where f <= 1 (the Fisher sigma overstates
-//!   the error) all of it is listed as noise. Peak-to-peak's calibrated sigma is one model
+//!   ill-conditioning noise alone does not show. The stated sigma is
+//!   sqrt((f sigma_F)^2 + (s x)^2) (f the factor, sigma_F the noise's, s the map's floor, x
+//!   the estimate): the noise term is sigma_F, the map's the rest,
+//!   sqrt((f^2 - 1) sigma_F^2 + (s x)^2). Where f <= 1 (the Fisher sigma overstates the
+//!   error) the noise term is f sigma_F and the map's the floor alone. Peak-to-peak's calibrated sigma is one model
 //!   (a + b n) and is listed as noise.
 //! - `force_sensitivity`, `acceleration_sensitivity`: the chain's declared gain tolerances.
 //!   A force gain error e scales every response-map feature by (1 + e) (they are linear in
