@@ -213,8 +213,8 @@ fn the_waveform_estimator_decides_near_the_bound() {
         estimator: Estimator::Waveform,
         ..AnytimeOptions::default()
     };
-    // (noise, ratio to the bound at most); measured: ratio 1.28 / 1.26 at 1%, 1.23 / 1.27 at
-    // 3%; coverage of both sets 93.3% / 94.2% at 1%, 97.5% / 97.5% at 3%.
+    // (noise, ratio to the bound at most); measured: ratio 1.24 / 1.26 at 1%, 1.14 / 1.09 at
+    // 3%; coverage of both sets 92.5% / 96.7% at 1%, 95.0% / 96.7% at 3%.
     for (noise, max_ratio) in [(0.01, 1.5), (0.03, 2.0)] {
         let (mut mass_in, mut vel_in, mut all) = (0, 0, 0);
         for seed in [4242, 9001] {
