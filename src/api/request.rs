@@ -27,11 +27,12 @@ pub fn query_params<T: serde::de::DeserializeOwned>(
             let what = text
                 .split_once("query string: ")
                 .map_or(text.as_str(), |(_, w)| w);
-            let field = what
+            // The detail names the field once (`ApiError::invalid` puts it in front).
+            let (field, what) = what
                 .split_once(':')
-                .map(|(f, _)| f.trim())
-                .filter(|f| accepted.contains(f))
-                .unwrap_or("query");
+                .map(|(f, rest)| (f.trim(), rest.trim()))
+                .filter(|(f, _)| accepted.contains(f))
+                .unwrap_or(("query", what));
             ApiError::invalid(
                 field,
                 format!("{what}; accepted parameters: {}", accepted.join(", ")),

@@ -781,6 +781,11 @@ async fn the_estimator_is_taken_and_checked_at_the_http_door() {
             text.contains("foo") && text.contains("`bins`") && text.contains("`waveform`"),
             "{p}"
         );
+        // The field is named once, in front.
+        assert!(
+            text.starts_with("estimator: ") && !text.contains("estimator: estimator"),
+            "{p}"
+        );
     }
     // The query and the body disagreeing.
     let r = post("/v1/identify?estimator=bins", with_body).await;
