@@ -110,12 +110,20 @@ pub struct Evaluation {
 }
 
 /// The mechanical forces at one state (N): contact, the two stops, friction, pneumatic.
+#[derive(Clone, Copy)]
 struct Forces {
     fc: f64,
     f_top: f64,
     f_bot: f64,
     f_fric: f64,
     fp: f64,
+}
+
+impl Forces {
+    /// d2u2/dt2 (m/s^2) of Eq. 2 for a piston of `piston_mass_kg`.
+    fn piston_acceleration(&self, piston_mass_kg: f64) -> f64 {
+        GRAVITY_M_S2 + (self.fc - self.fp - self.f_fric + self.f_top - self.f_bot) / piston_mass_kg
+    }
 }
 
 /// The rig and one impact, ready to be integrated.
@@ -344,9 +352,7 @@ impl<'a> Model<'a> {
     /// rates (what a fit reads at every output sample).
     pub fn channels(&self, y: &[f64; N], active: &[bool; EVENTS]) -> (f64, f64) {
         let f = self.forces(y, active);
-        let acc2 =
-            GRAVITY_M_S2 + (f.fc - f.fp - f.f_fric + f.f_top - f.f_bot) / self.rig.piston_mass_kg;
-        (f.fc, acc2)
+        (f.fc, f.piston_acceleration(self.rig.piston_mass_kg))
     }
 
     /// Every force and rate of Eqs. 1-10 at (t, y) in the mode given by `active`.
@@ -359,13 +365,14 @@ impl<'a> Model<'a> {
             r.gas_constant_j_kg_k,
             r.heat_capacity_ratio,
         );
+        let forces = self.forces(y, active);
         let Forces {
             fc,
             f_top,
             f_bot,
             f_fric,
             fp,
-        } = self.forces(y, active);
+        } = forces;
         // Eq. 7: volumes and temperatures.
         let vol1 = self.a1 * (r.upper_dead_length_m + u2);
         let vol2 = self.a2 * (r.lower_chamber_length_m - u2);
@@ -420,7 +427,7 @@ impl<'a> Model<'a> {
         };
         // Eqs. 1-2.
         let acc1 = GRAVITY_M_S2 - fc / self.mass_kg;
-        let acc2 = GRAVITY_M_S2 + (fc - fp - f_fric + f_top - f_bot) / r.piston_mass_kg;
+        let acc2 = forces.piston_acceleration(r.piston_mass_kg);
         Evaluation {
             contact_force_n: fc,
             pneumatic_force_n: fp,
