@@ -121,6 +121,58 @@ fn bench(c: &mut Criterion) {
         g.bench_function("anytime_decision_waveform_50ms_50kHz", |b| {
             b.iter(|| anytime::identify(black_box(&trace), &map, &waveform).expect("decides"))
         });
+        // ... and over a held-out set: twelve impacts over the map's range (seed 4242, 1%
+        // noise, random pre-trigger), all decided in one iteration; divide by the samples they
+        // decided on, printed once here.
+        let set: Vec<_> = impactometer::validation::default_impacts(12, 4242)
+            .iter()
+            .enumerate()
+            .map(|(k, imp)| {
+                let meas = impactometer::validation::Measurement {
+                    seed: 4242,
+                    ..Default::default()
+                };
+                impactometer::validation::measure(&map.rig, imp, &meas, k).expect("trace")
+            })
+            .collect();
+        // Impact by impact (printed, not asserted): the median of 21 runs over the samples
+        // it decided on.
+        let mut per_sample = Vec::new();
+        let mut samples = 0;
+        for (k, t) in set.iter().enumerate() {
+            let id = anytime::identify(t, &map, &waveform).expect("decides");
+            let d = id.decision.expect("an anytime decision");
+            let n = d.estimates.last().map_or(0, |e| e.samples);
+            let mut runs: Vec<f64> = (0..21)
+                .map(|_| {
+                    let start = std::time::Instant::now();
+                    black_box(anytime::identify(black_box(t), &map, &waveform).expect("decides"));
+                    start.elapsed().as_secs_f64()
+                })
+                .collect();
+            runs.sort_by(f64::total_cmp);
+            let us = 1e6 * runs[10];
+            println!(
+                "  impact {k:2}: decided {:.2} ms after contact on {n} samples, {us:.0} us, {:.2} us a sample",
+                1e3 * d.time_s,
+                us / n as f64
+            );
+            per_sample.push(us / n as f64);
+            samples += n;
+        }
+        per_sample.sort_by(f64::total_cmp);
+        println!(
+            "waveform estimator: twelve impacts decided on {samples} samples in all; \
+             per sample, median over the impacts {:.2} us",
+            0.5 * (per_sample[5] + per_sample[6])
+        );
+        g.bench_function("anytime_decision_waveform_12_impacts", |b| {
+            b.iter(|| {
+                for t in &set {
+                    black_box(anytime::identify(black_box(t), &map, &waveform).expect("decides"));
+                }
+            })
+        });
     }
     // A declared chain (issue 22, part 3; target: at most 2x the same trace without it): the
     // trace with a 45 ms pre-trigger, 1% white noise, 50 and 150 Hz hum of 1% and 0.3% of

@@ -217,7 +217,7 @@ fn the_waveform_estimator_decides_near_the_bound() {
     // 3%; coverage of both sets 92.5% / 96.7% at 1%, 95.0% / 96.7% at 3%.
     for (noise, max_ratio) in [(0.01, 1.5), (0.03, 2.0)] {
         let (mut mass_in, mut vel_in, mut all) = (0, 0, 0);
-        for seed in [4242, 9001] {
+        for seed in [4242, 9001, 1234, 8080] {
             let o = outcomes(&m, 60, noise, seed, &rule);
             assert_eq!(o.len(), 60);
             assert!(

@@ -16,11 +16,17 @@
 //! on from where it stopped, so a linearisation costs the simulated time once however often
 //! it is extended. The normal equations J^T J and J^T r are accumulated sample by sample as
 //! the samples come (a few multiply-adds each); every estimate solves them (5 x 5). The
-//! linear model's answer is the estimate while it stays within [`TRUST_SIGMAS`] of its
-//! sigmas (or [`TRUST_RELATIVE`]) of the model's point: there the model's curvature moves
-//! the answer by a small fraction of a sigma. Further, the model alone is simulated again at
-//! the estimate while it is within [`SENSITIVITY_REUSE`] of where the sensitivities were
-//! taken (one simulation); else a new linearisation (three).
+//! mass is stepped in 1/M1 (`step_in_inverse_mass`): the early force depends on the mass
+//! through the acceleration F/M1, nearly linearly in 1/M1, so one step from the range's
+//! middle lands near the answer (in M1 it took four or five linearisations); the mass's sigma
+//! is carried to the estimate the same way. The linear model's answer is the estimate while
+//! it stays within [`TRUST_SIGMAS`] of its sigmas (or [`TRUST_RELATIVE`]) of the model's
+//! point: there the model's curvature moves the answer by a small fraction of a sigma.
+//! Further, the model alone is simulated again at the estimate while it is within
+//! [`SENSITIVITY_REUSE`] of where the sensitivities were taken (one simulation; the mass
+//! sensitivity carried there as M1^-2 V0); else a new linearisation (three), on which the
+//! contact alignment is chosen again. An estimate far from the rule is not iterated
+//! ([`FAR_ITERATIONS`]): the next one starts from its answer.
 //!
 //! The model steps at contact (the bumper's damping): the cost jumps where a sample crosses
 //! the contact instant, which the sensitivities do not see. So the first sample in contact
@@ -38,12 +44,13 @@
 
 use nalgebra::{SMatrix, SVector};
 
-use crate::model::{self, ClosedValve, Model};
 use crate::rig::Rig;
-use crate::solver::{self, Control, Span, Start, Tolerances};
 
-type M5 = SMatrix<f64, 5, 5>;
-type V5 = SVector<f64, 5>;
+mod linear;
+use linear::{row, Acc, Channel, Linearisation, Solved, Trajectory};
+
+pub(super) type M5 = SMatrix<f64, 5, 5>;
+pub(super) type V5 = SVector<f64, 5>;
 
 /// Simulated samples per trace sample (an integer: the alignments one trace sample apart
 /// read the same interpolation weights).
@@ -54,10 +61,10 @@ const REL_STEP: f64 = 1e-3;
 const MAX_ITERATIONS: usize = 6;
 /// ... and for an estimate whose 2-sigma is more than [`FAR`] times the rule's tolerance:
 /// it decides nothing, and the next one starts from it.
-const FAR_ITERATIONS: usize = 2;
+const FAR_ITERATIONS: usize = 1;
 const FAR: f64 = 3.0;
 /// Contact-sample shifts at most per estimate ([`Track::align`]).
-const MAX_CONTACT_SHIFTS: usize = 4;
+pub(super) const MAX_CONTACT_SHIFTS: usize = 4;
 /// The factor on the fit's own sigmas: the decision comes at the first estimate whose sigmas
 /// meet the rule, when the noise has made them smallest, and the partial waveform's fit is
 /// still nonlinear in the mass; measured on the development seeds (7 and 25, 60 held-out
@@ -73,12 +80,12 @@ const DUE_FRACTION: f64 = 0.5;
 const MAX_DUE_S: f64 = 0.004;
 /// How far (in its sigmas) the linear model's answer may be from the model's point and
 /// stand without a simulation at it.
-const TRUST_SIGMAS: f64 = 1.5;
+const TRUST_SIGMAS: f64 = 3.0;
 /// ... or how far relative to (M1, V0), whichever is larger.
 const TRUST_RELATIVE: [f64; 2] = [0.003, 0.001];
 /// How far (relative M1, V0) the model's point may be from where the sensitivities were
 /// simulated for them to be reused (one simulation instead of three).
-const SENSITIVITY_REUSE: [f64; 2] = [0.1, 0.03];
+const SENSITIVITY_REUSE: [f64; 2] = [0.25, 0.05];
 /// Shortest horizon a linearisation is simulated to (s after contact).
 const MIN_HORIZON_S: f64 = 0.001;
 
@@ -101,170 +108,6 @@ pub struct TrackEstimate {
     pub offset_n: f64,
     /// Sum of squared normalised residuals over the degrees of freedom.
     pub reduced_chi_square: f64,
-}
-
-/// One run of the model (valve closed) on a grid of `dt` from contact, resumable: the
-/// contact force and piston acceleration so far and where the integration stopped.
-#[derive(Debug, Clone)]
-struct Trajectory {
-    mass: f64,
-    velocity: f64,
-    force: Vec<f64>,
-    accel: Vec<f64>,
-    end: Start<{ model::N }, { model::EVENTS }>,
-}
-
-impl Trajectory {
-    fn new(rig: &Rig, mass: f64, velocity: f64) -> Option<Trajectory> {
-        let m = Model::new(rig, mass, velocity, &ClosedValve);
-        let y = m.initial_state().ok()?;
-        let active = m.initial_active(&y);
-        Some(Trajectory {
-            mass,
-            velocity,
-            force: Vec::new(),
-            accel: Vec::new(),
-            end: Start { t: 0.0, y, active },
-        })
-    }
-
-    /// Integrates on until the grid holds its point at `horizon` (s after contact).
-    fn extend(&mut self, rig: &Rig, horizon: f64, dt: f64) -> Option<()> {
-        let n_end = (horizon / dt + 1e-9).floor() as usize + 1;
-        if self.force.len() >= n_end {
-            return Some(());
-        }
-        let m = Model::new(rig, self.mass, self.velocity, &ClosedValve);
-        let span = Span {
-            t_end: (n_end - 1) as f64 * dt,
-            tstops: &[],
-        };
-        let (force, accel) = (&mut self.force, &mut self.accel);
-        let mut k = force.len();
-        let tol = Tolerances::default();
-        let (t, y, active, _) =
-            solver::integrate_from(&m, self.end, span, &tol, |d, _, tb, act| {
-                let tb_eps = tb + 1e-9 * dt;
-                while k < n_end {
-                    let t = k as f64 * dt;
-                    if t > tb_eps {
-                        break;
-                    }
-                    let (f, a) = m.channels(&d.eval(t.min(tb)), act);
-                    force.push(f.max(0.0));
-                    accel.push(a);
-                    k += 1;
-                }
-                Control::Continue
-            })
-            .ok()?;
-        self.end = Start { t, y, active };
-        (self.force.len() >= n_end).then_some(())
-    }
-}
-
-/// A channel's model at the model's point and its sensitivities, on the grid from contact.
-#[derive(Debug, Clone, Default)]
-struct Channel {
-    s: Vec<f64>,
-    dm: Vec<f64>,
-    dv: Vec<f64>,
-}
-
-/// The normal equations at one alignment of the model (its contact instant `t0`), the
-/// offsets at the baseline's.
-#[derive(Debug, Clone)]
-struct Acc {
-    t0: f64,
-    a: M5,
-    b: V5,
-    rr: f64,
-}
-
-/// One alignment's least-squares answer.
-#[derive(Debug, Clone, Copy)]
-struct Solved {
-    delta: V5,
-    cov: M5,
-    cost: f64,
-}
-
-#[derive(Debug, Clone)]
-struct Linearisation {
-    dt: f64,
-    /// The sensitivities' point and their steps.
-    base: Trajectory,
-    pm: Trajectory,
-    pv: Trajectory,
-    /// The model's point when it is not the sensitivities' own.
-    nom: Option<Trajectory>,
-    force: Channel,
-    accel: Option<Channel>,
-    /// The grid's last point fitted, and whether the mass came back there (the samples after
-    /// are never fitted).
-    last: usize,
-    complete: bool,
-    /// The alignments: contact one trace sample earlier, as fitted, one later.
-    acc: [Acc; 3],
-    /// Trace samples (from the first) accumulated into every alignment.
-    used: usize,
-}
-
-impl Linearisation {
-    /// The (M1, V0) the model values are at.
-    fn at(&self) -> (f64, f64) {
-        let t = self.nom.as_ref().unwrap_or(&self.base);
-        (t.mass, t.velocity)
-    }
-
-    fn trajectories(&mut self) -> impl Iterator<Item = &mut Trajectory> {
-        [&mut self.base, &mut self.pm, &mut self.pv]
-            .into_iter()
-            .chain(self.nom.as_mut())
-    }
-
-    /// The channels rebuilt from grid point `from` on (the model from `nom` or `base`, the
-    /// sensitivities from the differences), and the last point fitted.
-    fn rebuild(&mut self, from: usize, with_accel: bool) {
-        let len = self
-            .trajectories()
-            .map(|t| t.force.len())
-            .min()
-            .unwrap_or(0);
-        let (hm, hv) = (
-            self.pm.mass - self.base.mass,
-            self.pv.velocity - self.base.velocity,
-        );
-        let nom = self.nom.as_ref().unwrap_or(&self.base);
-        let fill = |ch: &mut Channel, pick: fn(&Trajectory) -> &Vec<f64>| {
-            let (b, m, v, s) = (pick(&self.base), pick(&self.pm), pick(&self.pv), pick(nom));
-            for c in [&mut ch.s, &mut ch.dm, &mut ch.dv] {
-                c.truncate(from);
-            }
-            for k in from.min(len)..len {
-                ch.s.push(s[k]);
-                ch.dm.push((m[k] - b[k]) / hm);
-                ch.dv.push((v[k] - b[k]) / hv);
-            }
-        };
-        fill(&mut self.force, |t| &t.force);
-        if with_accel {
-            let mut ch = self.accel.take().unwrap_or_default();
-            fill(&mut ch, |t| &t.accel);
-            self.accel = Some(ch);
-        }
-        (self.last, self.complete) = last_fitted(&self.force.s);
-    }
-
-    /// Trace samples every alignment's model covers (contact as early as the shifts allow).
-    fn limit(&self, fs: f64) -> usize {
-        let t0 = self.acc[0].t0 - MAX_CONTACT_SHIFTS as f64 / fs;
-        (((self.last as f64 * self.dt + t0) * fs).floor().max(1.0)) as usize
-    }
-
-    fn horizon(&self) -> f64 {
-        (self.force.s.len().saturating_sub(1)) as f64 * self.dt
-    }
 }
 
 /// The track's state for one impact.
@@ -571,10 +414,12 @@ impl Track {
             }
         }
         let mut out = None;
+        let mut fresh = true;
         for it in 0..MAX_ITERATIONS {
             // The alignment is chosen on the linearisation the update starts from (at the
-            // previous estimate); the model moved to its answer keeps it.
-            let (te, trusted) = self.align(force, accel, it == 0)?;
+            // previous estimate) and on every new one; the model moved to its answer within
+            // the sensitivities' reach keeps it.
+            let (te, trusted) = self.align(force, accel, fresh)?;
             out = Some(te);
             let far = self.rule.is_some_and(|tol| {
                 2.0 * te.mass_sigma_kg > FAR * tol.0 * te.mass_kg
@@ -583,7 +428,9 @@ impl Track {
             if trusted || it + 1 == MAX_ITERATIONS || (far && it + 1 >= FAR_ITERATIONS) {
                 break;
             }
+            let before = self.simulations;
             self.relinearise(self.theta, force, accel, n)?;
+            fresh = self.simulations >= before + 3;
         }
         out
     }
@@ -636,7 +483,7 @@ impl Track {
         let (m, v) = lin.at();
         let d = sol.delta;
         let next = [
-            (m + d[0]).clamp(self.mass_range.0, self.mass_range.1),
+            step_in_inverse_mass(m, d[0]).clamp(self.mass_range.0, self.mass_range.1),
             (v + d[1]).clamp(self.velocity_range.0, self.velocity_range.1),
             lin.acc[k].t0 + d[2],
             self.offsets[0] + d[3],
@@ -653,6 +500,9 @@ impl Track {
         let (sm, sv) = (sol.cov[(0, 0)].sqrt(), sol.cov[(1, 1)].sqrt());
         let trusted = (next[0] - m).abs() <= (TRUST_SIGMAS * sm).max(TRUST_RELATIVE[0] * m)
             && (next[1] - v).abs() <= (TRUST_SIGMAS * sv).max(TRUST_RELATIVE[1] * v);
+        // The mass's sigma carried from the model's point to the estimate as the step was
+        // taken, in 1/M1 (its sigma there is the same): times (M1 / M1 at the point)^2.
+        let sm = sm * (next[0] / m).powi(2);
         self.theta = next;
         self.lin = Some(lin);
         Some((
@@ -705,20 +555,6 @@ impl Track {
     }
 }
 
-/// The last grid point of a model `s` fitted, and whether it saw the mass come back: the fit
-/// stops before a second contact, whose instant hangs on the whole state at the first
-/// separation (a jump in the cost the sensitivities do not follow).
-fn last_fitted(s: &[f64]) -> (usize, bool) {
-    let (mut pushed, mut parted) = (false, false);
-    let again = s.iter().position(|&f| {
-        parted |= pushed && f <= 0.0;
-        pushed |= f > 0.0;
-        parted && f > 0.0
-    });
-    let last = again.map_or(s.len().saturating_sub(2), |k| k.saturating_sub(1));
-    (last, again.is_some())
-}
-
 /// Adds one sample's row (sensitivities `g` to M1, V0, t0 and 1 to the channel's offset)
 /// with residual `r` to a block's upper triangle `a` and right-hand side `b`; returns r^2.
 #[inline]
@@ -735,17 +571,18 @@ fn add_row(a: &mut [f64; 10], b: &mut [f64; 4], g: [f64; 3], r: f64) -> f64 {
     r * r
 }
 
-/// A channel's value and its sensitivities (M1, V0, t0) at `tau` after contact.
-fn row(ch: &Channel, dt: f64, tau: f64) -> (f64, [f64; 3]) {
-    if tau < 0.0 {
-        return (0.0, [0.0; 3]);
+/// The mass a linear step `dm` from `m` leads to, taken in 1/M1: the early waveform depends
+/// on the mass through the acceleration F/M1, nearly linearly in 1/M1, so that from a mass far
+/// off the step lands near the answer (in M1 itself, it undershoots a heavier mass and
+/// overshoots a lighter one, and took four or five linearisations from the range's middle).
+/// The linear answer is the same to first order; a step to 1/M1 <= 0 is an infinite mass.
+fn step_in_inverse_mass(m: f64, dm: f64) -> f64 {
+    let q = 1.0 - dm / m;
+    if q > 0.0 {
+        m / q
+    } else {
+        f64::INFINITY
     }
-    let x = tau / dt;
-    let k = (x.floor() as usize).min(ch.s.len().saturating_sub(2));
-    let w = x - k as f64;
-    let lerp = |y: &[f64]| y[k] + w * (y[k + 1] - y[k]);
-    let slope = (ch.s[k + 1] - ch.s[k]) / dt;
-    (lerp(&ch.s), [lerp(&ch.dm), lerp(&ch.dv), -slope])
 }
 
 /// The inverse of the information `a`, scaled to unit diagonal first (the parameters' units
@@ -786,4 +623,25 @@ pub(crate) fn finish(
         unc,
         super::Fit::of(te.reduced_chi_square),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::step_in_inverse_mass;
+
+    /// For a force a + b/M1 (the early waveform's dependence on the mass), one linear step
+    /// taken in 1/M1 lands on the answer from either side; past 1/M1 = 0, an infinite mass.
+    #[test]
+    fn a_step_in_the_inverse_mass_is_exact_for_a_force_linear_in_it() {
+        let (a, b) = (300.0, 4.0e4);
+        let f = |m: f64| a + b / m;
+        let df = |m: f64| -b / (m * m);
+        for (from, to) in [(10.0, 25.0), (55.0, 25.0), (23.45, 51.5)] {
+            let dm = (f(to) - f(from)) / df(from);
+            let got = step_in_inverse_mass(from, dm);
+            assert!((got / to - 1.0).abs() < 1e-12, "{from} -> {got}, not {to}");
+        }
+        assert_eq!(step_in_inverse_mass(20.0, 20.0), f64::INFINITY);
+        assert_eq!(step_in_inverse_mass(20.0, 30.0), f64::INFINITY);
+    }
 }
