@@ -63,6 +63,9 @@ const MAX_ITERATIONS: usize = 6;
 /// it decides nothing, and the next one starts from it.
 const FAR_ITERATIONS: usize = 1;
 const FAR: f64 = 3.0;
+/// The reduced chi-square above which the model is taken not to explain the samples: the
+/// contact alignment is then not searched ([`Track::align`]).
+const MISMATCH_CHI2: f64 = 100.0;
 /// Contact-sample shifts at most per estimate ([`Track::align`]).
 pub(super) const MAX_CONTACT_SHIFTS: usize = 4;
 /// The factor on the fit's own sigmas: the decision comes at the first estimate whose sigmas
@@ -127,6 +130,8 @@ pub struct Track {
     rule: Option<(f64, f64)>,
     /// Simulations started so far (a trajectory integrated on counts once).
     pub simulations: usize,
+    /// Contact alignments summed afresh so far ([`Track::align`]).
+    pub shifts: usize,
     /// The sample count before which no estimate is needed ([`Track::due_after`]).
     pub due: usize,
 }
@@ -187,6 +192,7 @@ impl Track {
             lin: None,
             rule: None,
             simulations: 0,
+            shifts: 0,
             due: 0,
         }
     }
@@ -448,8 +454,14 @@ impl Track {
         let mut shifts = 0;
         let (k, sol) = loop {
             let sols = [0, 1, 2].map(|k| self.solve(&lin, k));
+            // A model that does not explain the samples (a bounce on an absorber not at
+            // rest, another rig) is not aligned: the contact sample's step is at most
+            // (50 sigma)^2 of the cost, and shifting would re-sum every sample each time.
+            let rows = lin.used * if lin.accel.is_some() { 2 } else { 1 };
+            let explained = sols[1]
+                .is_none_or(|s| s.cost <= MISMATCH_CHI2 * rows.saturating_sub(5).max(1) as f64);
             let best = (0..3)
-                .filter(|&k| lin.acc[k].t0 >= 0.0 && (shift || k == 1))
+                .filter(|&k| lin.acc[k].t0 >= 0.0 && ((shift && explained) || k == 1))
                 .filter_map(|k| sols[k].map(|s| (k, s)))
                 .min_by(|a, b| {
                     a.1.cost
@@ -464,6 +476,7 @@ impl Track {
                 break (k, s);
             }
             shifts += 1;
+            self.shifts += 1;
             let d = if k == 0 { -1.0 } else { 1.0 };
             let mut new = Acc {
                 t0: lin.acc[k].t0 + d / self.fs,
@@ -627,7 +640,49 @@ pub(crate) fn finish(
 
 #[cfg(test)]
 mod tests {
-    use super::step_in_inverse_mass;
+    use super::{step_in_inverse_mass, Track};
+    use crate::identify::features::trigger_index;
+    use crate::rig::Rig;
+    use crate::validation::{measure, Impact, Measurement};
+
+    /// The track on the first `n` samples of `force`, estimated every 100 samples.
+    fn track_on(force: &[f64], n: usize) -> (Track, f64) {
+        let rig = Rig::default();
+        let trigger = trigger_index(force).unwrap();
+        let ranges = ((10.0, 55.0), (0.99, 3.13));
+        let mut t = Track::new(&rig, 100_000.0, 50_000.0, ranges, force, None, trigger);
+        let mut chi2 = f64::NAN;
+        for m in (trigger + 100..=n).step_by(100) {
+            chi2 = t.update(force, None, m).unwrap().reduced_chi_square;
+        }
+        (t, chi2)
+    }
+
+    /// A trace the rig's model cannot explain (the force three times what any mass and
+    /// velocity of the range give) is not aligned: its reduced chi-square is far above
+    /// `MISMATCH_CHI2`, and no alignment is summed afresh; the trace itself fits.
+    #[test]
+    fn a_trace_the_model_does_not_explain_is_not_aligned() {
+        let imp = Impact {
+            pressure_pa: 100_000.0,
+            mass_kg: 30.0,
+            velocity_m_s: 2.0,
+        };
+        let meas = Measurement {
+            seed: 3,
+            ..Measurement::default()
+        };
+        let trace = measure(&Rig::default(), &imp, &meas, 0).unwrap();
+        let f = trace.force_n;
+        let n = f.len().min(trigger_index(&f).unwrap() + 900);
+        let (_, chi2) = track_on(&f, n);
+        assert!(chi2 < 3.0, "the trace fits: {chi2}");
+        let level = f[0];
+        let tripled: Vec<f64> = f.iter().map(|v| level + 3.0 * (v - level)).collect();
+        let (t, chi2) = track_on(&tripled, n);
+        assert!(chi2 > 10.0 * super::MISMATCH_CHI2, "{chi2}");
+        assert_eq!(t.shifts, 0);
+    }
 
     /// For a force a + b/M1 (the early waveform's dependence on the mass), one linear step
     /// taken in 1/M1 lands on the answer from either side; past 1/M1 = 0, an infinite mass.
