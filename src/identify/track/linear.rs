@@ -200,14 +200,30 @@ pub(super) fn last_fitted(s: &[f64]) -> (usize, bool) {
 
 /// A channel's value and its sensitivities (M1, V0, t0) at `tau` after contact.
 pub(super) fn row(ch: &Channel, dt: f64, tau: f64) -> (f64, [f64; 3]) {
-    if tau < 0.0 {
-        return (0.0, [0.0; 3]);
+    let inv_dt = 1.0 / dt;
+    match locate(ch.s.len(), inv_dt, tau) {
+        Some((k, w)) => row_at(ch, k, w, inv_dt),
+        None => (0.0, [0.0; 3]),
     }
-    let x = tau / dt;
-    let k = (x.floor() as usize).min(ch.s.len().saturating_sub(2));
-    let w = x - k as f64;
+}
+
+/// Where `tau` after contact falls on a grid of `len` points `1 / inv_dt` apart: the point
+/// before it and the weight of the next (extrapolated past the last); `None` before contact.
+#[inline]
+pub(super) fn locate(len: usize, inv_dt: f64, tau: f64) -> Option<(usize, f64)> {
+    if tau < 0.0 {
+        return None;
+    }
+    let x = tau * inv_dt;
+    let k = (x.floor() as usize).min(len.saturating_sub(2));
+    Some((k, x - k as f64))
+}
+
+/// [`row`] at a located point (the force and acceleration channels share one).
+#[inline]
+pub(super) fn row_at(ch: &Channel, k: usize, w: f64, inv_dt: f64) -> (f64, [f64; 3]) {
     let lerp = |y: &[f64]| y[k] + w * (y[k + 1] - y[k]);
-    let slope = (ch.s[k + 1] - ch.s[k]) / dt;
+    let slope = (ch.s[k + 1] - ch.s[k]) * inv_dt;
     (lerp(&ch.s), [lerp(&ch.dm), lerp(&ch.dv), -slope])
 }
 

@@ -47,7 +47,7 @@ use nalgebra::{SMatrix, SVector};
 use crate::rig::Rig;
 
 mod linear;
-use linear::{row, Acc, Channel, Linearisation, Solved, Trajectory};
+use linear::{locate, row, row_at, Acc, Channel, Linearisation, Solved, Trajectory};
 
 pub(super) type M5 = SMatrix<f64, 5, 5>;
 pub(super) type V5 = SVector<f64, 5>;
@@ -368,12 +368,14 @@ impl Track {
         let (mut af, mut bf, mut aa, mut ba) = ([0.0; 10], [0.0; 4], [0.0; 10], [0.0; 4]);
         let (mut rr_f, mut rr_a) = (0.0, 0.0);
         let both = lin.accel.as_ref().zip(accel);
+        let (inv_fs, inv_dt, len) = (1.0 / self.fs, 1.0 / lin.dt, lin.force.s.len());
         for i in from..to {
-            let tau = i as f64 / self.fs - acc.t0;
-            let (val, g) = row(&lin.force, lin.dt, tau);
+            let tau = i as f64 * inv_fs - acc.t0;
+            let at = locate(len, inv_dt, tau);
+            let (val, g) = at.map_or((0.0, [0.0; 3]), |(k, w)| row_at(&lin.force, k, w, inv_dt));
             rr_f += add_row(&mut af, &mut bf, g, force[i] - cf - val);
             if let Some((ch, a)) = both {
-                let (val, g) = row(ch, lin.dt, tau);
+                let (val, g) = at.map_or((0.0, [0.0; 3]), |(k, w)| row_at(ch, k, w, inv_dt));
                 rr_a += add_row(&mut aa, &mut ba, g, a[i] - ca - val);
             }
         }
