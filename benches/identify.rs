@@ -121,15 +121,19 @@ fn bench(c: &mut Criterion) {
         g.bench_function("anytime_decision_waveform_50ms_50kHz", |b| {
             b.iter(|| anytime::identify(black_box(&trace), &map, &waveform).expect("decides"))
         });
-        // ... and over a held-out set: twelve impacts over the map's range (seed 4242, 1%
-        // noise, random pre-trigger), all decided in one iteration; divide by the samples they
-        // decided on, printed once here.
-        let set: Vec<_> = impactometer::validation::default_impacts(12, 4242)
+        // ... and over a held-out set: twelve impacts over the map's range (seed 4242, or
+        // BENCH_SEED; 1% noise, random pre-trigger), all decided in one iteration; divide by
+        // the samples they decided on, printed once here.
+        let seed = std::env::var("BENCH_SEED")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(4242);
+        let set: Vec<_> = impactometer::validation::default_impacts(12, seed)
             .iter()
             .enumerate()
             .map(|(k, imp)| {
                 let meas = impactometer::validation::Measurement {
-                    seed: 4242,
+                    seed,
                     ..Default::default()
                 };
                 impactometer::validation::measure(&map.rig, imp, &meas, k).expect("trace")

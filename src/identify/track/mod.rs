@@ -454,12 +454,13 @@ impl Track {
     ) -> Option<(TrackEstimate, bool)> {
         let mut lin = self.lin.take()?;
         let mut shifts = 0;
+        // The rows fitted (the shifts re-sum the same samples).
+        let rows = lin.used * if lin.accel.is_some() { 2 } else { 1 };
         let (k, sol) = loop {
             let sols = [0, 1, 2].map(|k| self.solve(&lin, k));
             // A model that does not explain the samples (a bounce on an absorber not at
             // rest, another rig) is not aligned: the contact sample's step is at most
             // (50 sigma)^2 of the cost, and shifting would re-sum every sample each time.
-            let rows = lin.used * if lin.accel.is_some() { 2 } else { 1 };
             let explained = sols[1]
                 .is_none_or(|s| s.cost <= MISMATCH_CHI2 * rows.saturating_sub(5).max(1) as f64);
             let best = (0..3)
@@ -508,7 +509,6 @@ impl Track {
             self.lin = Some(lin);
             return None;
         }
-        let rows = lin.used * if lin.accel.is_some() { 2 } else { 1 };
         let chi2 = sol.cost.max(0.0) / (rows.saturating_sub(5).max(1)) as f64;
         // Sigmas that follow the residual: widened when the fit is worse than the noise.
         let f = SIGMA_FACTOR * chi2.max(1.0).sqrt();
