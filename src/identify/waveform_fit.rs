@@ -194,7 +194,8 @@ pub(crate) fn read(s: &[f64], fs: f64, t: f64) -> (f64, f64) {
         return (0.0, 0.0);
     }
     let x = t * fs;
-    let i = x.floor() as usize;
+    // x > 0 here: truncation is the floor (and no call to libm's floor).
+    let i = x as usize;
     if i + 2 >= s.len() {
         return (s[s.len() - 1], 0.0);
     }

@@ -35,7 +35,9 @@
 //! reduced chi-square is the fit verdict's. A trace with a software filter declared is not
 //! refined (its model would need the whole trace filtered): the features' answer stands.
 
-use nalgebra::{Matrix2, SMatrix, SVector};
+use std::cell::RefCell;
+
+use nalgebra::{Cholesky, Const, Matrix2, SMatrix, SVector};
 use serde::{Deserialize, Serialize};
 
 use super::declared::{Chain, Channel};
@@ -83,6 +85,8 @@ const K: usize = P - 1;
 const KEEP: [usize; K] = [0, 1, 3, 4, 5, 6];
 
 type Mat = SMatrix<f64, P, P>;
+/// The Cholesky factor of the baseline polynomial's Gram matrix.
+type GramFactor = Cholesky<f64, Const<NUISANCE>>;
 type Vect = SVector<f64, P>;
 
 /// What the refinement starts from and reads.
@@ -153,6 +157,12 @@ struct Problem<'a> {
     simulations: usize,
     /// The map's box: mass then velocity.
     bounds: [(f64, f64); 2],
+    /// The innovations of the baseline polynomial's terms at [i0, i1): the filter is causal,
+    /// so those over a shorter window are their first samples.
+    basis_innovations: Vec<Vec<f64>>,
+    /// The Cholesky factor of their Gram matrix over the last window length profiled (the
+    /// contact instant's scan profiles many times over the same length).
+    gram: RefCell<Option<(usize, Option<GramFactor>)>>,
 }
 
 impl Problem<'_> {
@@ -223,13 +233,23 @@ impl Problem<'_> {
             .collect();
         let r: Vec<f64> = (self.h0..end).zip(&f).map(|(i, f)| self.y[i] - f).collect();
         let rw = self.whiten(&r);
-        let w: Vec<Vec<f64>> = (0..NUISANCE)
-            .map(|j| self.whiten(&(self.h0..end).map(|i| self.basis(i, j)).collect::<Vec<_>>()))
+        let w: Vec<&[f64]> = self
+            .basis_innovations
+            .iter()
+            .map(|b| &b[..rw.len()])
             .collect();
         let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
-        let g = SMatrix::<f64, NUISANCE, NUISANCE>::from_fn(|i, j| dot(&w[i], &w[j]));
-        let b = SVector::<f64, NUISANCE>::from_fn(|i, _| dot(&w[i], &rw));
-        let Some(x) = g.cholesky().map(|c| c.solve(&b)) else {
+        let b = SVector::<f64, NUISANCE>::from_fn(|i, _| dot(w[i], &rw));
+        let mut gram = self.gram.borrow_mut();
+        if gram.as_ref().is_none_or(|(n, _)| *n != rw.len()) {
+            let g = SMatrix::<f64, NUISANCE, NUISANCE>::from_fn(|i, j| dot(w[i], w[j]));
+            *gram = Some((rw.len(), g.cholesky()));
+        }
+        let Some(x) = gram
+            .as_ref()
+            .and_then(|(_, c)| c.as_ref())
+            .map(|c| c.solve(&b))
+        else {
             return f64::INFINITY;
         };
         for j in 0..NUISANCE {
@@ -283,12 +303,14 @@ impl Problem<'_> {
             match j {
                 0 => (fm[i] - f[i]) / hm,
                 1 => (fv[i] - f[i]) / hv,
-                2 => (fa[i] - fb[i]) / (2.0 * ht),
-                _ => self.basis(self.h0 + i, j - 3),
+                _ => (fa[i] - fb[i]) / (2.0 * ht),
             }
         };
         let cols: Vec<Vec<f64>> = (0..P)
-            .map(|j| self.whiten(&(0..n).map(|i| col(j, i)).collect::<Vec<_>>()))
+            .map(|j| match j {
+                0..3 => self.whiten(&(0..n).map(|i| col(j, i)).collect::<Vec<_>>()),
+                _ => self.basis_innovations[j - 3].clone(),
+            })
             .collect();
         let rw = self.whiten(&self.residual(&f, th));
         let mut a = Mat::zeros();
@@ -424,27 +446,38 @@ fn covariance(
     let inv = sub
         .try_inverse()
         .ok_or("the whitened fit's normal matrix is singular")?;
-    let mut meat = SMatrix::<f64, K, K>::zeros();
-    let len = columns.first().map_or(0, |c| c.len());
-    for (l, g) in gamma.iter().enumerate() {
-        for i in 0..K {
-            for j in 0..K {
-                let (ci, cj) = (&columns[KEEP[i]], &columns[KEEP[j]]);
-                let mut acc = 0.0;
-                for t in 0..len.saturating_sub(l) {
-                    acc += ci[t] * cj[t + l];
-                    if l > 0 {
-                        acc += cj[t] * ci[t + l];
-                    }
-                }
-                meat[(i, j)] += g * acc;
-            }
-        }
-    }
+    let meat = meat(columns, gamma);
     let pick = |m: SMatrix<f64, K, K>| m.fixed_view::<2, 2>(0, 0).into_owned();
     let (cs, cw) = (pick(inv * meat * inv), pick(inv * s2));
     let wider = cs[(0, 0)] > cw[(0, 0)] || cs[(1, 1)] > cw[(1, 1)];
     Ok(if wider { cs } else { cw })
+}
+
+/// `J^T Gamma J` over the stepped columns, `Gamma` the symmetric Toeplitz matrix of `gamma`
+/// (zero beyond its last lag): `Gamma` applied to each column once, then the dot products
+/// (the double sum over lags and samples, about three times cheaper).
+fn meat(columns: &[Vec<f64>], gamma: &[f64]) -> SMatrix<f64, K, K> {
+    let len = columns.first().map_or(0, |c| c.len());
+    let lags = gamma.len().saturating_sub(1);
+    let spread: Vec<Vec<f64>> = KEEP
+        .iter()
+        .map(|&j| {
+            let c = &columns[j];
+            (0..len)
+                .map(|t| {
+                    let (lo, hi) = (t.saturating_sub(lags), (t + lags).min(len - 1));
+                    (lo..=hi).map(|s| gamma[t.abs_diff(s)] * c[s]).sum::<f64>()
+                })
+                .collect()
+        })
+        .collect();
+    SMatrix::<f64, K, K>::from_fn(|i, j| {
+        columns[KEEP[i]]
+            .iter()
+            .zip(&spread[j])
+            .map(|(a, b)| a * b)
+            .sum::<f64>()
+    })
 }
 
 /// The innovations' autocovariance beyond lag 0 that the AR model leaves (pink noise's
@@ -493,7 +526,7 @@ fn problem<'a>(
         return Err("too few samples after the onset".into());
     }
     let fine = (OVERSAMPLING * fs).max(50e3);
-    Ok(Problem {
+    let mut pb = Problem {
         rig,
         ar,
         fs,
@@ -510,7 +543,13 @@ fn problem<'a>(
             .map_err(|e| e.to_string())?,
         simulations: 0,
         bounds: start.bounds,
-    })
+        basis_innovations: Vec::new(),
+        gram: RefCell::new(None),
+    };
+    pb.basis_innovations = (0..NUISANCE)
+        .map(|j| pb.whiten(&(pb.h0..pb.i1).map(|i| pb.basis(i, j)).collect::<Vec<_>>()))
+        .collect();
+    Ok(pb)
 }
 
 /// The whitened cost at (`mass_kg`, `velocity_m_s`), the contact instant, offset and slope
@@ -699,5 +738,36 @@ mod tests {
         let r = refine(&t, &rig, &ar, &[], &Chain::default(), &start).unwrap();
         eprintln!("{r:?}");
         assert!((r.mass_kg / 30.0 - 1.0).abs() < 1e-3, "{r:?}");
+    }
+
+    #[test]
+    fn the_sandwich_meat_is_the_double_sum_over_lags() {
+        let n = 37;
+        let columns: Vec<Vec<f64>> = (0..P)
+            .map(|j| {
+                (0..n)
+                    .map(|t| ((t * (j + 3)) as f64 * 0.37).sin() + 0.1 * j as f64)
+                    .collect()
+            })
+            .collect();
+        let gamma = [1.0, 0.5, -0.2, 0.05];
+        let m = meat(&columns, &gamma);
+        for i in 0..K {
+            for j in 0..K {
+                let (ci, cj) = (&columns[KEEP[i]], &columns[KEEP[j]]);
+                let mut naive = 0.0;
+                for (t, a) in ci.iter().enumerate() {
+                    for (s, b) in cj.iter().enumerate() {
+                        if let Some(g) = gamma.get(t.abs_diff(s)) {
+                            naive += a * g * b;
+                        }
+                    }
+                }
+                assert!(
+                    (m[(i, j)] - naive).abs() < 1e-9 * (1.0 + naive.abs()),
+                    "{i} {j}"
+                );
+            }
+        }
     }
 }
