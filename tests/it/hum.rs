@@ -146,6 +146,40 @@ impl Figures {
     }
 }
 
+/// The chain's report of an answer with 50 Hz declared: the hum removed, the noise weighted.
+fn mains_report(out: &IdentifyOutcome) -> &impactometer::identify::chain::ChainReport {
+    let c = out
+        .identification
+        .chain
+        .as_ref()
+        .expect("the chain's report");
+    assert_eq!(c.mains_hz, 50.0);
+    assert!(c.noise.whitened, "{c:?}");
+    c
+}
+
+/// `n` fresh drops of `seed` over the map's range through the chain model: a 40-60 ms
+/// pre-trigger, 1% pink noise, 50 Hz and 150 Hz hum of 1% and 0.3% of the peak.
+fn drops(rig: &impactometer::rig::Rig, seed: u64, n: usize) -> Vec<(Impact, TraceInput)> {
+    let meas = Measurement {
+        force_noise: 0.0,
+        acceleration_noise: 0.0,
+        seed,
+        ..Measurement::default()
+    };
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+    default_impacts(n, seed)
+        .into_iter()
+        .enumerate()
+        .map(|(k, imp)| {
+            let clean = measure(rig, &imp, &meas, k).unwrap();
+            let pre = rng.random_range(0.04..0.06);
+            let t = through_chain(&clean, pre, 0.01, &[(50.0, 0.01), (150.0, 0.003)], &mut rng);
+            (imp, t)
+        })
+        .collect()
+}
+
 /// The set of `n` drops of `seed` through the chain (50 Hz mains), identified without and
 /// with the mains frequency declared.
 fn run(seed: u64, n: usize) -> (Figures, Figures) {
@@ -158,30 +192,14 @@ fn run(seed: u64, n: usize) -> (Figures, Figures) {
         },
         ..IdentifyOptions::default()
     };
-    let meas = Measurement {
-        force_noise: 0.0,
-        acceleration_noise: 0.0,
-        seed,
-        ..Measurement::default()
-    };
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
     let (mut before, mut after) = (Figures::new(), Figures::new());
-    for (k, imp) in default_impacts(n, seed).iter().enumerate() {
-        let clean = measure(&map.rig, imp, &meas, k).unwrap();
-        let pre = rng.random_range(0.04..0.06);
-        let t = through_chain(&clean, pre, 0.01, &[(50.0, 0.01), (150.0, 0.003)], &mut rng);
-        if let Ok(out) = service.identify(&t, &IdentifyOptions::default()) {
+    for (imp, t) in &drops(&map.rig, seed, n) {
+        if let Ok(out) = service.identify(t, &IdentifyOptions::default()) {
             before.add(imp, &out);
         }
-        match service.identify(&t, &declared) {
+        match service.identify(t, &declared) {
             Ok(out) => {
-                let c = out
-                    .identification
-                    .chain
-                    .as_ref()
-                    .expect("the chain's report");
-                assert_eq!(c.mains_hz, 50.0);
-                assert!(c.noise.whitened, "{c:?}");
+                let c = mains_report(&out);
                 assert!(c.noise.waveform.is_some(), "{c:?}");
                 after.add(imp, &out);
             }
@@ -511,4 +529,51 @@ async fn every_entrance_takes_the_mains_frequency() {
                 .all(|c| c.as_ref().is_some_and(|c| c.mains_hz == 60.0)),
         "{seen:?}"
     );
+}
+
+/// A software filter declared with the mains frequency: the whitened waveform fit is not
+/// made (its model would need the whole trace filtered), and the answer says so; the features'
+/// answer, on the filtered trace with the hum removed and the noise weighted, stands, at the
+/// features' accuracy under pink noise (mass error mean 3.43% on this set; 3.2-3.3% without
+/// the filter). Of the 20 drops 3 are refused as too short: the causal trigger, learnt from
+/// 16 samples of the filtered (smooth) baseline, fires on its slow drift before the impact,
+/// and the read range it sets ends before the feature window (see docs/identification.md).
+#[test]
+fn a_software_filter_with_the_mains_keeps_the_features_answer_and_says_why() {
+    let map = reference();
+    let service = Service::new(vec![map.clone()], None, Limits::local());
+    let chain: Chain =
+        serde_json::from_str(r#"{"mains_hz": 50, "software_filter": "cfc1000"}"#).unwrap();
+    let declared = IdentifyOptions {
+        chain,
+        ..IdentifyOptions::default()
+    };
+    let mut figures = Figures::new();
+    for (imp, t) in &drops(&map.rig, 20_261_305, 20) {
+        match service.identify(t, &declared) {
+            Ok(out) => {
+                let c = mains_report(&out);
+                assert!(c.noise.waveform.is_none(), "{c:?}");
+                assert_eq!(
+                    c.noise.waveform_skipped.as_deref(),
+                    Some("a software filter is declared")
+                );
+                figures.add(imp, &out);
+            }
+            Err(e) => figures.refused.push(e.to_string()),
+        }
+    }
+    let line = figures.line("cfc1000 + mains 50");
+    println!("{line}\nrefused: {:?}", figures.refused);
+    for r in &figures.refused {
+        assert!(r.contains("trace too short"), "{r}");
+    }
+    assert!(figures.answered >= 15, "{line}");
+    assert_eq!(figures.good, figures.answered, "{line}");
+    assert!(Figures::mean(&figures.mass) <= 0.04, "{line}");
+    assert!(Figures::mean(&figures.velocity) <= 0.003, "{line}");
+    for c in [figures.mass_covered, figures.velocity_covered] {
+        assert!(c as f64 >= 0.9 * figures.answered as f64, "{line}");
+    }
+    assert_eq!(figures.hum_named, 0, "{line}");
 }
