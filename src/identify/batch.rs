@@ -102,19 +102,24 @@ impl<'a> Case<'a> {
     fn read_features(&self, warnings: &mut Vec<String>) -> Result<Features, IdentifyError> {
         let (input, cfg) = (self.input, self.map.features);
         let fs = input.sample_rate_hz;
+        // A declared chain's noise, measured on the baseline read before contact, floors the
+        // trigger's (a filtered trace's slow wander is not the impact).
+        let floor = self.noise.map_or(0.0, |n| n.trigger_floor);
+        let force = &input.force_n;
         let mut feat = match self.method {
             Method::PeakToPeak => {
-                features::extract(&input.force_n, fs, &peak_to_peak::extraction_config(cfg))?
+                features::extract_floored(force, fs, &peak_to_peak::extraction_config(cfg), floor)?
             }
-            _ => features::extract(&input.force_n, fs, cfg)?,
+            _ => features::extract_floored(force, fs, cfg, floor)?,
         };
         if self.method != Method::PeakToPeak && self.opts.feature_set == FeatureSet::Peaks {
-            features::extend_second_peak(&input.force_n, fs, cfg, &mut feat);
+            features::extend_second_peak_floored(force, fs, cfg, floor, &mut feat);
         }
         if feat.baseline_samples == 0 {
             warnings.push(NO_BASELINE.into());
         }
-        let read = features::samples_read(&input.force_n, fs, &features::second_peak_config(cfg));
+        let read =
+            features::samples_read_floored(force, fs, &features::second_peak_config(cfg), floor);
         if let Some(t) = features::second_impact_s(&input.force_n, fs, &feat, read) {
             warnings.push(format!(
                 "a second impact starts {:.1} ms into the trace: the first one (onset {:.1} ms) is identified; send each impact on its own for both",
@@ -282,7 +287,8 @@ impl<'a> Case<'a> {
         // The fit is judged on the map's own features (the peak-to-peak extraction reads a
         // longer window).
         let fit = if self.in_range {
-            features::extract(&input.force_n, fs, cfg)
+            let floor = self.noise.map_or(0.0, |n| n.trigger_floor);
+            features::extract_floored(&input.force_n, fs, cfg, floor)
                 .ok()
                 .and_then(|f| assess_fit(rm, cfg, pressure, &f))
                 .map(Fit::of)

@@ -408,10 +408,17 @@ pub const TRIGGER_BASELINE: usize = 16;
 /// Mean and trigger level of a baseline: the mean plus 10 standard deviations (plus a hair,
 /// so that an exactly flat baseline triggers on any rise).
 pub fn trigger_level(head: &[f64]) -> (f64, f64) {
+    trigger_level_floored(head, 0.0)
+}
+
+/// [`trigger_level`] with the standard deviation taken as at least `noise_floor` (N): the
+/// noise known from a longer baseline than the head (see [`trigger_floored`]).
+pub fn trigger_level_floored(head: &[f64], noise_floor: f64) -> (f64, f64) {
     let k = head.len() as f64;
     let mean = head.iter().sum::<f64>() / k;
     let var = head.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (k - 1.0);
-    (mean, mean + 10.0 * var.sqrt() + 1e-9 * (1.0 + mean.abs()))
+    let sd = var.sqrt().max(noise_floor);
+    (mean, mean + 10.0 * sd + 1e-9 * (1.0 + mean.abs()))
 }
 
 /// The causal impact trigger: the first sample above the mean of a [`TRIGGER_BASELINE`]-sample
@@ -432,13 +439,23 @@ pub fn trigger_index(force: &[f64]) -> Option<usize> {
 /// Where the trigger's baseline starts (after any padding, see [`trigger_index`]) and the
 /// trigger itself.
 pub fn trigger(force: &[f64]) -> (usize, Option<usize>) {
+    trigger_floored(force, 0.0)
+}
+
+/// [`trigger`] with the baseline's standard deviation taken as at least `noise_floor` (N).
+/// A head of [`TRIGGER_BASELINE`] samples sees only the noise's fast part: a trace filtered
+/// smooth (a CFC class) whose slow noise wanders fires on that wander well before the impact,
+/// and the read range it sets then ends before the feature window. Where the noise is known
+/// from a longer baseline (a declared chain's, [`crate::identify::chain`]), its scale there is
+/// the floor; 0 is [`trigger`].
+pub fn trigger_floored(force: &[f64], noise_floor: f64) -> (usize, Option<usize>) {
     let mut base = 0usize;
     loop {
         if force.len() <= base + TRIGGER_BASELINE {
             return (base, None);
         }
         let head = &force[base..base + TRIGGER_BASELINE];
-        let (_, level) = trigger_level(head);
+        let (_, level) = trigger_level_floored(head, noise_floor);
         let c = head[0];
         let flat = head.iter().all(|&v| v == c);
         let Some(i) = force[base + TRIGGER_BASELINE..]
@@ -491,7 +508,18 @@ pub fn second_peak_config(cfg: &FeatureConfig) -> FeatureConfig {
 /// [`second_peak_config`], when the trace reaches that far. Maps store this reading; the
 /// `peaks` feature set reads traces the same way.
 pub fn extend_second_peak(force: &[f64], fs: f64, cfg: &FeatureConfig, feat: &mut Features) {
-    if let Ok(long) = extract(force, fs, &second_peak_config(cfg)) {
+    extend_second_peak_floored(force, fs, cfg, 0.0, feat);
+}
+
+/// [`extend_second_peak`] with the trigger's noise floor of [`extract_floored`].
+pub fn extend_second_peak_floored(
+    force: &[f64],
+    fs: f64,
+    cfg: &FeatureConfig,
+    noise_floor: f64,
+    feat: &mut Features,
+) {
+    if let Ok(long) = extract_floored(force, fs, &second_peak_config(cfg), noise_floor) {
         feat.values[F_SECOND_PEAK] = long.values[F_SECOND_PEAK];
         feat.sigmas[F_SECOND_PEAK] = long.sigmas[F_SECOND_PEAK];
         feat.second_peak_s = long.second_peak_s;
@@ -532,13 +560,23 @@ pub fn second_impact_s(force: &[f64], fs: f64, feat: &Features, from: usize) -> 
 /// How many samples of `force` [`extract`] reads with `cfg` (the whole trace when the trigger
 /// never fires).
 pub fn samples_read(force: &[f64], fs: f64, cfg: &FeatureConfig) -> usize {
-    read_range(force, fs, cfg).1
+    samples_read_floored(force, fs, cfg, 0.0)
+}
+
+/// [`samples_read`] with the trigger's noise floor of [`extract_floored`].
+pub fn samples_read_floored(
+    force: &[f64],
+    fs: f64,
+    cfg: &FeatureConfig,
+    noise_floor: f64,
+) -> usize {
+    read_range(force, fs, cfg, noise_floor).1
 }
 
 /// The samples [`extract`] reads: from the end of any padding (see [`trigger_index`]) to
-/// [`samples_needed`] after the trigger.
-fn read_range(force: &[f64], fs: f64, cfg: &FeatureConfig) -> (usize, usize) {
-    match trigger(force) {
+/// [`samples_needed`] after the trigger (with its noise floor, [`trigger_floored`]).
+fn read_range(force: &[f64], fs: f64, cfg: &FeatureConfig, noise_floor: f64) -> (usize, usize) {
+    match trigger_floored(force, noise_floor) {
         (base, Some(t)) => (base, samples_needed(t, fs, cfg).clamp(32, force.len())),
         (base, None) => (base, force.len()),
     }
@@ -546,7 +584,20 @@ fn read_range(force: &[f64], fs: f64, cfg: &FeatureConfig) -> (usize, usize) {
 
 /// Extracts the features from a force trace sampled at `fs` Hz.
 pub fn extract(force: &[f64], fs: f64, cfg: &FeatureConfig) -> Result<Features, IdentifyError> {
-    extraction::extract_with(force, fs, cfg, false)
+    extraction::extract_with(force, fs, cfg, false, 0.0)
+}
+
+/// [`extract`] with the trigger's standard deviation taken as at least `noise_floor` (N; see
+/// [`trigger_floored`]): the extraction of a trace whose noise a declared chain measured on
+/// a longer baseline. The features are those of a longer prefix when the floor moves the
+/// trigger later, else the same.
+pub fn extract_floored(
+    force: &[f64],
+    fs: f64,
+    cfg: &FeatureConfig,
+    noise_floor: f64,
+) -> Result<Features, IdentifyError> {
+    extraction::extract_with(force, fs, cfg, false, noise_floor)
 }
 
 /// The features a trace that ends inside the feature window already holds (the anytime
@@ -559,7 +610,7 @@ pub fn extract_partial(
     fs: f64,
     cfg: &FeatureConfig,
 ) -> Result<Features, IdentifyError> {
-    extraction::extract_with(force, fs, cfg, true)
+    extraction::extract_with(force, fs, cfg, true, 0.0)
 }
 
 impl Features {

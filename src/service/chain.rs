@@ -4,7 +4,9 @@
 //! differs from its map's.
 
 use crate::error::InvalidField;
-use crate::identify::chain::Chain;
+use crate::identify;
+use crate::identify::chain::{Chain, Conditioned};
+use crate::identify::features::FeatureConfig;
 use crate::identify::TraceInput;
 use crate::maps::MapFile;
 
@@ -52,4 +54,60 @@ pub fn prepare(input: &TraceInput, chain: &Chain) -> Result<Option<TraceInput>, 
         _ => chain.software(&mut out.force_n, fs, "chain.software_filter")?,
     }
     Ok(Some(out))
+}
+
+/// What the whitened waveform fit reads when a software filter is declared: the samples
+/// before it (gains undone), the hum removed and the noise modelled on their own baseline
+/// ([`identify::chain::condition`] with the filter left out), from `read_from` on (where the
+/// filtered trace's identification starts, so that its times hold). The filter applied to
+/// trace and model alike changes nothing the comparison needs, but its smoothed noise leaves
+/// the AR model nothing to whiten above the cutoff; the samples as acquired are compared with
+/// the model through the analog links. `None` without a software filter (the conditioned
+/// trace is read); the error says why the unfiltered samples could not be conditioned.
+pub fn unfiltered_for_waveform(
+    input: &TraceInput,
+    chain: &Chain,
+    cfg: &FeatureConfig,
+    read_from: usize,
+) -> Option<Result<(TraceInput, Conditioned), String>> {
+    let filter = chain.software_filter?;
+    let raw = Chain {
+        software_filter: None,
+        ..*chain
+    };
+    let run = || -> Result<(TraceInput, Conditioned), String> {
+        let gained = prepare(input, &raw).map_err(|e| e.to_string())?;
+        let c = identify::chain::condition(gained.as_ref().unwrap_or(input), &raw, cfg)
+            .map_err(|e| e.to_string())?
+            .ok_or("no mains frequency is declared")?;
+        let whole = &c.whole;
+        if read_from >= whole.force_n.len() {
+            return Err("the trace ends before the identification's start".into());
+        }
+        let read = TraceInput {
+            force_n: whole.force_n[read_from..].to_vec(),
+            piston_acceleration_m_s2: whole
+                .piston_acceleration_m_s2
+                .as_ref()
+                .map(|a| a[read_from.min(a.len())..].to_vec()),
+            ..whole.clone()
+        };
+        Ok((read, c))
+    };
+    Some(run().map_err(|e| {
+        format!(
+            "the samples before the software filter (CFC {:.0}): {e}",
+            filter.class_hz()
+        )
+    }))
+}
+
+/// The chain report's note of a waveform fit made on the samples before the software filter
+/// ([`unfiltered_for_waveform`]); `None` without one.
+pub fn unfiltered_note(chain: &Chain) -> Option<String> {
+    let f = chain.software_filter?;
+    Some(format!(
+        "the waveform fit read the samples before the software filter (CFC {:.0}), with the model through the analog links alone: the filter, applied to both, would leave the noise model nothing to whiten above its cutoff; the features were read filtered",
+        f.class_hz()
+    ))
 }

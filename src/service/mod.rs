@@ -366,6 +366,7 @@ impl Service {
         let refuse = |e: ServiceError| refused_after_cut(clips.excluded.as_ref(), e);
         let cut = clips.keep.map(|k| cut_before(input, k));
         let input = cut.as_ref().unwrap_or(input);
+        let before_filter = input;
         // The declared gains undone and the software filter applied (`service::chain`).
         let prepared = chain::prepare(input, &opts.chain)?;
         let input = prepared.as_ref().unwrap_or(input);
@@ -373,7 +374,8 @@ impl Service {
         // spectrum for the features' weights (`identify::chain`). Undeclared hum is named.
         let conditioned = identify::chain::condition(input, &opts.chain, &map.features)?;
         let input = conditioned.as_ref().map_or(input, |c| &c.input);
-        let identified = Service::identify_chained(map, input, opts, conditioned.as_ref());
+        let identified =
+            Service::identify_chained(map, (input, before_filter), opts, conditioned.as_ref());
         // The units are checked when the answer is doubtful (no answer, a trace the map's rig
         // does not explain, an answer on the map's edge): a mis-scaled channel then gets its
         // likely unit named instead, and a trace that fits pays nothing for the check.
@@ -450,7 +452,7 @@ impl Service {
     /// the decision asked for, with the chain's report, or the warning of undeclared hum.
     fn identify_chained(
         map: &MapFile,
-        input: &TraceInput,
+        (input, before_filter): (&TraceInput, &TraceInput),
         opts: &IdentifyOptions,
         conditioned: Option<&identify::chain::Conditioned>,
     ) -> Result<Identification, IdentifyError> {
@@ -476,15 +478,11 @@ impl Service {
                 // The features' answer refined by the whitened fit of the samples themselves
                 // (`identify::chain::waveform`); where it cannot be made, the features' stands.
                 if report.noise.whitened {
-                    match identify::chain::waveform::apply(
-                        &mut id,
-                        input,
-                        (&map.rig, &opts.chain.dynamics()),
-                        (&c.noise, identify::chain::waveform::baseline_of(c)),
-                        &map.map,
-                        map.features.window_s,
-                    ) {
-                        Ok(w) => report.noise.waveform = Some(w),
+                    match Self::refine_by_waveform(map, &mut id, (input, before_filter), opts, c) {
+                        Ok(w) => {
+                            report.noise.waveform = Some(w);
+                            report.notes.extend(chain::unfiltered_note(&opts.chain));
+                        }
                         Err(e) => report.noise.waveform_skipped = Some(e),
                     }
                 }
@@ -500,6 +498,43 @@ impl Service {
             Some(w) => identify::chain::with_hum(e, w),
             None => e,
         })
+    }
+
+    /// The features' answer `id` refined by the whitened fit of the samples themselves
+    /// (`identify::chain::waveform`): of the conditioned trace `input`, or with a software
+    /// filter declared, of the samples before it (`chain::unfiltered_for_waveform`).
+    fn refine_by_waveform(
+        map: &MapFile,
+        id: &mut Identification,
+        (input, before_filter): (&TraceInput, &TraceInput),
+        opts: &IdentifyOptions,
+        c: &identify::chain::Conditioned,
+    ) -> Result<identify::chain::waveform::WaveformReport, String> {
+        use identify::chain::waveform;
+        let mut dynamics = opts.chain.dynamics();
+        let unfiltered = chain::unfiltered_for_waveform(
+            before_filter,
+            &opts.chain,
+            &map.features,
+            c.noise.read_from,
+        );
+        let (input, noise, baseline) = match &unfiltered {
+            None => (input, &c.noise, waveform::baseline_of(c)),
+            Some(Err(e)) => return Err(e.clone()),
+            Some(Ok((read, raw))) => {
+                dynamics.software_filter = None;
+                (read, &raw.noise, waveform::baseline_of(raw))
+            }
+        };
+        let fit = (&map.rig, &dynamics);
+        waveform::apply(
+            id,
+            input,
+            fit,
+            (noise, baseline),
+            &map.map,
+            map.features.window_s,
+        )
     }
 
     /// The answer's uncertainty budget (`identify::chain::budget`): the map's calibration

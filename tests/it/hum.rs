@@ -531,15 +531,16 @@ async fn every_entrance_takes_the_mains_frequency() {
     );
 }
 
-/// A software filter declared with the mains frequency: the whitened waveform fit is not
-/// made (its model would need the whole trace filtered), and the answer says so; the features'
-/// answer, on the filtered trace with the hum removed and the noise weighted, stands, at the
-/// features' accuracy under pink noise (mass error mean 3.43% on this set; 3.2-3.3% without
-/// the filter). Of the 20 drops 3 are refused as too short: the causal trigger, learnt from
-/// 16 samples of the filtered (smooth) baseline, fires on its slow drift before the impact,
-/// and the read range it sets ends before the feature window (see docs/identification.md).
+/// A software filter declared with the mains frequency: the features are read on the filtered
+/// trace (hum removed, noise weighted); the whitened waveform fit reads the samples before the
+/// filter, with the model through the analog links alone, and the chain report says so. The
+/// trigger's noise is floored by the baseline read before contact, so the filtered baseline's
+/// slow wander no longer fires it before the impact (3 of these 20 drops were refused as too
+/// short before). On this set 20 of 20 answered, mass error mean 1.70% (3.94% with the
+/// features' answer alone), velocity 0.169%; fresh sets by `CFC_SEED=7771` and 31415: 2.20% and
+/// 1.82% (see docs/identification.md).
 #[test]
-fn a_software_filter_with_the_mains_keeps_the_features_answer_and_says_why() {
+fn a_software_filter_with_the_mains_is_answered_by_the_waveform_fit_before_the_filter() {
     let map = reference();
     let service = Service::new(vec![map.clone()], None, Limits::local());
     let chain: Chain =
@@ -549,14 +550,20 @@ fn a_software_filter_with_the_mains_keeps_the_features_answer_and_says_why() {
         ..IdentifyOptions::default()
     };
     let mut figures = Figures::new();
-    for (imp, t) in &drops(&map.rig, 20_261_305, 20) {
+    let seed: u64 = std::env::var("CFC_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(20_261_305);
+    for (imp, t) in &drops(&map.rig, seed, 20) {
         match service.identify(t, &declared) {
             Ok(out) => {
                 let c = mains_report(&out);
-                assert!(c.noise.waveform.is_none(), "{c:?}");
-                assert_eq!(
-                    c.noise.waveform_skipped.as_deref(),
-                    Some("a software filter is declared")
+                assert!(c.noise.waveform.is_some(), "{c:?}");
+                assert!(
+                    c.notes
+                        .iter()
+                        .any(|n| n.contains("before the software filter (CFC 1000)")),
+                    "{c:?}"
                 );
                 figures.add(imp, &out);
             }
@@ -565,13 +572,10 @@ fn a_software_filter_with_the_mains_keeps_the_features_answer_and_says_why() {
     }
     let line = figures.line("cfc1000 + mains 50");
     println!("{line}\nrefused: {:?}", figures.refused);
-    for r in &figures.refused {
-        assert!(r.contains("trace too short"), "{r}");
-    }
-    assert!(figures.answered >= 15, "{line}");
+    assert!(figures.refused.is_empty(), "{line}: {:?}", figures.refused);
     assert_eq!(figures.good, figures.answered, "{line}");
-    assert!(Figures::mean(&figures.mass) <= 0.04, "{line}");
-    assert!(Figures::mean(&figures.velocity) <= 0.003, "{line}");
+    assert!(Figures::mean(&figures.mass) <= 0.025, "{line}");
+    assert!(Figures::mean(&figures.velocity) <= 0.002, "{line}");
     for c in [figures.mass_covered, figures.velocity_covered] {
         assert!(c as f64 >= 0.9 * figures.answered as f64, "{line}");
     }

@@ -93,6 +93,11 @@ pub struct FeatureNoise {
     pub read_from: usize,
     /// The baseline's last blocks ([`baseline_blocks`]) and their means, hum removed.
     pub blocks: Vec<((i64, i64), f64)>,
+    /// The standard deviation of the baseline the extractor reads (from `read_from` to
+    /// contact, hum removed; N): the floor of its trigger's
+    /// ([`features::trigger_floored`]), so that slow noise a smoothing filter left is not
+    /// taken for the impact's start.
+    pub trigger_floor: f64,
 }
 
 /// A trace with its declared chain applied.
@@ -180,6 +185,14 @@ pub fn condition(
         .end
         .saturating_sub((READ_BASELINE_S * fs).round() as usize)
         .max(range.start);
+    let read_base = &cleaned[read_from..range.end.max(read_from)];
+    let trigger_floor = if read_base.len() >= 2 {
+        let m = read_base.iter().sum::<f64>() / read_base.len() as f64;
+        let ss = read_base.iter().map(|v| (v - m) * (v - m)).sum::<f64>();
+        (ss / (read_base.len() - 1) as f64).sqrt()
+    } else {
+        0.0
+    };
     let bin_len = (cfg.window_s * fs) / cfg.bins as f64;
     let blocks = baseline_blocks(&range, bin_len, BASELINE_BLOCKS)
         .into_iter()
@@ -229,6 +242,7 @@ pub fn condition(
             hum: fit,
             read_from,
             blocks,
+            trigger_floor,
         },
     }))
 }

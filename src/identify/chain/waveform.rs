@@ -32,8 +32,9 @@
 //! of the mass along the valley (`HOPS`), a descent again from a lower one, at most
 //! `HOP_ROUNDS` rounds. The covariance is `s2 (J_w^T J_w)^-1` (J_w the whitened
 //! Jacobian), widened by the reduced chi-square `|A(z) r|^2 / s2 / (n - 7)` when above 1; that
-//! reduced chi-square is the fit verdict's. A trace with a software filter declared is not
-//! refined (its model would need the whole trace filtered): the features' answer stands.
+//! reduced chi-square is the fit verdict's. The fit reads samples as acquired: a chain with a
+//! software filter is refused here, and the door hands it the samples before the filter with
+//! the filter left out of the chain (`service::chain::unfiltered_for_waveform`).
 
 use std::cell::RefCell;
 

@@ -16,8 +16,9 @@ pub(super) fn extract_with(
     fs: f64,
     cfg: &FeatureConfig,
     partial: bool,
+    noise_floor: f64,
 ) -> Result<Features, IdentifyError> {
-    let mut reading = Reading::new(force, fs, cfg)?;
+    let mut reading = Reading::new(force, fs, cfg, noise_floor)?;
     let base = Baseline::find(&reading)?;
     let s = base.remove_offset(std::mem::take(&mut reading.s_raw));
     let peak = FirstPeak::find(&reading, &base, &s)?;
@@ -61,8 +62,14 @@ struct Reading<'a> {
 }
 
 impl<'a> Reading<'a> {
-    /// Reads `force` (at least 32 samples); refuses a recording that starts in contact.
-    fn new(force: &'a [f64], fs: f64, cfg: &FeatureConfig) -> Result<Reading<'a>, IdentifyError> {
+    /// Reads `force` (at least 32 samples; the trigger's `noise_floor` of
+    /// [`super::trigger_floored`]); refuses a recording that starts in contact.
+    fn new(
+        force: &'a [f64],
+        fs: f64,
+        cfg: &FeatureConfig,
+        noise_floor: f64,
+    ) -> Result<Reading<'a>, IdentifyError> {
         let n = force.len();
         let dt = 1.0 / fs;
         if n < 32 {
@@ -71,7 +78,7 @@ impl<'a> Reading<'a> {
             )));
         }
         let half_smooth = ((1e-4 * fs).round() as usize).max(1);
-        let (pad, limit) = read_range(force, fs, cfg);
+        let (pad, limit) = read_range(force, fs, cfg, noise_floor);
         // Padding (exact constant samples before the recorded baseline) carries no
         // information on the offset or the noise: the extractor reads from its end. Times
         // stay counted from the trace's first sample.
