@@ -30,15 +30,19 @@
 //! off by 0.9%. Then Levenberg-Marquardt: dF/dM1 and dF/dV0 forward differences of two
 //! more simulations, dF/dt0 the model's slope, at most [`MAX_ITERATIONS`] steps; then hops
 //! of the mass along the valley (`HOPS`), a descent again from a lower one, at most
-//! `HOP_ROUNDS` rounds. The covariance is `s2 (J_w^T J_w)^-1` (J_w the whitened
-//! Jacobian), widened by the reduced chi-square `|A(z) r|^2 / s2 / (n - 7)` when above 1; that
-//! reduced chi-square is the fit verdict's. The fit reads samples as acquired: a chain with a
+//! `HOP_ROUNDS` rounds. The samples reading across a jump of the model's force (each
+//! contact's start, `missing::jumps`) are left out of the Jacobian and the step, not of the cost.
+//! The covariance is `s2 (J_w^T J_w)^-1` (J_w the whitened Jacobian), or the sandwich with
+//! the innovations' leftover correlation when wider, widened by the reduced chi-square
+//! `|A(z) r|^2 / s2 / (n - 7)` when above 1, plus what the hum's estimate leaves
+//! ([`hum_covariance`]); it is the stated one. That reduced chi-square is the fit verdict's.
+//! The fit reads samples as acquired: a chain with a
 //! software filter is refused here, and the door hands it the samples before the filter with
 //! the filter left out of the chain (`service::chain::unfiltered_for_waveform`).
 
 use std::cell::RefCell;
 
-use nalgebra::{Cholesky, Const, Matrix2, SMatrix, SVector};
+use nalgebra::{Cholesky, Const, DMatrix, Matrix2, SMatrix, SVector};
 use serde::{Deserialize, Serialize};
 
 use super::declared::{Chain, Channel};
@@ -46,7 +50,11 @@ use crate::identify::waveform_fit::{model_force, read};
 use crate::identify::TraceInput;
 use crate::rig::Rig;
 use crate::signal::ar::ArModel;
+use crate::signal::hum::HumFit;
 use crate::signal::lti::Cascade;
+use missing::{jumps, project_out, Impulse};
+
+mod missing;
 
 /// Gauss-Newton steps at most.
 pub const MAX_ITERATIONS: usize = 12;
@@ -217,6 +225,33 @@ impl Problem<'_> {
             .collect()
     }
 
+    /// The whitened impulses of the samples whose reading of `model` at contact instant `t0`
+    /// straddles one of its jumps (`missing::jumps`), over the first `len` whitened samples:
+    /// each its offset there and its values (1, then -a_k).
+    fn gap(&self, model: &[f64], t0: f64, len: usize) -> Vec<Impulse> {
+        let a = &self.ar.coefficients;
+        let (lo, hi) = (self.i0, self.i0 + len);
+        let mut out: Vec<Impulse> = Vec::new();
+        for i in jumps(model) {
+            // Readings whose cubic's stencil holds both sides, and half a sample each way.
+            let (u0, u1) = (
+                (i as f64 - 1.0) / self.fine - 0.5 / self.fs,
+                (i as f64 + 2.0) / self.fine + 0.5 / self.fs,
+            );
+            let j0 = ((u0 + t0 - PRE_S) * self.fs).ceil().max(lo as f64) as usize;
+            let j1 = ((u1 + t0 - PRE_S) * self.fs).floor().min(hi as f64 - 1.0);
+            for j in (j0..).take_while(|&j| j as f64 <= j1) {
+                let off = j - lo;
+                if out.iter().all(|g| g.0 != off) {
+                    let n = (len - off).min(a.len() + 1);
+                    let v = (0..n).map(|k| if k == 0 { 1.0 } else { -a[k - 1] });
+                    out.push((off, v.collect()));
+                }
+            }
+        }
+        out
+    }
+
     fn cost(&self, model: &[f64], th: &Vect) -> f64 {
         let (f, _) = self.sample(model, th[2]);
         self.whiten(&self.residual(&f, th))
@@ -313,7 +348,14 @@ impl Problem<'_> {
                 _ => self.basis_innovations[j - 3].clone(),
             })
             .collect();
-        let rw = self.whiten(&self.residual(&f, th));
+        let mut rw = self.whiten(&self.residual(&f, th));
+        // The samples reading across a jump of the model are left out of the step and the
+        // information (see `missing::jumps`); the cost still holds them.
+        let gs = self.gap(base, t0, rw.len());
+        let mut cols = cols;
+        for c in cols.iter_mut().chain(std::iter::once(&mut rw)) {
+            project_out(&gs, c);
+        }
         let mut a = Mat::zeros();
         let mut b = Vect::zeros();
         for t in 0..rw.len() {
@@ -443,15 +485,61 @@ fn covariance(
     gamma: &[f64],
     s2: f64,
 ) -> Result<Matrix2<f64>, String> {
-    let sub = SMatrix::<f64, K, K>::from_fn(|i, j| normal[(KEEP[i], KEEP[j])]);
-    let inv = sub
-        .try_inverse()
-        .ok_or("the whitened fit's normal matrix is singular")?;
+    let inv = stepped_inverse(normal)?;
     let meat = meat(columns, gamma);
     let pick = |m: SMatrix<f64, K, K>| m.fixed_view::<2, 2>(0, 0).into_owned();
     let (cs, cw) = (pick(inv * meat * inv), pick(inv * s2));
     let wider = cs[(0, 0)] > cw[(0, 0)] || cs[(1, 1)] > cw[(1, 1)];
     Ok(if wider { cs } else { cw })
+}
+
+/// The inverse of `normal` over the stepped parameters (the contact instant held).
+fn stepped_inverse(normal: &Mat) -> Result<SMatrix<f64, K, K>, String> {
+    SMatrix::<f64, K, K>::from_fn(|i, j| normal[(KEEP[i], KEEP[j])])
+        .try_inverse()
+        .ok_or_else(|| "the whitened fit's normal matrix is singular".into())
+}
+
+/// What the hum's estimate leaves in (M1, V0): the hum subtracted is the baseline's fit, and
+/// its coefficients' error (their covariance `hum.covariance`) is a sum of the harmonics'
+/// cosines and sines in the window; each, whitened (and off the gap, as the columns are),
+/// moves the fit by the normal matrix's inverse times the Jacobian's projection of it.
+/// `at` is the absolute index of the input's first sample (the hum's phases count from
+/// there).
+fn hum_covariance(
+    pb: &Problem,
+    (normal, columns, gs): (&Mat, &[Vec<f64>], &[Impulse]),
+    hum: &HumFit,
+    at: usize,
+) -> Result<Matrix2<f64>, String> {
+    let inv = stepped_inverse(normal)?;
+    let nh = hum.coefficients.len();
+    let mut sens = DMatrix::<f64>::zeros(2, 2 * nh);
+    for h in 0..nh {
+        let om = hum.omega() * (h + 1) as f64;
+        for q in 0..2 {
+            let x: Vec<f64> = (pb.h0..pb.i1)
+                .map(|i| {
+                    let ph = om * (at + i) as f64;
+                    if q == 0 {
+                        ph.cos()
+                    } else {
+                        ph.sin()
+                    }
+                })
+                .collect();
+            let mut xw = pb.whiten(&x);
+            project_out(gs, &mut xw);
+            let jt = SVector::<f64, K>::from_fn(|r, _| {
+                columns[KEEP[r]].iter().zip(&xw).map(|(a, b)| a * b).sum()
+            });
+            let d = inv * jt;
+            sens[(0, 2 * h + q)] = d[0];
+            sens[(1, 2 * h + q)] = d[1];
+        }
+    }
+    let c = &sens * &hum.covariance * sens.transpose();
+    Ok(Matrix2::new(c[(0, 0)], c[(0, 1)], c[(1, 0)], c[(1, 1)]))
 }
 
 /// `J^T Gamma J` over the stepped columns, `Gamma` the symmetric Toeplitz matrix of `gamma`
@@ -577,8 +665,7 @@ pub fn profile_cost(
 pub fn refine(
     input: &TraceInput,
     rig: &Rig,
-    ar: &ArModel,
-    baseline: &[f64],
+    (ar, baseline, hum): (&ArModel, &[f64], Option<(&HumFit, usize)>),
     chain: &Chain,
     start: &Start,
 ) -> Result<Refined, String> {
@@ -608,7 +695,11 @@ pub fn refine(
     let s2 = ar.innovation_variance.max(1e-300);
     let rchi2 = cost / s2 / (n - P) as f64;
     let gamma = leftover_autocovariance(ar, baseline, SANDWICH_LAGS);
-    let cov = covariance(&normal, &columns, &gamma, s2)? * rchi2.max(1.0);
+    let mut cov = covariance(&normal, &columns, &gamma, s2)? * rchi2.max(1.0);
+    if let Some((h, at)) = hum {
+        let gs = pb.gap(&base, th[2], n);
+        cov += hum_covariance(&pb, (&normal, &columns, &gs), h, at)?;
+    }
     Ok(Refined {
         mass_kg: th[0],
         velocity_m_s: th[1],
@@ -652,26 +743,11 @@ pub fn apply(
             (map.velocity.min(), map.velocity.max()),
         ],
     };
-    let r = refine(input, &rig, &noise.ar, baseline, chain, &start)?;
-    // The stated covariance is never below the features' (see the module docs: the whitened
-    // fit's own information understates the spread under pink noise).
-    let u = &id.uncertainty;
-    let cross = u.mass_velocity_correlation * u.mass_kg * u.velocity_m_s;
-    let features = Matrix2::new(u.mass_kg.powi(2), cross, cross, u.velocity_m_s.powi(2));
-    let own = r.covariance;
-    let cov = Matrix2::new(
-        own[(0, 0)].max(features[(0, 0)]),
-        0.0,
-        0.0,
-        own[(1, 1)].max(features[(1, 1)]),
-    );
-    let rho = own[(0, 1)] / (own[(0, 0)] * own[(1, 1)]).sqrt().max(1e-300);
-    let cov = Matrix2::new(
-        cov[(0, 0)],
-        rho * (cov[(0, 0)] * cov[(1, 1)]).sqrt(),
-        rho * (cov[(0, 0)] * cov[(1, 1)]).sqrt(),
-        cov[(1, 1)],
-    );
+    let hum = Some((&noise.hum, noise.read_from));
+    let r = refine(input, &rig, (&noise.ar, baseline, hum), chain, &start)?;
+    // The stated covariance is the fit's own: the noise's (with the innovations' leftover
+    // correlation), widened by the reduced chi-square, plus what the hum's estimate leaves.
+    let cov = r.covariance;
     let (energy, unc) = crate::identify::energy_and_uncertainty(r.mass_kg, r.velocity_m_s, &cov);
     id.mass_kg = r.mass_kg;
     id.velocity_m_s = r.velocity_m_s;
@@ -736,7 +812,7 @@ mod tests {
             bounds: [(5.0, 60.0), (1.0, 4.0)],
         };
         let ar = ArModel::white(1.0);
-        let r = refine(&t, &rig, &ar, &[], &Chain::default(), &start).unwrap();
+        let r = refine(&t, &rig, (&ar, &[], None), &Chain::default(), &start).unwrap();
         eprintln!("{r:?}");
         assert!((r.mass_kg / 30.0 - 1.0).abs() < 1e-3, "{r:?}");
     }
