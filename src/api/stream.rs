@@ -50,14 +50,30 @@ pub const IDLE_TIMEOUT: Duration = Duration::from_secs(30);
 
 pub use crate::service::stream::StreamStart;
 
+/// How long a close waits for the client's close frame (the closing handshake).
+const CLOSE_WAIT: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// Sends the close frame, then waits (at most [`CLOSE_WAIT`]) for the client's close or the
+/// connection's end before dropping it: the closing handshake, so that a server ending right
+/// after (SIGTERM) never drops a connection whose close frame the client has yet to read.
 async fn close(mut socket: WebSocket, code: u16, reason: String) {
     let reason: String = reason.chars().take(120).collect();
-    let _ = socket
+    let sent = socket
         .send(Message::Close(Some(CloseFrame {
             code,
             reason: reason.into(),
         })))
         .await;
+    if sent.is_ok() {
+        let reply = async {
+            while let Some(Ok(m)) = socket.recv().await {
+                if matches!(m, Message::Close(_)) {
+                    break;
+                }
+            }
+        };
+        let _ = tokio::time::timeout(CLOSE_WAIT, reply).await;
+    }
 }
 
 /// Upgrade to the streaming protocol (see the module docs).

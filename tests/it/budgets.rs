@@ -386,15 +386,15 @@ async fn sigterm_closes_streams_with_1001_without_a_record_too() {
         .status()
         .unwrap()
         .success());
-    for mut ws in streams {
-        let code = loop {
+    for (k, mut ws) in streams.into_iter().enumerate() {
+        let (code, seen) = loop {
             match tokio::time::timeout(Duration::from_secs(10), ws.next()).await {
-                Ok(Some(Ok(Message::Close(Some(f))))) => break Some(u16::from(f.code)),
+                Ok(Some(Ok(Message::Close(Some(f))))) => break (Some(u16::from(f.code)), None),
                 Ok(Some(Ok(_))) => continue,
-                _ => break None,
+                other => break (None, Some(format!("{other:?}"))),
             }
         };
-        assert_eq!(code, Some(1001));
+        assert_eq!(code, Some(1001), "stream {k}: {seen:?}");
     }
     let status = child.wait().unwrap();
     assert!(status.success(), "{status:?}");
