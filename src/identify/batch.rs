@@ -97,14 +97,18 @@ impl<'a> Case<'a> {
         })
     }
 
+    /// The floor of the trigger's noise: a declared chain's, measured on the baseline read
+    /// before contact (a filtered trace's slow wander is not the impact); 0 without one.
+    fn trigger_floor(&self) -> f64 {
+        self.noise.map_or(0.0, |n| n.trigger_floor)
+    }
+
     /// The features the method reads (peak-to-peak and the `peaks` set with the second-peak
     /// window), warning of a missing baseline and of a second impact in the trace.
     fn read_features(&self, warnings: &mut Vec<String>) -> Result<Features, IdentifyError> {
         let (input, cfg) = (self.input, self.map.features);
         let fs = input.sample_rate_hz;
-        // A declared chain's noise, measured on the baseline read before contact, floors the
-        // trigger's (a filtered trace's slow wander is not the impact).
-        let floor = self.noise.map_or(0.0, |n| n.trigger_floor);
+        let floor = self.trigger_floor();
         let force = &input.force_n;
         let mut feat = match self.method {
             Method::PeakToPeak => {
@@ -118,8 +122,7 @@ impl<'a> Case<'a> {
         if feat.baseline_samples == 0 {
             warnings.push(NO_BASELINE.into());
         }
-        let read =
-            features::samples_read_floored(force, fs, &features::second_peak_config(cfg), floor);
+        let read = features::samples_read(force, fs, &features::second_peak_config(cfg), floor);
         if let Some(t) = features::second_impact_s(&input.force_n, fs, &feat, read) {
             warnings.push(format!(
                 "a second impact starts {:.1} ms into the trace: the first one (onset {:.1} ms) is identified; send each impact on its own for both",
@@ -287,8 +290,7 @@ impl<'a> Case<'a> {
         // The fit is judged on the map's own features (the peak-to-peak extraction reads a
         // longer window).
         let fit = if self.in_range {
-            let floor = self.noise.map_or(0.0, |n| n.trigger_floor);
-            features::extract_floored(&input.force_n, fs, cfg, floor)
+            features::extract_floored(&input.force_n, fs, cfg, self.trigger_floor())
                 .ok()
                 .and_then(|f| assess_fit(rm, cfg, pressure, &f))
                 .map(Fit::of)

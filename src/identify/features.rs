@@ -414,10 +414,8 @@ pub fn trigger_level(head: &[f64]) -> (f64, f64) {
 /// [`trigger_level`] with the standard deviation taken as at least `noise_floor` (N): the
 /// noise known from a longer baseline than the head (see [`trigger_floored`]).
 pub fn trigger_level_floored(head: &[f64], noise_floor: f64) -> (f64, f64) {
-    let k = head.len() as f64;
-    let mean = head.iter().sum::<f64>() / k;
-    let var = head.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (k - 1.0);
-    let sd = var.sqrt().max(noise_floor);
+    let (mean, sd) = crate::signal::mean_and_sd(head);
+    let sd = sd.max(noise_floor);
     (mean, mean + 10.0 * sd + 1e-9 * (1.0 + mean.abs()))
 }
 
@@ -557,19 +555,9 @@ pub fn second_impact_s(force: &[f64], fs: f64, feat: &Features, from: usize) -> 
     None
 }
 
-/// How many samples of `force` [`extract`] reads with `cfg` (the whole trace when the trigger
-/// never fires).
-pub fn samples_read(force: &[f64], fs: f64, cfg: &FeatureConfig) -> usize {
-    samples_read_floored(force, fs, cfg, 0.0)
-}
-
-/// [`samples_read`] with the trigger's noise floor of [`extract_floored`].
-pub fn samples_read_floored(
-    force: &[f64],
-    fs: f64,
-    cfg: &FeatureConfig,
-    noise_floor: f64,
-) -> usize {
+/// How many samples of `force` [`extract_floored`] reads with `cfg` and the trigger's
+/// `noise_floor` (the whole trace when the trigger never fires).
+pub fn samples_read(force: &[f64], fs: f64, cfg: &FeatureConfig, noise_floor: f64) -> usize {
     read_range(force, fs, cfg, noise_floor).1
 }
 

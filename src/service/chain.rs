@@ -80,19 +80,10 @@ pub fn unfiltered_for_waveform(
         let c = identify::chain::condition(gained.as_ref().unwrap_or(input), &raw, cfg)
             .map_err(|e| e.to_string())?
             .ok_or("no mains frequency is declared")?;
-        let whole = &c.whole;
-        if read_from >= whole.force_n.len() {
+        if read_from >= c.whole.force_n.len() {
             return Err("the trace ends before the identification's start".into());
         }
-        let read = TraceInput {
-            force_n: whole.force_n[read_from..].to_vec(),
-            piston_acceleration_m_s2: whole
-                .piston_acceleration_m_s2
-                .as_ref()
-                .map(|a| a[read_from.min(a.len())..].to_vec()),
-            ..whole.clone()
-        };
-        Ok((read, c))
+        Ok((identify::chain::from_sample(&c.whole, read_from), c))
     };
     Some(run().map_err(|e| {
         format!(

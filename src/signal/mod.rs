@@ -210,6 +210,14 @@ impl Noise {
     }
 }
 
+/// Mean and sample standard deviation (divided by n - 1) of `x`; at least 2 samples.
+pub fn mean_and_sd(x: &[f64]) -> (f64, f64) {
+    let k = x.len() as f64;
+    let mean = x.iter().sum::<f64>() / k;
+    let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (k - 1.0);
+    (mean, var.sqrt())
+}
+
 /// Root mean square of a channel.
 pub fn rms(x: &[f64]) -> f64 {
     if x.is_empty() {

@@ -187,9 +187,7 @@ pub fn condition(
         .max(range.start);
     let read_base = &cleaned[read_from..range.end.max(read_from)];
     let trigger_floor = if read_base.len() >= 2 {
-        let m = read_base.iter().sum::<f64>() / read_base.len() as f64;
-        let ss = read_base.iter().map(|v| (v - m) * (v - m)).sum::<f64>();
-        (ss / (read_base.len() - 1) as f64).sqrt()
+        crate::signal::mean_and_sd(read_base).1
     } else {
         0.0
     };
@@ -223,19 +221,13 @@ pub fn condition(
         },
         notes,
     };
+    let whole = TraceInput {
+        force_n: cleaned,
+        ..input.clone()
+    };
     Ok(Some(Conditioned {
-        input: TraceInput {
-            force_n: cleaned[read_from..].to_vec(),
-            piston_acceleration_m_s2: input
-                .piston_acceleration_m_s2
-                .as_ref()
-                .map(|a| a[read_from.min(a.len())..].to_vec()),
-            ..input.clone()
-        },
-        whole: TraceInput {
-            force_n: cleaned,
-            ..input.clone()
-        },
+        input: from_sample(&whole, read_from),
+        whole,
         report,
         noise: FeatureNoise {
             ar: model,
@@ -245,6 +237,18 @@ pub fn condition(
             trigger_floor,
         },
     }))
+}
+
+/// `input` from sample `from` on, both channels (times then count from there).
+pub fn from_sample(input: &TraceInput, from: usize) -> TraceInput {
+    TraceInput {
+        force_n: input.force_n[from.min(input.force_n.len())..].to_vec(),
+        piston_acceleration_m_s2: input
+            .piston_acceleration_m_s2
+            .as_ref()
+            .map(|a| a[from.min(a.len())..].to_vec()),
+        ..input.clone()
+    }
 }
 
 /// Counts an identification's times (made on [`Conditioned::input`]) from the whole trace's
